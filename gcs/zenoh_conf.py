@@ -12,10 +12,12 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from gcs.errors import UserFacingError
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-class ZenohConfigError(ValueError):
+class ZenohConfigError(UserFacingError, ValueError):
     """An endpoint or Zenoh option that cannot be used."""
 
 

@@ -1,0 +1,54 @@
+"""The ``gcs`` command. Each subcommand lives in the module of its capability and is registered here."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+from rich.console import Console
+
+from gcs import __version__
+from gcs.errors import UserFacingError
+
+app = typer.Typer(
+    name="gcs",
+    help="Ground control station for model-independent quadrotor control (HODFC, PID, ADRC).\n\n"
+    "Mocap poses come in over Zenoh, velocity + yaw-rate setpoints go out over MAVLink at 120 Hz, "
+    "every flight is recorded. `gcs fly --sim` flies the built-in SITL plant.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+@app.command()
+def version() -> None:
+    """Print the installed version."""
+    typer.echo(f"gcs {__version__}")
+
+
+def _register() -> None:
+    # Subcommands register themselves on import; kept in one list so `gcs --help` shows them all.
+    from plant_sim import cli as _sim_cli  # noqa: F401  (gcs sim)
+
+
+def main() -> None:
+    _register()
+    err = Console(stderr=True)
+    try:
+        app(standalone_mode=False)
+    except UserFacingError as exc:
+        err.print(f"[bold red]error:[/] {exc}")
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        err.print("aborted")
+        sys.exit(130)
+    except SystemExit:
+        raise
+    except Exception as exc:  # click's usage errors arrive here in non-standalone mode
+        import click
+
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        raise

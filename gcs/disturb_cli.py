@@ -1,0 +1,194 @@
+"""``gcs disturb``: poke a flying vehicle from another terminal (the paper's pen and fan).
+
+Requests go over Zenoh to the plant's queryable (``sim/V/disturb``) or, with
+``--target command``, to a flying ground station that was started allowing it
+(``gcs/V/disturb``). The command prints the acknowledgement with the sim time the
+disturbance took effect, or fails with one clear sentence when nothing answers.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from enum import Enum
+from typing import Annotated, Any
+
+import typer
+
+from gcs import simproto
+from gcs.cli import app
+from gcs.errors import UserFacingError
+from gcs.zenoh_conf import DEFAULT_ENDPOINT, as_options, open_session
+
+
+class DisturbError(UserFacingError, RuntimeError):
+    """Nothing answered, or the receiver refused the request."""
+
+
+class Target(str, Enum):
+    plant = "plant"
+    command = "command"
+
+
+class Turbulence(str, Enum):
+    none = "none"
+    light = "light"
+    moderate = "moderate"
+    severe = "severe"
+
+
+class Axis(str, Enum):
+    x = "x"
+    y = "y"
+    z = "z"
+    yaw = "yaw"
+
+
+disturb_app = typer.Typer(
+    help="Inject a disturbance into a flying vehicle (SITL plant by default).\n\n"
+    "Axes and directions are in the ENU world frame. Each request is acknowledged with the sim time "
+    "it took effect; with no answer before --timeout the command fails (exit 4).",
+    no_args_is_help=True,
+)
+app.add_typer(disturb_app, name="disturb")
+
+VehicleOpt = Annotated[str, typer.Option("--vehicle", help="Vehicle name (the key prefix sim/NAME/...).")]
+ConnectOpt = Annotated[
+    list[str] | None,
+    typer.Option("--zenoh-connect", help=f"Zenoh endpoint to connect to (repeatable). Default {DEFAULT_ENDPOINT}."),
+]
+ListenOpt = Annotated[list[str] | None, typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable).")]
+TargetOpt = Annotated[
+    Target,
+    typer.Option(
+        "--target",
+        help="plant: the SITL plant's physics. command: added by a flying `gcs fly` to the commands it sends "
+        "(refused unless that flight was started with --allow-command-disturb).",
+    ),
+]
+TimeoutOpt = Annotated[float, typer.Option("--timeout", min=0.1, help="Seconds to wait for the acknowledgement.")]
+
+
+def send_disturbance(
+    dist: simproto.Disturbance,
+    *,
+    vehicle: str = simproto.DEFAULT_VEHICLE,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    target: Target = Target.plant,
+    timeout_s: float = 3.0,
+) -> dict[str, Any]:
+    """Send one request and return the acknowledgement (raises :class:`DisturbError`)."""
+    dist.validate()
+    key = simproto.disturb_key(vehicle) if target is Target.plant else simproto.command_disturb_key(vehicle)
+    eps = list(connect or []) or ([] if listen else [DEFAULT_ENDPOINT])
+    deadline = time.monotonic() + timeout_s
+    session = open_session(as_options(connect=eps, listen=list(listen or [])))
+    try:
+        querier = session.declare_querier(key, timeout=max(0.1, timeout_s))
+        try:
+            # Wait until a queryable is routed to us: a get sent before that reaches nobody, and
+            # retrying a get could apply an impulse twice.
+            while not querier.matching_status.matching:
+                if time.monotonic() > deadline:
+                    raise DisturbError(
+                        f"nothing answered on {key} within {timeout_s:g} s: is the "
+                        f"{'plant (gcs sim / gcs fly --sim)' if target is Target.plant else 'flight (gcs fly)'} "
+                        f"running and reachable at {', '.join(eps or list(listen or []))}?"
+                    )
+                time.sleep(0.01)
+            replies = list(querier.get(payload=dist.to_json()))
+        finally:
+            querier.undeclare()
+    finally:
+        session.close()
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        try:
+            body = json.loads(reply.ok.payload.to_bytes())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        if not body.get("ok"):
+            raise DisturbError(f"{key} refused the disturbance: {body.get('error', 'no reason given')}")
+        return dict(body)
+    raise DisturbError(f"no acknowledgement on {key} within {timeout_s:g} s (the receiver is there but did not answer)")
+
+
+def _run(dist: simproto.Disturbance, vehicle: str, connect: list[str] | None, listen: list[str] | None,
+         target: Target, timeout_s: float) -> None:
+    try:
+        dist.validate()
+    except simproto.DisturbanceError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    ack = send_disturbance(dist, vehicle=vehicle, connect=connect, listen=listen, target=target, timeout_s=timeout_s)
+    typer.echo(f"acknowledged: {dist.kind} applied at sim time {ack.get('sim_time_s', float('nan')):.3f} s "
+               f"(step {ack.get('step', '?')}) on {vehicle} [{target.value}]")
+
+
+def _new_id() -> str:
+    return uuid.uuid4().hex[:12]
+
+
+@disturb_app.command()
+def impulse(
+    axis: Annotated[Axis, typer.Option("--axis", help="x, y, z (m/s) or yaw (rad/s).")],
+    value: Annotated[float, typer.Option("--value", help="Velocity change: m/s, or rad/s for yaw.")],
+    vehicle: VehicleOpt = simproto.DEFAULT_VEHICLE,
+    zenoh_connect: ConnectOpt = None,
+    zenoh_listen: ListenOpt = None,
+    target: TargetOpt = Target.plant,
+    timeout: TimeoutOpt = 3.0,
+) -> None:
+    """A velocity kick (the paper's pen poke)."""
+    _run(simproto.Disturbance(kind="impulse", axis=axis.value, value=value, id=_new_id(), source="cli"),
+         vehicle, zenoh_connect, zenoh_listen, target, timeout)
+
+
+@disturb_app.command()
+def force(
+    axis: Annotated[Axis, typer.Option("--axis", help="x, y, z (N) or yaw (N*m about world z).")],
+    value: Annotated[float, typer.Option("--value", help="Force in N, or torque in N*m for yaw.")],
+    duration: Annotated[float, typer.Option("--duration", min=0.0, help="How long it acts, s.")],
+    vehicle: VehicleOpt = simproto.DEFAULT_VEHICLE,
+    zenoh_connect: ConnectOpt = None,
+    zenoh_listen: ListenOpt = None,
+    target: TargetOpt = Target.plant,
+    timeout: TimeoutOpt = 3.0,
+) -> None:
+    """A force or torque held for a while (the paper's fan on yaw)."""
+    _run(simproto.Disturbance(kind="force", axis=axis.value, value=value, duration_s=duration, id=_new_id(),
+                              source="cli"), vehicle, zenoh_connect, zenoh_listen, target, timeout)
+
+
+@disturb_app.command()
+def wind(
+    speed: Annotated[float, typer.Option("--speed", min=0.0, help="Steady wind speed, m/s.")],
+    direction: Annotated[float, typer.Option("--direction", help="Direction the air moves toward, degrees "
+                                                                 "counter-clockwise from +x (east).")],
+    duration: Annotated[float | None, typer.Option("--duration", min=0.0, help="Seconds; default until cleared.")] = None,
+    turbulence: Annotated[Turbulence, typer.Option("--turbulence", help="Dryden turbulence level.")] = Turbulence.none,
+    vehicle: VehicleOpt = simproto.DEFAULT_VEHICLE,
+    zenoh_connect: ConnectOpt = None,
+    zenoh_listen: ListenOpt = None,
+    target: TargetOpt = Target.plant,
+    timeout: TimeoutOpt = 3.0,
+) -> None:
+    """Steady wind plus turbulence, coupled through drag."""
+    _run(simproto.Disturbance(kind="wind", speed_mps=speed, direction_deg=direction, duration_s=duration,
+                              turbulence=turbulence.value, id=_new_id(), source="cli"),
+         vehicle, zenoh_connect, zenoh_listen, target, timeout)
+
+
+@disturb_app.command()
+def clear(
+    vehicle: VehicleOpt = simproto.DEFAULT_VEHICLE,
+    zenoh_connect: ConnectOpt = None,
+    zenoh_listen: ListenOpt = None,
+    target: TargetOpt = Target.plant,
+    timeout: TimeoutOpt = 3.0,
+) -> None:
+    """Remove every active force and wind."""
+    _run(simproto.Disturbance(kind="clear", id=_new_id(), source="cli"), vehicle, zenoh_connect, zenoh_listen,
+         target, timeout)

@@ -1,0 +1,341 @@
+"""The MAVLink adapter of the ground station: the only gcs module that imports pymavlink.
+
+What it does (../shared/INTERFACES.md, docs/PROTOCOL.md):
+
+* connects with a pymavlink connection string (``udpin:127.0.0.1:14550`` listens and answers to
+  the address it heard from; ``udpout:``, ``tcp:``, serial devices work the same) as system 245,
+  component 190 by default — not QGroundControl's 255, so both can share a MAVLink router;
+* locks onto the first *autopilot* it hears (a HEARTBEAT from component MAV_COMP_ID_AUTOPILOT1
+  whose autopilot field is not MAV_AUTOPILOT_INVALID, and that is not another ground station), or
+  onto a configured system id, and targets every command at it; traffic of other systems and
+  components that a router forwards is counted and ignored;
+* :meth:`MavlinkLink.poll` reads without blocking and returns the vehicle's messages as the
+  sequencer's event types (HEARTBEAT, COMMAND_ACK addressed to us, EXTENDED_SYS_STATE, STATUSTEXT);
+* sends HEARTBEAT (MAV_TYPE_GCS) once per second of the *flight* clock, velocity + yaw-rate
+  setpoints (SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_LOCAL_NED, type_mask 1479), COMMAND_LONG,
+  and the fused pose as ODOMETRY or VISION_POSITION_ESTIMATE (NED, converted with ``gcs.frames``);
+* never puts a non-finite number on the wire: such a send is refused, counted and raised as
+  :class:`NonFiniteValue`;
+* MAVLink 2 signing with a key file (64 hex digits, or a passphrase whose SHA-256 is the key, as
+  MAVProxy and ``plant_sim`` read it);
+* counts everything (:attr:`MavlinkLink.counters`) and the messages received per system id, which
+  the lockstep drain compares with the plant's transmit count.
+
+No socket is opened before :meth:`MavlinkLink.open`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import re
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from numpy.typing import ArrayLike
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil as mavutil  # re-exported: pymavlink with MAVLink 2 selected
+
+from gcs import frames
+from gcs.errors import UserFacingError
+from gcs.sequencer import CommandAck, LandedState, StatusText, VehicleEvent, VehicleHeartbeat
+
+_mav = mavutil.mavlink
+
+#: Velocity (vx, vy, vz) and yaw rate used; position, acceleration and yaw ignored (0x05C7).
+VELOCITY_YAW_RATE_TYPE_MASK = 1479
+GCS_SYSTEM_ID = 245
+GCS_COMPONENT_ID = 190
+# Components that are not autopilots but may send HEARTBEATs with an autopilot field set.
+_NOT_VEHICLE_TYPES = frozenset({_mav.MAV_TYPE_GCS, _mav.MAV_TYPE_ONBOARD_CONTROLLER, _mav.MAV_TYPE_GIMBAL,
+                                _mav.MAV_TYPE_ADSB, _mav.MAV_TYPE_CAMERA})
+
+
+class MavlinkLinkError(UserFacingError, RuntimeError):
+    """The link cannot be opened or used (bad connection string, port taken, unreadable key)."""
+
+
+class NonFiniteValue(ValueError):
+    """A send with a NaN or infinite field was refused; nothing went on the wire."""
+
+
+def load_signing_key(path: Path) -> bytes:
+    """The 32-byte MAVLink 2 secret key in ``path``: 64 hex digits, else the SHA-256 of the text."""
+    try:
+        text = Path(path).read_text(encoding="utf-8").strip()
+    except FileNotFoundError:
+        raise MavlinkLinkError(f"mavlink.signing_key: file {str(path)!r} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MavlinkLinkError(f"mavlink.signing_key: cannot read {str(path)!r} as text: {exc}") from None
+    if not text:
+        raise MavlinkLinkError(f"mavlink.signing_key: file {str(path)!r} is empty; it needs 64 hex digits "
+                               "or a passphrase")
+    if re.fullmatch(r"[0-9A-Fa-f]{64}", text):
+        return bytes.fromhex(text)
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+def _finite(values: Sequence[float]) -> bool:
+    return all(math.isfinite(float(v)) for v in values)
+
+
+class MavlinkLink:
+    """A MAVLink 2 link to one vehicle. Use as a context manager or call :meth:`open`/:meth:`close`.
+
+    ``target_system``: command this system id only (``None``: the first autopilot heard).
+    ``signing_key``: 32-byte secret; outgoing messages are signed, unsigned incoming ones rejected
+    unless ``accept_unsigned`` is set.
+    """
+
+    def __init__(self, connection: str, *, source_system: int = GCS_SYSTEM_ID,
+                 source_component: int = GCS_COMPONENT_ID, target_system: int | None = None,
+                 signing_key: bytes | None = None, accept_unsigned: bool = False,
+                 heartbeat_period_s: float = 1.0) -> None:
+        if signing_key is not None and len(signing_key) != 32:
+            raise MavlinkLinkError(f"a MAVLink 2 signing key has 32 bytes, not {len(signing_key)}")
+        self.connection = connection
+        self.source_system = source_system
+        self.source_component = source_component
+        self.target_system = target_system
+        self._fixed_target = target_system is not None
+        self.target_component = _mav.MAV_COMP_ID_AUTOPILOT1
+        self.autopilot: int | None = None
+        self.signing_key = signing_key
+        self.accept_unsigned = accept_unsigned
+        self.heartbeat_period_s = heartbeat_period_s
+        self.counters: dict[str, int] = {}
+        self._rx_by_sysid: dict[int, int] = {}
+        self._conn: Any = None
+        self._next_heartbeat_s: float | None = None
+
+    # --- lifecycle -------------------------------------------------------------------------------
+
+    def open(self) -> MavlinkLink:
+        if self._conn is not None:
+            return self
+        try:
+            conn = mavutil.mavlink_connection(self.connection, source_system=self.source_system,
+                                              source_component=self.source_component, autoreconnect=True)
+        except (OSError, ValueError) as exc:
+            raise MavlinkLinkError(f"cannot open the MAVLink connection {self.connection!r}: {exc}") from None
+        if self.signing_key is not None:
+            allow = (lambda _mav_obj, _msg_id: True) if self.accept_unsigned else None
+            conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=allow)
+        self._conn = conn
+        return self
+
+    def close(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            finally:
+                self._conn = None
+
+    def __enter__(self) -> MavlinkLink:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._conn is not None
+
+    @property
+    def vehicle_found(self) -> bool:
+        return self.target_system is not None and self.autopilot is not None
+
+    # --- receiving -------------------------------------------------------------------------------
+
+    def rx_count(self, sysid: int | None = None) -> int:
+        """Messages received from system ``sysid`` (default: the vehicle) since :meth:`open`."""
+        sid = self.target_system if sysid is None else sysid
+        return self._rx_by_sysid.get(sid, 0) if sid is not None else 0
+
+    def wait_readable(self, timeout_s: float) -> None:
+        """Block until the link has data or ``timeout_s`` (wall) passes."""
+        conn = self._require()
+        try:
+            conn.select(timeout_s)
+        except (OSError, ValueError):
+            time.sleep(min(timeout_s, 0.001))
+
+    def poll(self, max_messages: int = 10_000) -> list[VehicleEvent]:
+        """Read every message waiting, without blocking; return the vehicle's as events."""
+        conn = self._require()
+        events: list[VehicleEvent] = []
+        for _ in range(max_messages):
+            try:
+                msg = conn.recv_msg()
+            except (OSError, ValueError) as exc:  # a closed socket, or pymavlink giving up on bytes
+                self._count("rx_errors")
+                del exc
+                break
+            if msg is None:
+                break
+            ev = self._absorb(msg)
+            if ev is not None:
+                events.append(ev)
+        return events
+
+    def _absorb(self, msg: Any) -> VehicleEvent | None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self._count("rx_bad_data")
+            return None
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        self._rx_by_sysid[src_sys] = self._rx_by_sysid.get(src_sys, 0) + 1
+        self._count("rx_messages")
+        if mtype == "HEARTBEAT":
+            if self.target_system is None or (self._fixed_target and self.autopilot is None
+                                               and src_sys == self.target_system):
+                if self._is_autopilot(msg, src_comp):
+                    self.target_system, self.target_component = src_sys, src_comp
+                    self.autopilot = int(msg.autopilot)
+        if src_sys != self.target_system or src_comp != self.target_component:
+            self._count("rx_ignored_other_source")
+            return None
+        if mtype == "HEARTBEAT":
+            self._count("rx_heartbeat")
+            return VehicleHeartbeat(int(msg.autopilot), int(msg.type), int(msg.base_mode), int(msg.custom_mode),
+                                    int(msg.system_status))
+        if mtype == "COMMAND_ACK":
+            target = int(getattr(msg, "target_system", 0) or 0)
+            if target not in (0, self.source_system):
+                # An acknowledgement for another ground station (e.g. QGC) that a router forwarded.
+                self._count("rx_ack_for_other_gcs")
+                return None
+            self._count("rx_command_ack")
+            return CommandAck(int(msg.command), int(msg.result))
+        if mtype == "EXTENDED_SYS_STATE":
+            return LandedState(int(msg.landed_state))
+        if mtype == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
+            return StatusText(int(msg.severity), text.rstrip("\x00"))
+        return None
+
+    @staticmethod
+    def _is_autopilot(msg: Any, src_comp: int) -> bool:
+        return (src_comp == _mav.MAV_COMP_ID_AUTOPILOT1 and int(msg.autopilot) != _mav.MAV_AUTOPILOT_INVALID
+                and int(msg.type) not in _NOT_VEHICLE_TYPES)
+
+    # --- sending ---------------------------------------------------------------------------------
+
+    def maybe_send_heartbeat(self, now_s: float) -> bool:
+        """Send HEARTBEAT if one is due at flight-clock time ``now_s`` (1 Hz); True if sent."""
+        if self._next_heartbeat_s is not None and now_s < self._next_heartbeat_s:
+            return False
+        self.send_heartbeat()
+        # Schedule on the period grid so that the rate holds whatever the tick spacing is.
+        nxt = (self._next_heartbeat_s or now_s) + self.heartbeat_period_s
+        self._next_heartbeat_s = nxt if nxt > now_s else now_s + self.heartbeat_period_s
+        return True
+
+    def send_heartbeat(self) -> None:
+        conn = self._require()
+        conn.mav.heartbeat_send(_mav.MAV_TYPE_GCS, _mav.MAV_AUTOPILOT_INVALID, 0, 0, _mav.MAV_STATE_ACTIVE)
+        self._count("tx_heartbeat")
+
+    def send_velocity_ned(self, time_boot_ms: int, vel_ned_mps: Sequence[float], yaw_rate_ned_radps: float) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED with velocity (north, east, down; m/s) and yaw rate (NED, rad/s:
+        positive turns clockwise seen from above). Raises :class:`NonFiniteValue` (and sends nothing) if a
+        value is not finite."""
+        vn, ve, vd = (float(v) for v in vel_ned_mps)
+        if not _finite((vn, ve, vd, yaw_rate_ned_radps)):
+            self._count("tx_refused_nonfinite")
+            raise NonFiniteValue(f"velocity setpoint ({vn}, {ve}, {vd}) m/s, yaw rate {yaw_rate_ned_radps} "
+                                 "rad/s is not finite; not sent")
+        conn = self._require()
+        conn.mav.set_position_target_local_ned_send(
+            int(time_boot_ms) & 0xFFFFFFFF, self.target_system or 0, self.target_component,
+            _mav.MAV_FRAME_LOCAL_NED, VELOCITY_YAW_RATE_TYPE_MASK,
+            0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, 0.0, float(yaw_rate_ned_radps))
+        self._count("tx_setpoint")
+
+    def send_command_long(self, command: int, params: Sequence[float], confirmation: int = 0) -> None:
+        """COMMAND_LONG to the vehicle; ``params`` are param1..7 (missing ones are 0)."""
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        if len(p) != 7:
+            raise ValueError(f"COMMAND_LONG takes 7 params, got {len(params)}")
+        if not _finite(p):
+            self._count("tx_refused_nonfinite")
+            raise NonFiniteValue(f"command {command} params {p} are not all finite; not sent")
+        conn = self._require()
+        conn.mav.command_long_send(self.target_system or 0, self.target_component, int(command),
+                                   int(confirmation) & 0xFF, *p)
+        self._count("tx_command")
+
+    def send_odometry(self, time_usec: int, pos_enu_m: ArrayLike, quat_enu_xyzw: ArrayLike,
+                      vel_enu_mps: ArrayLike | None = None, pos_sigma_m: float = 0.001,
+                      att_sigma_rad: float = 0.01, reset_counter: int = 0) -> None:
+        """ODOMETRY (MAV_FRAME_LOCAL_NED pose of the MAV_FRAME_BODY_FRD body) from an ENU/FLU pose.
+
+        ``quat_enu_xyzw`` is (x, y, z, w), body FLU -> world ENU; MAVLink's ``q`` is (w, x, y, z) of
+        body FRD -> world NED. ``vel_enu_mps`` (world frame, m/s) is sent in the body frame as
+        ODOMETRY defines it; when unknown it is sent as zero with a large variance (1e4 m^2/s^2)
+        rather than NaN, because no NaN goes on the wire."""
+        pos_ned = frames.enu_to_ned(pos_enu_m)
+        q_ned = frames.quat_enu_flu_to_ned_frd(quat_enu_xyzw)
+        if vel_enu_mps is not None:
+            r_world_from_body = frames.quat_to_matrix(q_ned)
+            vel_body_frd = [float(v) for v in r_world_from_body.T @ frames.enu_to_ned(vel_enu_mps)]
+            vel_var = (0.05) ** 2
+        else:
+            vel_body_frd = [0.0, 0.0, 0.0]
+            vel_var = 1.0e4
+        values = [*pos_ned, *q_ned, *vel_body_frd]
+        if not _finite(values):
+            self._count("tx_refused_nonfinite")
+            raise NonFiniteValue("odometry pose is not finite; not sent")
+        pv, av = pos_sigma_m ** 2, att_sigma_rad ** 2
+        pose_cov = _upper_triangle_diag([pv, pv, pv, av, av, av])
+        vel_cov = _upper_triangle_diag([vel_var, vel_var, vel_var, 1.0e4, 1.0e4, 1.0e4])
+        conn = self._require()
+        conn.mav.odometry_send(
+            int(time_usec), _mav.MAV_FRAME_LOCAL_NED, _mav.MAV_FRAME_BODY_FRD,
+            float(pos_ned[0]), float(pos_ned[1]), float(pos_ned[2]),
+            [float(q_ned[3]), float(q_ned[0]), float(q_ned[1]), float(q_ned[2])],
+            float(vel_body_frd[0]), float(vel_body_frd[1]), float(vel_body_frd[2]), 0.0, 0.0, 0.0,
+            pose_cov, vel_cov, int(reset_counter) & 0xFF, _mav.MAV_ESTIMATOR_TYPE_VISION, 100)
+        self._count("tx_odometry")
+
+    def send_vision_position_estimate(self, time_usec: int, pos_enu_m: ArrayLike,
+                                      quat_enu_xyzw: ArrayLike, pos_sigma_m: float = 0.001,
+                                      att_sigma_rad: float = 0.01, reset_counter: int = 0) -> None:
+        """VISION_POSITION_ESTIMATE: NED position (m) and NED/FRD roll, pitch, yaw (rad) from an ENU/FLU pose."""
+        pos_ned = frames.enu_to_ned(pos_enu_m)
+        roll, pitch, yaw = frames.quat_to_euler(frames.quat_enu_flu_to_ned_frd(quat_enu_xyzw))
+        values = [*pos_ned, roll, pitch, yaw]
+        if not _finite(values):
+            self._count("tx_refused_nonfinite")
+            raise NonFiniteValue("vision position estimate is not finite; not sent")
+        pv, av = pos_sigma_m ** 2, att_sigma_rad ** 2
+        conn = self._require()
+        conn.mav.vision_position_estimate_send(
+            int(time_usec), float(pos_ned[0]), float(pos_ned[1]), float(pos_ned[2]), roll, pitch, yaw,
+            _upper_triangle_diag([pv, pv, pv, av, av, av]), int(reset_counter) & 0xFF)
+        self._count("tx_vision_position_estimate")
+
+    # --- helpers ---------------------------------------------------------------------------------
+
+    def _require(self) -> Any:
+        if self._conn is None:
+            raise MavlinkLinkError("the MAVLink link is not open (call open() first)")
+        return self._conn
+
+    def _count(self, name: str) -> None:
+        self.counters[name] = self.counters.get(name, 0) + 1
+
+
+def _upper_triangle_diag(diag: Sequence[float]) -> list[float]:
+    """A 6x6 covariance with ``diag`` on its diagonal as MAVLink's 21-element row-major upper triangle."""
+    out: list[float] = []
+    for i in range(6):
+        for j in range(i, 6):
+            out.append(float(diag[i]) if i == j else 0.0)
+    return out

@@ -38,6 +38,12 @@ from plant_sim.airframes import GRAVITY_MPS2, Airframe
 
 STATE_SIZE = 17
 INPUT_SIZE = 11
+MAX_BODY_RATE_RADPS = 60.0
+"""Numerical guard: body rates are clamped to +-60 rad/s (~10 rev/s) after each step.
+
+A quadrotor never gets there under its own control; only an absurd external torque (say
+50 N m on a 0.55 kg vehicle) would, and beyond ~2.8 rad per substep RK4 itself goes unstable.
+"""
 
 Derivative = Callable[[Sequence[float], Sequence[float]], list[float]]
 
@@ -138,7 +144,8 @@ def make_stepper(af: Airframe) -> Stepper:
     integrated by classical RK4 with those rotor speeds. Same equations as
     :func:`make_derivative`; it agrees with :func:`rk4_step` on the full 17-state system to
     integration accuracy, at about half the cost (scalar code, no per-stage lists).
-    The quaternion is renormalised after the step.
+    The quaternion is renormalised and the body rates kept within :data:`MAX_BODY_RATE_RADPS`
+    after the step.
     """
     inv_m = 1.0 / af.mass_kg
     g = GRAVITY_MPS2
@@ -156,6 +163,10 @@ def make_stepper(af: Airframe) -> Stepper:
     inv_tau = 1.0 / tau
     exp = math.exp
     sqrt = math.sqrt
+    w_lim = MAX_BODY_RATE_RADPS
+
+    def clamp(w: float) -> float:
+        return w_lim if w > w_lim else (-w_lim if w < -w_lim else w)
 
     def rotor(
         o1: float, o2: float, o3: float, o4: float, c1: float, c2: float, c3: float, c4: float
@@ -254,9 +265,9 @@ def make_stepper(af: Airframe) -> Stepper:
             nqy * nrm,
             nqz * nrm,
             nqw * nrm,
-            p + h6 * (dp1 + 2.0 * (dp2 + dp3) + dp4),
-            q + h6 * (dq1 + 2.0 * (dq2 + dq3) + dq4),
-            r + h6 * (dr1 + 2.0 * (dr2 + dr3) + dr4),
+            clamp(p + h6 * (dp1 + 2.0 * (dp2 + dp3) + dp4)),
+            clamp(q + h6 * (dq1 + 2.0 * (dq2 + dq3) + dq4)),
+            clamp(r + h6 * (dr1 + 2.0 * (dr2 + dr3) + dr4)),
             n1,
             n2,
             n3,

@@ -102,7 +102,7 @@ def test_tilt_limit_holds_for_a_large_velocity_step(name: str, vel: tuple[float,
         assert np.all(np.abs(veh.inner_loop.rate_sp_radps) <= rate_max + 1e-12)
     assert worst_sp <= tilt_max + 1e-9
     assert worst_sp > tilt_max - 1e-6  # the step was large enough to hit the limit
-    assert worst <= tilt_max + math.radians(1.5)  # the attitude loop barely overshoots its setpoint
+    assert worst <= tilt_max + math.radians(0.75)  # the attitude loop barely overshoots its setpoint
 
 
 @pytest.mark.parametrize("name", AIRFRAME_NAMES)

@@ -14,7 +14,14 @@ import pytest
 
 from gcs.frames import enu_to_ned, euler_to_quat, quat_enu_flu_to_ned_frd, quat_to_euler, quat_to_matrix
 from plant_sim.airframes import AIRFRAME_NAMES, GRAVITY_MPS2, Airframe, get_airframe
-from plant_sim.dynamics import STATE_SIZE, ground_contact, make_derivative, make_stepper, rk4_step
+from plant_sim.dynamics import (
+    MAX_BODY_RATE_RADPS,
+    STATE_SIZE,
+    ground_contact,
+    make_derivative,
+    make_stepper,
+    rk4_step,
+)
 from plant_sim.vehicle import SimVehicle, VehicleState
 
 H = 1.0 / 960.0
@@ -464,3 +471,45 @@ def test_state_arrays_and_frames() -> None:
     assert np.allclose(st.quat_enu_xyzw, euler_to_quat(0.0, 0.0, 1.0))
     assert veh.euler_rad == pytest.approx((0.0, 0.0, 1.0))
     assert veh.armed and not veh.landed
+
+
+@pytest.mark.parametrize("name", AIRFRAME_NAMES)
+def test_random_abuse_never_breaks_the_state(name: str) -> None:
+    """Random setpoints, disturbances at the protocol's limits, arming and odd step sizes."""
+    rng = np.random.default_rng(17)
+    veh = SimVehicle(get_airframe(name), seed=17)
+    veh.reset()
+    veh.arm()
+    axes = ("x", "y", "z", "yaw")
+    for k in range(240):
+        if k % 6 == 0:
+            c = int(rng.integers(0, 8))
+            if c < 3:
+                veh.set_setpoint(tuple(rng.uniform(-6.0, 6.0, 3)), float(rng.uniform(-4.0, 4.0)))
+            elif c == 3:
+                veh.apply_impulse(axes[int(rng.integers(0, 4))], float(rng.uniform(-10.0, 10.0)))
+            elif c == 4:
+                veh.add_force(
+                    axes[int(rng.integers(0, 4))], float(rng.uniform(-50.0, 50.0)), float(rng.uniform(0, 2))
+                )
+            elif c == 5:
+                level = ("none", "light", "moderate", "severe")[int(rng.integers(0, 4))]
+                veh.set_wind(
+                    float(rng.uniform(0, 30)), float(rng.uniform(-360, 360)), level, float(rng.uniform(0, 3))
+                )
+            elif c == 6:
+                veh.clear_disturbances()
+            elif rng.random() < 0.3:
+                veh.disarm()
+            else:
+                veh.arm()
+        veh.step(float(rng.uniform(0.001, 0.2)))
+        st = veh.state
+        flat = np.concatenate(
+            [st.pos_enu_m, st.vel_enu_mps, st.quat_enu_xyzw, st.omega_body_radps, st.rotor_radps]
+        )
+        assert np.all(np.isfinite(flat))
+        assert st.pos_enu_m[2] >= 0.0
+        assert np.linalg.norm(st.quat_enu_xyzw) == pytest.approx(1.0, abs=1e-9)
+        assert np.abs(st.omega_body_radps).max() <= MAX_BODY_RATE_RADPS
+        assert np.all(st.rotor_radps >= 0.0) and np.all(st.rotor_radps <= veh.airframe.rotor_max_radps + 1e-9)

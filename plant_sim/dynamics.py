@@ -164,23 +164,10 @@ def make_stepper(af: Airframe) -> Stepper:
     exp = math.exp
     sqrt = math.sqrt
     w_lim = MAX_BODY_RATE_RADPS
+    cache = [-1.0, 0.0]  # last substep length and its exp(-h / (2 tau_m))
 
     def clamp(w: float) -> float:
         return w_lim if w > w_lim else (-w_lim if w < -w_lim else w)
-
-    def rotor(
-        o1: float, o2: float, o3: float, o4: float, c1: float, c2: float, c3: float, c4: float
-    ) -> tuple[float, float, float, float, float]:
-        """Thrust (N), body torques (N*m, FLU) and rotor momentum (about +z) at rotor speeds o_i."""
-        s1, s2, s3, s4 = o1 * o1, o2 * o2, o3 * o3, o4 * o4
-        h_dot = jr * inv_tau * ((c1 - o1) - (c2 - o2) + (c3 - o3) - (c4 - o4))
-        return (
-            c_t * (s1 + s2 + s3 + s4),
-            a_ct * (s1 - s2 - s3 + s4),
-            -a_ct * (s1 + s2 - s3 - s4),
-            -c_m * (s1 - s2 + s3 - s4) - h_dot,
-            jr * (o1 - o2 + o3 - o4),
-        )
 
     def deriv(
         vx: float, vy: float, vz: float, qx: float, qy: float, qz: float, qw: float,
@@ -218,17 +205,29 @@ def make_stepper(af: Airframe) -> Stepper:
         bx = (fx + k1 * wx) * inv_m
         by = (fy + k2 * wy) * inv_m
         bz = (fz + k3 * wz) * inv_m - g
-        e_half = exp(-0.5 * h * inv_tau)
+        if h != cache[0]:
+            cache[0], cache[1] = h, exp(-0.5 * h * inv_tau)
+        e_half = cache[1]
         e_full = e_half * e_half
+        # Rotor speeds at the stage times t, t + h/2, t + h (exact solution of the lag), and
+        # from them thrust, body torques and rotor momentum (eq. 2 in FLU).
         m1, m2, m3, m4 = (
             c1 + (o1 - c1) * e_half, c2 + (o2 - c2) * e_half, c3 + (o3 - c3) * e_half, c4 + (o4 - c4) * e_half,
         )  # fmt: skip
         n1, n2, n3, n4 = (
             c1 + (o1 - c1) * e_full, c2 + (o2 - c2) * e_full, c3 + (o3 - c3) * e_full, c4 + (o4 - c4) * e_full,
         )  # fmt: skip
-        t0, x0, y0, z0, h0 = rotor(o1, o2, o3, o4, c1, c2, c3, c4)
-        tm_, xm, ym, zm, hm_ = rotor(m1, m2, m3, m4, c1, c2, c3, c4)
-        t1, x1, y1, z1, h1 = rotor(n1, n2, n3, n4, c1, c2, c3, c4)
+        # The rotor angular acceleration (c - o) / tau_m decays like (c - o) itself.
+        hd = jr * inv_tau * ((c1 - o1) - (c2 - o2) + (c3 - o3) - (c4 - o4))
+        s1, s2, s3, s4 = o1 * o1, o2 * o2, o3 * o3, o4 * o4
+        t0, x0, y0 = c_t * (s1 + s2 + s3 + s4), a_ct * (s1 - s2 - s3 + s4), -a_ct * (s1 + s2 - s3 - s4)
+        z0, h0 = -c_m * (s1 - s2 + s3 - s4) - hd, jr * (o1 - o2 + o3 - o4)
+        s1, s2, s3, s4 = m1 * m1, m2 * m2, m3 * m3, m4 * m4
+        tm_, xm, ym = c_t * (s1 + s2 + s3 + s4), a_ct * (s1 - s2 - s3 + s4), -a_ct * (s1 + s2 - s3 - s4)
+        zm, hm_ = -c_m * (s1 - s2 + s3 - s4) - hd * e_half, jr * (m1 - m2 + m3 - m4)
+        s1, s2, s3, s4 = n1 * n1, n2 * n2, n3 * n3, n4 * n4
+        t1, x1, y1 = c_t * (s1 + s2 + s3 + s4), a_ct * (s1 - s2 - s3 + s4), -a_ct * (s1 + s2 - s3 - s4)
+        z1, h1 = -c_m * (s1 - s2 + s3 - s4) - hd * e_full, jr * (n1 - n2 + n3 - n4)
         hh = 0.5 * h
         ax1, ay1, az1, dx1, dy1, dz1, dw1, dp1, dq1, dr1 = deriv(
             vx, vy, vz, qx, qy, qz, qw, p, q, r, t0, x0, y0, z0, h0, bx, by, bz, tz_ext

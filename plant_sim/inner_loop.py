@@ -118,14 +118,17 @@ class InnerLoop:
 
     @property
     def tau_vel_xy_s(self) -> float:
+        """Documented closed-loop time constant of the horizontal velocity channel (63 % rise time), s."""
         return self.params.tau_vel_xy_s
 
     @property
     def tau_vel_z_s(self) -> float:
+        """Documented closed-loop time constant of the vertical velocity channel (63 % rise time), s."""
         return self.params.tau_vel_z_s
 
     @property
     def tau_yaw_rate_s(self) -> float:
+        """Documented closed-loop time constant of the yaw rate channel (63 % rise time), s."""
         return self.params.tau_yaw_rate_s
 
     def reset(self, yaw_rad: float) -> None:

@@ -1,0 +1,202 @@
+"""High-order differential feedback control (HODFC), the paper's eqs. (16)-(25).
+
+    u = K̄ · ê + û,    K̄ = [k2, k1, k3],    ê = [e1, e2, e3],             (eq. 25)
+    û = λ / (s + λ) · u_applied                                            (eq. 21)
+
+ê holds the HOD estimates of reference minus measured position and its first two
+derivatives (one HOD on each signal). The closed loop behaves like s^2 + k1 s + k2 (eq. 17),
+so k1 > 0 and k2 > 0 (Hurwitz) are required; k3 weighs the second-derivative error (the paper
+sets it to 0 on yaw and height, whose second derivatives are mostly noise).
+
+Why no model is needed: u - û = K̄ê, and λ/(s+λ) makes û the recent past of u, so û
+absorbs whatever command the plant needed to hold its current state (the unknown
+f(·) of eq. 3 and any disturbance), and K̄ê only has to steer the error. Equivalently
+u = (s+λ)/s · K̄ê: an integrating law whose integral acts on what the plant really got.
+
+The filter is discretised exactly for a command held constant between ticks,
+û_{k+1} = e^{-λ dt} û_k + (1 - e^{-λ dt}) u_applied_k, and is fed the command actually
+applied after the caller's limits: under saturation û stays at the saturated value
+instead of winding up (the filter's natural anti-windup).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from controllers import params as P
+from controllers.hod import HOD
+from controllers.law import ChannelLaw, Commit
+
+_LAW = "hodfc"
+
+
+def _check_gains(k: object) -> tuple[float, float, float]:
+    k2, k1, k3 = P.vector(_LAW, "k", k, 3)
+    gains = [k2, k1, k3]
+    if not k1 > 0.0:
+        raise P.fail(_LAW, "k", gains, "k1 (the second entry) must be > 0 so that s^2 + k1 s + k2 is Hurwitz")
+    if not k2 > 0.0:
+        raise P.fail(_LAW, "k", gains, "k2 (the first entry) must be > 0 so that s^2 + k1 s + k2 is Hurwitz")
+    if k3 < 0.0:
+        raise P.fail(_LAW, "k", gains, "k3 (the third entry) must be >= 0")
+    if max(gains) > 1e3:
+        raise P.fail(_LAW, "k", gains, "each entry must be <= 1000 (Table 1 uses <= 0.2)")
+    return k2, k1, k3
+
+
+def gains_from_poles(poles: Sequence[complex | float], scale: float = 1.0) -> tuple[float, float]:
+    """(k2, k1) = scale * (s1 s2, -(s1 + s2)) for closed-loop poles s1, s2 (eq. 17's pole placement).
+
+    The poles are locations in the s-plane: two negative reals, or a complex-conjugate pair
+    with negative real part (e.g. Table 1's x gains come from s = -1.2358, -0.1615 and a
+    scale of 0.05). The scale is the paper's "reduce K̄ by an equivalent multiple".
+    """
+    sc = P.real(_LAW, "scale", scale, lo=0.0, hi=1e3)
+    if isinstance(poles, (str, bytes)) or len(poles) != 2:
+        raise P.fail(_LAW, "poles", poles, "must be two pole locations s1, s2")
+    s1, s2 = (complex(p) for p in poles)
+    if not all(math.isfinite(v) for s in (s1, s2) for v in (s.real, s.imag)):
+        raise P.fail(_LAW, "poles", list(poles), "must be finite")
+    if not (s1.real < 0.0 and s2.real < 0.0):
+        raise P.fail(_LAW, "poles", list(poles), "must have negative real parts (left half plane)")
+    if abs(s1.imag + s2.imag) > 1e-12 * max(1.0, abs(s1), abs(s2)):
+        raise P.fail(_LAW, "poles", list(poles), "must be real or a complex-conjugate pair")
+    return sc * (s1 * s2).real, -sc * (s1 + s2).real
+
+
+class HODFC(ChannelLaw):
+    """HODFC on one channel.
+
+    ``k`` = K̄ = [k2, k1, k3] in Table 1's order (per m, per m/s, per m/s^2 of error, giving
+    m/s of command; rad for yaw). ``a`` is both HODs' zero location (1/s), ``lam`` the
+    control filter's λ (1/s), ``order``/``beta`` the HODs' n0 and restraint β.
+    ``u_min``/``u_max`` optional own output limits (None: the caller limits and reports
+    through ``applied``).
+    """
+
+    name = _LAW
+    PARAM_KEYS = ("k", "a", "lam", "order", "beta", "u_min", "u_max")
+    # Alternative to "k" in from_params: K̄ from poles (see gains_from_poles).
+    POLE_KEYS = ("poles", "scale", "k3")
+
+    def __init__(
+        self,
+        k: Sequence[float],
+        a: float,
+        lam: float,
+        *,
+        channel: str = "z",
+        order: int = 5,
+        beta: float = 100.0,
+        u_min: float | None = None,
+        u_max: float | None = None,
+    ) -> None:
+        super().__init__(channel, u_min, u_max)
+        self._k = _check_gains(k)
+        a_ = P.real(_LAW, "a", a, lo=0.0, hi=100.0, hint="the paper uses 2..30")
+        self._lam = P.real(_LAW, "lam", lam, lo=0.0, hi=1000.0, hint="the paper uses 5..50")
+        order_ = P.integer(_LAW, "order", order, lo=3, hi=10)
+        beta_ = P.real(_LAW, "beta", beta, lo=0.0, hi=1e6, hint="the paper uses 100")
+        self._hod_ref = HOD(a_, order_, beta_)
+        self._hod_meas = self._hod_ref.twin()
+        self._u_hat = 0.0
+        self._e_hat = (0.0, 0.0, 0.0)
+
+    @classmethod
+    def from_poles(
+        cls,
+        poles: Sequence[complex | float],
+        a: float,
+        lam: float,
+        *,
+        scale: float = 1.0,
+        k3: float = 0.0,
+        channel: str = "z",
+        order: int = 5,
+        beta: float = 100.0,
+        u_min: float | None = None,
+        u_max: float | None = None,
+    ) -> HODFC:
+        """HODFC with K̄ = [scale s1 s2, -scale (s1 + s2), k3] from closed-loop poles s1, s2."""
+        k2, k1 = gains_from_poles(poles, scale)
+        return cls((k2, k1, k3), a, lam, channel=channel, order=order, beta=beta, u_min=u_min, u_max=u_max)
+
+    @classmethod
+    def from_params(cls, channel: str, params: Mapping[str, Any]) -> HODFC:
+        """Build from a parameter mapping: PARAM_KEYS, with "k" or ("poles", "scale", "k3")."""
+        p = cls._checked_params(params, cls.PARAM_KEYS + cls.POLE_KEYS)
+        pole_keys = [key for key in cls.POLE_KEYS if key in p]
+        if "poles" in p:
+            if "k" in p:
+                raise P.fail(_LAW, "poles", p["poles"], "give either k or poles, not both")
+            k3 = P.real(_LAW, "k3", p.pop("k3", 0.0), lo=0.0, lo_open=False, hi=1e3)
+            k2, k1 = gains_from_poles(p.pop("poles"), p.pop("scale", 1.0))
+            p["k"] = (k2, k1, k3)
+        elif pole_keys:
+            raise P.fail(_LAW, pole_keys[0], p[pole_keys[0]], "is only used together with poles")
+        for key in ("k", "a", "lam"):
+            if key not in p:
+                raise P.fail(_LAW, key, None, "is required")
+        return cls(p.pop("k"), p.pop("a"), p.pop("lam"), channel=channel, **p)
+
+    @property
+    def k(self) -> tuple[float, float, float]:
+        """K̄ = (k2, k1, k3)."""
+        return self._k
+
+    @property
+    def lam(self) -> float:
+        return self._lam
+
+    @property
+    def hods(self) -> tuple[HOD, HOD]:
+        """(reference HOD, measurement HOD); read them, do not feed them."""
+        return self._hod_ref, self._hod_meas
+
+    @property
+    def params(self) -> dict[str, Any]:
+        h = self._hod_ref
+        return {
+            "k": list(self._k),
+            "a": h.a,
+            "lam": self._lam,
+            "order": h.order,
+            "beta": h.beta,
+            **self._base_params(),
+        }
+
+    @property
+    def diagnostics(self) -> dict[str, float]:
+        e1, e2, e3 = self._e_hat
+        return {"e1": e1, "e2": e2, "e3": e3, "u_hat": self._u_hat}
+
+    def _reset(self, y_ref0: float, y0: float, u0: float) -> None:
+        self._hod_ref.reset(y_ref0)
+        self._hod_meas.reset(y0)
+        self._u_hat = u0
+        self._e_hat = (self._error(y_ref0, y0), 0.0, 0.0)
+
+    def _step(self, y_ref: float, y: float, dt_s: float) -> tuple[float, Commit]:
+        # The filter first absorbs the command held over the interval that just ended.
+        decay = math.exp(-self._lam * dt_s)
+        u_hat = decay * self._u_hat + (1.0 - decay) * self._u_applied
+        ref = self._hod_ref.propose(y_ref, dt_s)
+        meas = self._hod_meas.propose(y, dt_s)
+        r_est, y_est = ref.estimates, meas.estimates
+        e_hat = (
+            self._error(float(r_est[0]), float(y_est[0])),
+            float(r_est[1] - y_est[1]),
+            float(r_est[2] - y_est[2]),
+        )
+        k2, k1, k3 = self._k
+        u = k2 * e_hat[0] + k1 * e_hat[1] + k3 * e_hat[2] + u_hat
+
+        def commit() -> None:
+            self._hod_ref.accept(ref)
+            self._hod_meas.accept(meas)
+            self._u_hat = u_hat
+            self._e_hat = e_hat
+
+        return u, commit

@@ -1,0 +1,165 @@
+"""The interface every channel law shares, so the ground station runs four channels per tick
+without knowing which law each holds.
+
+A tick is ``u = law.update(y_ref, y, dt_s)``: ``dt_s`` (s, > 0, may vary) is the time since
+the previous tick, i.e. how long the previously applied command was held. The caller then
+may report what it really sent after its own limits with ``law.applied(u_sent)``; if it does
+not, the returned ``u`` counts as applied. The applied value is what the law's integrating
+part sees over the next interval (HODFC's control filter, PID's back-calculation, ADRC's
+observer), which is what keeps them from winding up under saturation.
+
+Inputs are refused (``ControllerInputError`` subclasses, all ValueError) before any state
+changes: NaN/inf -> ``NonFiniteInput``, dt <= 0 -> ``InvalidTimeStep``, a magnitude above
+``MAX_INPUT`` -> ``ControllerInputError``. A returned command is always finite.
+
+Units: per the paper's semi-autopilot structure the command is a speed, the output a
+position: z -> vertical speed m/s, yaw -> yaw rate rad/s, x/y -> world-frame (ENU) speed
+m/s. On the yaw channel errors are wrapped to (-pi, pi] and the signals fed to
+differentiators and observers are unwrapped, so crossing +-pi is a small step, not 2*pi.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from collections.abc import Callable, Mapping
+from typing import Any, ClassVar
+
+from controllers import params as P
+from controllers.angles import Unwrapper, wrap_pi
+from controllers.errors import ControllerInputError, NonFiniteInput
+
+# Inputs beyond this magnitude (m, rad, m/s) are not positions or commands of a vehicle in a
+# lab; refusing them keeps every internal product far from overflow.
+MAX_INPUT = 1e6
+
+Commit = Callable[[], None]
+
+
+def _checked(what: str, value: float) -> float:
+    v = P.finite_input(what, value)
+    if abs(v) > MAX_INPUT:
+        raise ControllerInputError(f"{what} = {value}: must be within +-{MAX_INPUT:g}")
+    return v
+
+
+class ChannelLaw(abc.ABC):
+    """One SISO channel: reference and measured position in, speed command out."""
+
+    name: ClassVar[str]
+
+    def __init__(self, channel: str, u_min: float | None, u_max: float | None) -> None:
+        self._channel = P.channel(self.name, channel)
+        self._u_min, self._u_max = P.limits(self.name, u_min, u_max)
+        self._wrap = self._channel == "yaw"
+        self._ref_unwrap = Unwrapper(self._wrap)
+        self._meas_unwrap = Unwrapper(self._wrap)
+        self._u_applied = 0.0
+        self._ready = False
+
+    # --- what the caller sees --------------------------------------------------------
+
+    @property
+    def channel(self) -> str:
+        """ "z", "yaw", "x" or "y"."""
+        return self._channel
+
+    @property
+    def wrap_error(self) -> bool:
+        """True on the yaw channel: position errors are wrapped to (-pi, pi]."""
+        return self._wrap
+
+    @property
+    def u_limits(self) -> tuple[float | None, float | None]:
+        """The law's own output limits (u_min, u_max); None = no limit (the caller limits)."""
+        return self._u_min, self._u_max
+
+    @property
+    def u_applied(self) -> float:
+        """The command taken as applied since the last tick (m/s or rad/s)."""
+        return self._u_applied
+
+    @property
+    @abc.abstractmethod
+    def params(self) -> dict[str, Any]:
+        """The resolved parameters, JSON-friendly; ``make_law(name, channel, params)`` rebuilds the law."""
+
+    @property
+    @abc.abstractmethod
+    def diagnostics(self) -> dict[str, float]:
+        """Internal signals of the last tick (errors, estimates, filter states) for telemetry."""
+
+    def update(self, y_ref: float, y: float, dt_s: float) -> float:
+        """One tick: the command for reference ``y_ref`` and measurement ``y``, ``dt_s`` after the last.
+
+        The first tick after construction starts the law as ``reset(y_ref, y)`` would.
+        """
+        r = _checked(f"{self.name}.update y_ref", y_ref)
+        m = _checked(f"{self.name}.update y", y)
+        dt = P.time_step(dt_s)
+        if not self._ready:
+            self.reset(r, m)
+        r_u = self._ref_unwrap.peek(r)
+        m_u = self._meas_unwrap.peek(m)
+        u_raw, commit = self._step(r_u, m_u, dt)
+        u = self._clip(u_raw)
+        if not math.isfinite(u):
+            raise NonFiniteInput(f"{self.name}.update: the command overflowed (y_ref = {y_ref}, y = {y})")
+        commit()
+        self._ref_unwrap.commit(r_u)
+        self._meas_unwrap.commit(m_u)
+        self._u_applied = u
+        return u
+
+    def applied(self, u_applied: float) -> None:
+        """Report the command actually sent after the caller's limits (m/s or rad/s)."""
+        self._u_applied = _checked(f"{self.name}.applied u", u_applied)
+
+    def reset(self, y_ref0: float, y0: float, *, u0: float = 0.0) -> None:
+        """Bumpless restart on reference ``y_ref0`` and measurement ``y0``.
+
+        Differentiators restart at rest on the given values; the integrating part (HODFC
+        filter, PID integrator, ADRC disturbance estimate) restarts so that a zero error
+        gives the command ``u0`` (default 0: hover under a velocity-command autopilot).
+        """
+        r = _checked(f"{self.name}.reset y_ref0", y_ref0)
+        m = _checked(f"{self.name}.reset y0", y0)
+        u = self._clip(_checked(f"{self.name}.reset u0", u0))
+        self._reset(self._ref_unwrap.reset(r), self._meas_unwrap.reset(m), u)
+        self._u_applied = u
+        self._ready = True
+
+    # --- what a law implements -------------------------------------------------------
+
+    @abc.abstractmethod
+    def _step(self, y_ref: float, y: float, dt_s: float) -> tuple[float, Commit]:
+        """The unclipped command and a callable that commits the new state.
+
+        ``y_ref``/``y`` are unwrapped on the yaw channel; ``self._u_applied`` is the command
+        held over the interval that just ended. Must not change state itself.
+        """
+
+    @abc.abstractmethod
+    def _reset(self, y_ref0: float, y0: float, u0: float) -> None: ...
+
+    # --- shared helpers --------------------------------------------------------------
+
+    def _error(self, y_ref: float, y: float) -> float:
+        """Position error reference - measured, wrapped to (-pi, pi] on yaw."""
+        e = y_ref - y
+        return wrap_pi(e) if self._wrap else e
+
+    def _clip(self, u: float) -> float:
+        if self._u_min is not None and u < self._u_min:
+            return self._u_min
+        if self._u_max is not None and u > self._u_max:
+            return self._u_max
+        return u
+
+    def _base_params(self) -> dict[str, Any]:
+        return {"u_min": self._u_min, "u_max": self._u_max}
+
+    @classmethod
+    def _checked_params(cls, given: Mapping[str, Any], allowed: tuple[str, ...]) -> dict[str, Any]:
+        P.check_keys(cls.name, given, allowed)
+        return dict(given)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import time
 import uuid
-from enum import Enum
+from enum import StrEnum
 from typing import Annotated, Any
 
 import typer
@@ -26,19 +26,19 @@ class DisturbError(UserFacingError, RuntimeError):
     """Nothing answered, or the receiver refused the request."""
 
 
-class Target(str, Enum):
+class Target(StrEnum):
     plant = "plant"
     command = "command"
 
 
-class Turbulence(str, Enum):
+class Turbulence(StrEnum):
     none = "none"
     light = "light"
     moderate = "moderate"
     severe = "severe"
 
 
-class Axis(str, Enum):
+class Axis(StrEnum):
     x = "x"
     y = "y"
     z = "z"

@@ -82,19 +82,25 @@ def load_run(path: Path) -> Run:
     return Run(path, meta, columns)
 
 
-def recompute(run: Run) -> dict[str, dict[str, float]]:
+def recompute(run: Run) -> dict[str, dict[str, float | None]]:
     from gcs.flight_metrics import compute_metrics
 
     return dict(compute_metrics(run.columns, run.rate_hz))
 
 
-def _fmt(v: float) -> str:
-    if not math.isfinite(v):
+def _fmt(v: float | None) -> str:
+    if v is None or not math.isfinite(v):
         return "-"
     return f"{v:.4g}" if abs(v) < 1000 else f"{v:.4e}"
 
 
-def metrics_table(runs: Sequence[Run], results: Sequence[dict[str, dict[str, float]]]) -> Table:
+def _ratio(value: float | None, base: float | None) -> float:
+    if value is None or base is None or not base > 0:
+        return float("nan")
+    return value / base
+
+
+def metrics_table(runs: Sequence[Run], results: Sequence[dict[str, dict[str, float | None]]]) -> Table:
     table = Table(title="Tracking metrics (track phase only; paper eqs. 26-28)")
     table.add_column("channel")
     table.add_column("run")
@@ -108,7 +114,7 @@ def metrics_table(runs: Sequence[Run], results: Sequence[dict[str, dict[str, flo
                 continue
             table.add_row(f"{ch} [{UNITS[ch]}]" if i == 0 else "", run.label, *(_fmt(vals[m]) for m in METRICS))
             if i > 0 and base is not None:
-                ratios = [vals[m] / base[m] if base[m] > 0 else float("nan") for m in METRICS]
+                ratios = [_ratio(vals[m], base[m]) for m in METRICS]
                 table.add_row("", f"  ratio {run.meta.get('controller', '?')}/{runs[0].meta.get('controller', '?')}",
                               *(_fmt(r) for r in ratios), style="bold")
     return table

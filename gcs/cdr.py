@@ -62,11 +62,18 @@ class PoseStamped:
 
 
 def stamp_from_seconds(t_s: float) -> tuple[int, int]:
-    """Seconds -> (sec, nanosec) as builtin_interfaces/Time holds it (nanosec in [0, 1e9))."""
+    """Seconds -> (sec, nanosec) as builtin_interfaces/Time holds it (nanosec in [0, 1e9)).
+
+    Raises ``ValueError`` for NaN/inf or a time outside int32 seconds (the wire format's range).
+    """
+    if not math.isfinite(t_s):
+        raise ValueError(f"stamp {t_s} s is not finite")
     sec = math.floor(t_s)
     nsec = round((t_s - sec) * 1e9)
     if nsec >= 1_000_000_000:
         sec, nsec = sec + 1, nsec - 1_000_000_000
+    if not -(2**31) <= sec < 2**31:
+        raise ValueError(f"stamp {t_s} s is outside the int32 seconds of builtin_interfaces/Time")
     return int(sec), int(nsec)
 
 

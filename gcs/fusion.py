@@ -1,0 +1,483 @@
+"""Multi-source mocap fusion: raw PoseStamped payloads in, one ENU pose per tick out.
+
+Pure: no I/O, no clock reads. Every call takes the arrival time from the caller's
+clock (``arrival_s``, ``now_s``: seconds, any epoch, the same clock for all
+calls; in lockstep the plant's sim time). Mocap stamps (``header.stamp``) come
+from the mocap system's clock, which may be offset from ours by any amount: they
+are used only for ordering and for the spacing of samples; staleness is judged
+by arrival time.
+
+Per source, :meth:`Fusion.add_sample` runs these checks in order; the first that
+fails rejects the sample and counts it under its :class:`RejectReason`:
+
+1. ``rate`` - burst protection: a token bucket refilled at ``max_rate_hz`` holding
+   at most :data:`RATE_BURST` samples (several samples delivered in one lockstep
+   step pass; a sustained flood above ``max_rate_hz`` is dropped before decoding);
+2. ``truncated`` / ``oversized`` / ``bad_encapsulation`` / ``bad_string`` - the CDR
+   decoder (:mod:`gcs.cdr`);
+3. ``nonfinite`` - NaN or inf anywhere, or a coordinate beyond
+   :data:`MAX_ABS_POS_M` (no lab is that large; it keeps the arithmetic finite);
+4. ``bad_quaternion`` - norm zero or off 1 by more than ``quat_norm_tol``
+   (smaller deviations are normalised);
+5. ``duplicate`` (the stamp equals the last accepted one) / ``out_of_order``
+   (the stamp is older);
+6. ``jump`` - the position differs from the one predicted from the last accepted
+   sample (last position + estimated velocity x stamp spacing) by more than
+   ``max_jump_m * max(1, dt / 0.1 s)``, or the yaw likewise by more than
+   ``max_yaw_jump_rad * max(1, dt / 0.1 s)``: the limits are per 100 ms of stamp
+   spacing, so a source that was silent for a while may come back further away.
+
+Re-anchoring: ``reanchor_after`` consecutive samples rejected as ``jump`` or
+``out_of_order`` that agree with each other (increasing stamps, each within the
+jump limits of the previous one) are a real relocation or a mocap clock reset,
+not an outlier: the last of them is accepted and becomes the new reference
+(counted in :attr:`SourceHealth.reanchors`). A single outlier, or noise that
+does not agree with itself, never re-anchors.
+
+Accepted samples are converted to ENU (:func:`gcs.frames.source_to_enu`), then
+aligned by the source's offsets: ``p = Rz(yaw_offset_rad) p_src + offset_enu_m``,
+``q = qz(yaw_offset_rad) * q_src``. Quaternions are (x, y, z, w) throughout.
+
+:meth:`Fusion.fuse` combines the healthy sources (last accepted sample not older
+than ``stale_after_s`` by arrival). With one, its latest sample is returned as
+is: no extrapolation, no delay. With several, each is extrapolated to ``now_s``
+with its own velocity estimate (its last sample minus the newest one at least
+:data:`VELOCITY_BASELINE_S` older, over their stamp spacing - a one-frame
+difference would turn millimetres of mocap noise into decimetres per second -
+bounded by :data:`MAX_SPEED_MPS` / :data:`MAX_YAW_RATE_RADPS`; horizon at most
+``stale_after_s``); a source further than ``max_jump_m`` from the most trusted
+one is left out of that fused sample (it is biased or lost its body; counted in
+:attr:`SourceHealth.excluded`); the rest are averaged with weights
+``1 / sigma_m**2``, the attitude by a sign-aligned weighted quaternion mean.
+The yaw handed to the controller is unwrapped (continuous across +-pi over time).
+
+The methods take a lock, so ``add_sample`` may be called from a transport thread
+while the control loop calls ``fuse``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import threading
+from collections import Counter, deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gcs import cdr, frames
+from gcs.config import FusionConfig, SourceConfig
+
+Vec = NDArray[np.float64]
+
+RATE_BURST = 8
+MAX_ABS_POS_M = 1.0e4
+MAX_SPEED_MPS = 10.0
+MAX_YAW_RATE_RADPS = 10.0
+# The jump limits are per this much stamp spacing.
+JUMP_WINDOW_S = 0.1
+# Velocity from two samples further apart than this (in stamp time) is not trusted.
+MAX_VELOCITY_BASELINE_S = 0.5
+# Velocity is the difference of the last sample and the newest one at least this much
+# older (stamp time): over one 120 Hz frame, 1 mm of mocap noise would read as 0.17 m/s.
+VELOCITY_BASELINE_S = 0.05
+_HISTORY = 128
+# EWMA weight of a new inter-arrival interval in the rate estimate.
+RATE_EWMA_ALPHA = 0.1
+
+
+class RejectReason(enum.StrEnum):
+    """Why a sample was rejected; the value is the counter name in health reports and recordings."""
+
+    TRUNCATED = "truncated"
+    OVERSIZED = "oversized"
+    BAD_ENCAPSULATION = "bad_encapsulation"
+    BAD_STRING = "bad_string"
+    NONFINITE = "nonfinite"
+    BAD_QUATERNION = "bad_quaternion"
+    OUT_OF_ORDER = "out_of_order"
+    DUPLICATE = "duplicate"
+    JUMP = "jump"
+    RATE = "rate"
+
+
+_FROM_DECODE = {
+    cdr.DecodeReason.TRUNCATED: RejectReason.TRUNCATED,
+    cdr.DecodeReason.OVERSIZED: RejectReason.OVERSIZED,
+    cdr.DecodeReason.BAD_ENCAPSULATION: RejectReason.BAD_ENCAPSULATION,
+    cdr.DecodeReason.BAD_STRING: RejectReason.BAD_STRING,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class FusedPose:
+    """One fused pose.
+
+    * ``t_s``: arrival time (our clock) of the newest sample used;
+    * ``stamp_s``: mocap stamp of the most trusted source's sample used (mocap clock);
+    * ``pos_enu_m`` (3,), ``quat_enu_xyzw`` (4,, unit, x y z w, body FLU -> world ENU);
+    * ``yaw_rad``: heading about +z from +x, unwrapped (continuous over time, not limited to +-pi);
+    * ``age_s``: ``now_s - t_s`` at the ``fuse`` call that returned it;
+    * ``sources_used``: indices of the sources combined, most trusted first;
+    * ``seq``: increments with every new fused sample (a repeated ``fuse`` without
+      new data returns the same ``seq`` with a larger ``age_s``).
+    """
+
+    t_s: float
+    stamp_s: float
+    pos_enu_m: Vec
+    quat_enu_xyzw: Vec
+    yaw_rad: float
+    age_s: float
+    sources_used: tuple[int, ...]
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class SourceHealth:
+    """One source's state at ``now_s``: rate of accepted samples (EWMA of their
+    inter-arrival intervals, falling once samples stop), age of the last accepted
+    sample (inf if none), counts, and ``healthy`` (it would be used by ``fuse``)."""
+
+    name: str
+    key: str
+    rate_hz: float
+    age_s: float
+    accepted: int
+    rejected: dict[str, int]
+    healthy: bool
+    reanchors: int = 0
+    excluded: int = 0
+
+
+@dataclass(slots=True)
+class _Sample:
+    arrival_s: float
+    stamp_ns: int
+    pos: Vec
+    quat: Vec
+    yaw: float
+
+    @property
+    def stamp_s(self) -> float:
+        return self.stamp_ns * 1e-9
+
+
+@dataclass
+class _Source:
+    cfg: SourceConfig
+    rot: Vec  # Rz(yaw_offset)
+    q_off: Vec  # qz(yaw_offset), x y z w
+    offset: Vec
+    weight: float
+    aligned: bool  # no offset and no yaw offset: skip the alignment
+    vel: Vec = field(default_factory=lambda: np.zeros(3))  # ENU m/s, from the history
+    yaw_rate: float = 0.0  # rad/s
+    last: _Sample | None = None
+    history: deque[_Sample] = field(default_factory=lambda: deque(maxlen=_HISTORY))
+    version: int = 0
+    accepted: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    reanchors: int = 0
+    excluded: int = 0
+    candidates: list[_Sample] = field(default_factory=list)
+    tokens: float = float(RATE_BURST)
+    token_t: float | None = None
+    ewma_dt: float | None = None
+
+
+def quat_multiply(a: Vec, b: Vec) -> Vec:
+    """Hamilton product ``a * b`` of quaternions in (x, y, z, w) order."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ])
+
+
+def _qz(angle_rad: float) -> Vec:
+    return np.array([0.0, 0.0, math.sin(angle_rad / 2.0), math.cos(angle_rad / 2.0)])
+
+
+class Fusion:
+    """Fuses the mocap sources of one vehicle. See the module docstring for the rules."""
+
+    def __init__(self, sources: Sequence[SourceConfig], cfg: FusionConfig) -> None:
+        if not sources:
+            raise ValueError("Fusion needs at least one source")
+        self.cfg = cfg
+        sigma_min = min(s.sigma_m for s in sources)
+        self._src: list[_Source] = []
+        for s in sources:
+            c, sn = math.cos(s.yaw_offset_rad), math.sin(s.yaw_offset_rad)
+            self._src.append(_Source(
+                cfg=s,
+                rot=np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]]),
+                q_off=_qz(s.yaw_offset_rad),
+                offset=np.array(s.offset_enu_m, dtype=np.float64),
+                # Relative weights in (0, 1]: 1/sigma^2 scaled so that tiny sigmas cannot overflow.
+                weight=(sigma_min / s.sigma_m) ** 2,
+                aligned=s.yaw_offset_rad == 0.0 and s.offset_enu_m == (0.0, 0.0, 0.0),
+            ))
+        # Most trusted first; ties keep the configured order.
+        self._trust_order = sorted(range(len(self._src)), key=lambda i: (-self._src[i].weight, i))
+        self._lock = threading.Lock()
+        self._seq = 0
+        self._last_key: tuple[tuple[int, int], ...] | None = None
+        self._last_pose: FusedPose | None = None
+        self._yaw_unwrapped: float | None = None
+
+    @property
+    def n_sources(self) -> int:
+        return len(self._src)
+
+    # --- input -------------------------------------------------------------------
+
+    def add_sample(self, source_idx: int, arrival_s: float, payload: bytes) -> RejectReason | None:
+        """Decode, check and store one payload of source ``source_idx`` that arrived at ``arrival_s``.
+
+        Returns ``None`` if accepted, else the reason (also counted). Never raises for
+        any payload; an out-of-range ``source_idx`` is an ``IndexError`` (a caller bug).
+        """
+        src = self._src[source_idx]
+        with self._lock:
+            reason = self._add(src, float(arrival_s), payload)
+            if reason is not None:
+                src.rejected[reason.value] += 1
+            return reason
+
+    def _add(self, src: _Source, arrival_s: float, payload: bytes) -> RejectReason | None:
+        if not self._take_token(src, arrival_s):
+            return RejectReason.RATE
+        try:
+            msg = cdr.decode_pose_stamped(payload)
+        except cdr.PoseDecodeError as exc:
+            return _FROM_DECODE[exc.reason]
+        # Scalar checks in plain floats: numpy's per-call overhead dominates at this size.
+        px, py, pz = msg.position
+        qx, qy, qz, qw = msg.orientation_xyzw
+        if not all(map(math.isfinite, (px, py, pz, qx, qy, qz, qw))):
+            return RejectReason.NONFINITE
+        if max(abs(px), abs(py), abs(pz)) > MAX_ABS_POS_M:
+            return RejectReason.NONFINITE
+        qmax = max(abs(qx), abs(qy), abs(qz), abs(qw))
+        if qmax == 0.0 or qmax > 2.0:
+            return RejectReason.BAD_QUATERNION
+        norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if abs(norm - 1.0) > self.cfg.quat_norm_tol:
+            return RejectReason.BAD_QUATERNION
+        raw_p = np.array(msg.position, dtype=np.float64)
+        raw_q = np.array((qx / norm, qy / norm, qz / norm, qw / norm))
+        if src.cfg.frame == "enu":
+            p_enu, q_enu = raw_p, raw_q
+        else:
+            p_enu, q_enu = frames.source_to_enu(raw_p, raw_q, src.cfg.frame)
+        if src.aligned:
+            pos, quat = p_enu, q_enu
+        else:
+            pos = src.rot @ p_enu + src.offset
+            if max(abs(float(c)) for c in pos) > MAX_ABS_POS_M:
+                return RejectReason.NONFINITE
+            quat = quat_multiply(src.q_off, q_enu)
+            quat /= math.sqrt(float(quat @ quat))
+        sample = _Sample(arrival_s, msg.stamp_sec * 1_000_000_000 + msg.stamp_nanosec, pos, quat,
+                         frames.yaw_from_quat(quat))
+
+        last = src.last
+        if last is None:
+            self._accept(src, sample)
+            return None
+        if sample.stamp_ns == last.stamp_ns:
+            return RejectReason.DUPLICATE
+        if sample.stamp_ns < last.stamp_ns:
+            reason: RejectReason | None = RejectReason.OUT_OF_ORDER
+        else:
+            reason = self._jump(last, (src.vel, src.yaw_rate), sample)
+        if reason is None:
+            self._accept(src, sample)
+            return None
+        if self._candidate(src, sample):
+            return None
+        return reason
+
+    def _take_token(self, src: _Source, arrival_s: float) -> bool:
+        if src.token_t is not None:
+            elapsed = max(0.0, arrival_s - src.token_t)
+            src.tokens = min(float(RATE_BURST), src.tokens + elapsed * self.cfg.max_rate_hz)
+        src.token_t = arrival_s if src.token_t is None else max(src.token_t, arrival_s)
+        if src.tokens < 1.0:
+            return False
+        src.tokens -= 1.0
+        return True
+
+    def _limits(self, dt_s: float) -> tuple[float, float]:
+        scale = max(1.0, dt_s / JUMP_WINDOW_S)
+        return self.cfg.max_jump_m * scale, self.cfg.max_yaw_jump_rad * scale
+
+    def _jump(self, ref: _Sample, velocity: tuple[Vec, float] | None, s: _Sample) -> RejectReason | None:
+        dt = (s.stamp_ns - ref.stamp_ns) * 1e-9
+        vel, yaw_rate = velocity if velocity is not None else (np.zeros(3), 0.0)
+        horizon = min(dt, MAX_VELOCITY_BASELINE_S)
+        lim_p, lim_yaw = self._limits(dt)
+        d = s.pos - (ref.pos + vel * horizon)
+        if math.sqrt(float(d @ d)) > lim_p:
+            return RejectReason.JUMP
+        if lim_yaw < math.pi and abs(frames.wrap_pi(s.yaw - (ref.yaw + yaw_rate * horizon))) > lim_yaw:
+            return RejectReason.JUMP
+        return None
+
+    def _candidate(self, src: _Source, s: _Sample) -> bool:
+        """Track consecutive, self-consistent rejections; True if ``s`` re-anchored the source."""
+        cands = src.candidates
+        if cands and (s.stamp_ns <= cands[-1].stamp_ns or self._jump(cands[-1], None, s) is not None):
+            cands.clear()
+        cands.append(s)
+        if len(cands) < self.cfg.reanchor_after:
+            return False
+        consistent = list(cands)
+        cands.clear()
+        src.history.clear()
+        src.history.extend(consistent[:-1])
+        src.last = consistent[-2] if len(consistent) >= 2 else None
+        self._accept(src, s)
+        src.reanchors += 1
+        return True
+
+    def _accept(self, src: _Source, s: _Sample) -> None:
+        if src.last is not None:
+            interval = max(0.0, s.arrival_s - src.last.arrival_s)
+            src.ewma_dt = interval if src.ewma_dt is None else (
+                (1.0 - RATE_EWMA_ALPHA) * src.ewma_dt + RATE_EWMA_ALPHA * interval)
+        src.last = s
+        src.history.append(s)
+        src.vel, src.yaw_rate = _velocity(src.history)
+        src.candidates.clear()
+        src.accepted += 1
+        src.version += 1
+
+    # --- output ------------------------------------------------------------------
+
+    def fuse(self, now_s: float) -> FusedPose | None:
+        """The fused pose at ``now_s``, or ``None`` if no source is healthy. See the module docstring."""
+        with self._lock:
+            return self._fuse(float(now_s))
+
+    def _fuse(self, now_s: float) -> FusedPose | None:
+        stale = self.cfg.stale_after_s
+        healthy = [i for i in self._trust_order
+                   if (s := self._src[i].last) is not None and now_s - s.arrival_s <= stale]
+        if not healthy:
+            return None
+        key = tuple((i, self._src[i].version) for i in healthy)
+        if key == self._last_key and self._last_pose is not None:
+            return replace(self._last_pose, age_s=max(0.0, now_s - self._last_pose.t_s))
+
+        primary = self._src[healthy[0]]
+        assert primary.last is not None
+        if len(healthy) == 1:
+            used = [healthy[0]]
+            pos = primary.last.pos.copy()
+            quat = primary.last.quat.copy()
+            yaw = primary.last.yaw
+            t_s = primary.last.arrival_s
+        else:
+            poses: list[tuple[int, Vec, Vec]] = []
+            for i in healthy:
+                src = self._src[i]
+                last = src.last
+                assert last is not None
+                h = min(max(0.0, now_s - last.arrival_s), stale)
+                q = quat_multiply(_qz(src.yaw_rate * h), last.quat) if src.yaw_rate and h else last.quat
+                poses.append((i, last.pos + src.vel * h, q))
+            ref_pos = poses[0][1]
+            kept = [poses[0]]
+            for entry in poses[1:]:
+                d = entry[1] - ref_pos
+                if math.sqrt(float(d @ d)) > self.cfg.max_jump_m:
+                    self._src[entry[0]].excluded += 1
+                else:
+                    kept.append(entry)
+            used = [i for i, _, _ in kept]
+            wsum = 0.0
+            pos = np.zeros(3)
+            acc = np.zeros(4)
+            q_ref = kept[0][2]
+            for i, p, q in kept:
+                w = self._src[i].weight
+                wsum += w
+                pos += w * p
+                acc += w * q if float(q @ q_ref) >= 0.0 else -w * q
+            pos /= wsum
+            quat = acc / math.sqrt(float(acc @ acc))
+            yaw = frames.yaw_from_quat(quat)
+            t_s = max(s.arrival_s for i in used if (s := self._src[i].last) is not None)
+
+        if self._yaw_unwrapped is not None:
+            yaw = self._yaw_unwrapped + frames.wrap_pi(yaw - self._yaw_unwrapped)
+        self._yaw_unwrapped = yaw
+        self._seq += 1
+        pose = FusedPose(
+            t_s=t_s,
+            stamp_s=primary.last.stamp_s,
+            pos_enu_m=pos,
+            quat_enu_xyzw=quat,
+            yaw_rad=yaw,
+            age_s=max(0.0, now_s - t_s),
+            sources_used=tuple(used),
+            seq=self._seq,
+        )
+        self._last_key, self._last_pose = key, pose
+        return pose
+
+    def last_pose_age(self, now_s: float) -> float:
+        """Seconds since the newest accepted sample of any source arrived (inf if none yet)."""
+        with self._lock:
+            arrivals = [s.last.arrival_s for s in self._src if s.last is not None]
+        return max(0.0, now_s - max(arrivals)) if arrivals else math.inf
+
+    def health(self, now_s: float) -> list[SourceHealth]:
+        """Per-source health at ``now_s``, in the configured order."""
+        out = []
+        with self._lock:
+            for s in self._src:
+                age = math.inf if s.last is None else max(0.0, now_s - s.last.arrival_s)
+                rate = 0.0
+                if s.ewma_dt is not None and s.last is not None:
+                    interval = max(s.ewma_dt, age)
+                    rate = 1.0 / interval if interval > 0.0 else math.inf
+                out.append(SourceHealth(
+                    name=s.cfg.label, key=s.cfg.key, rate_hz=rate, age_s=age, accepted=s.accepted,
+                    rejected={r.value: s.rejected[r.value] for r in RejectReason if s.rejected[r.value]},
+                    healthy=s.last is not None and age <= self.cfg.stale_after_s,
+                    reanchors=s.reanchors, excluded=s.excluded,
+                ))
+        return out
+
+
+def _velocity(history: deque[_Sample]) -> tuple[Vec, float]:
+    """(vel_enu_mps, yaw_rate_radps) from the last sample and the newest one at least
+    VELOCITY_BASELINE_S older (or the oldest kept), by stamp spacing; bounded; zero if unknown."""
+    if len(history) < 2:
+        return np.zeros(3), 0.0
+    last = history[-1]
+    before = history[0]
+    limit = last.stamp_ns - int(VELOCITY_BASELINE_S * 1e9)
+    for cand in reversed(history):
+        if cand.stamp_ns <= limit:
+            before = cand
+            break
+    dt = (last.stamp_ns - before.stamp_ns) * 1e-9
+    if not 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
+        return np.zeros(3), 0.0
+    vel = (last.pos - before.pos) / dt
+    speed = float(np.linalg.norm(vel))
+    if speed > MAX_SPEED_MPS:
+        vel *= MAX_SPEED_MPS / speed
+    yaw_rate = frames.wrap_pi(last.yaw - before.yaw) / dt
+    yaw_rate = max(-MAX_YAW_RATE_RADPS, min(MAX_YAW_RATE_RADPS, yaw_rate))
+    return vel, yaw_rate

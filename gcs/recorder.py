@@ -1,0 +1,412 @@
+"""Writes one flight's folder (INTERFACES.md; recordings/README.md describes the files).
+
+``FlightRecorder`` keeps the per-tick rows in memory (typed columns) and a
+background thread rewrites ``samples.parquet`` about once a second, atomically
+(write a temporary file, then ``os.replace``), so a crash or ``kill -9`` loses
+at most the last second and never leaves a half-written file. Events go to
+``events.jsonl``, appended and flushed one line at a time. ``close`` writes the
+final ``samples.parquet``, ``metrics.json`` and the configuration.
+
+Only :meth:`FlightRecorder.open` raises (:class:`RecorderError`, before the
+flight starts: the folder cannot be created or written). Afterwards a
+recorder failure must never crash the flight: every method catches its write
+errors, counts them in ``write_errors`` and keeps the message in ``errors``.
+
+Long flights: rewriting the whole table costs time proportional to its length;
+the writer keeps that under ~20 % of one core by stretching its interval when a
+rewrite takes longer than 0.2 s (flights of tens of minutes at 120 Hz).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import re
+import threading
+import time
+from array import array
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from gcs.config import toml_dumps
+from gcs.errors import UserFacingError
+from gcs.flight_metrics import compute_metrics, loop_stats
+from gcs.rerun_log import RerunLog
+
+SAMPLES_FILE = "samples.parquet"
+METRICS_FILE = "metrics.json"
+EVENTS_FILE = "events.jsonl"
+CONFIG_JSON = "config.json"
+CONFIG_TOML = "config.toml"
+RRD_FILE = "flight.rrd"
+#: The samples columns of INTERFACES.md, in file order; extras follow in first-seen order.
+CORE_COLUMNS: tuple[str, ...] = (
+    "t", "stamp", "x", "y", "z", "yaw", "x_ref", "y_ref", "z_ref", "yaw_ref",
+    "u_x", "u_y", "u_z", "u_yaw", "phase",
+)
+STRING_COLUMNS: frozenset[str] = frozenset({"phase"})
+FLUSH_INTERVAL_S = 1.0
+# A rewrite may take this share of its interval before the interval is stretched.
+_WRITER_DUTY = 0.2
+
+
+class RecorderError(UserFacingError, OSError):
+    """The recording folder cannot be created or written."""
+
+
+def _slug(text: str) -> str:
+    """A file-name-safe form of a trajectory or controller name (csv:/a/b.csv -> csv-b)."""
+    if text.startswith("csv:"):
+        text = "csv-" + Path(text[4:]).stem
+    slug = re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-.")
+    return slug or "flight"
+
+
+def default_run_dir(root: Path, controller: str, trajectory: str, now_utc: datetime | None = None) -> Path:
+    """``root / "<UTC yyyymmddTHHMMSSZ>_<controller>_<trajectory>"``; ``-2``, ``-3``... if taken.
+
+    ``now_utc`` defaults to the current time (naive datetimes are taken as UTC).
+    Does not create the folder.
+    """
+    now = now_utc or datetime.now(UTC)
+    if now.tzinfo is not None:
+        now = now.astimezone(UTC)
+    base = f"{now:%Y%m%dT%H%M%SZ}_{_slug(controller)}_{_slug(trajectory)}"
+    cand = Path(root) / base
+    n = 2
+    while cand.exists():
+        cand = Path(root) / f"{base}-{n}"
+        n += 1
+    return cand
+
+
+class _Columns:
+    """Append-only typed columns: float64 in ``array('d')``, strings in lists (thread-safe snapshot)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.floats: dict[str, array[float]] = {}
+        self.strings: dict[str, list[str | None]] = {}
+        self.order: list[str] = []
+
+    def _add_column(self, name: str, is_string: bool) -> None:
+        if is_string:
+            self.strings[name] = [None] * self.n
+        else:
+            self.floats[name] = array("d", [math.nan]) * self.n if self.n else array("d")
+        self.order.append(name)
+
+    def append(self, row: Mapping[str, Any]) -> list[str]:
+        """Append one row; returns problems (values that could not be stored as their column's type)."""
+        problems: list[str] = []
+        for name, value in row.items():
+            if name not in self.floats and name not in self.strings:
+                self._add_column(name, name in STRING_COLUMNS or isinstance(value, str))
+        for name, col in self.floats.items():
+            v = row.get(name, math.nan)
+            try:
+                col.append(math.nan if v is None else float(v))
+            except (TypeError, ValueError):
+                col.append(math.nan)
+                problems.append(f"column {name!r}: {v!r} is not a number")
+        for name, scol in self.strings.items():
+            v = row.get(name)
+            scol.append(None if v is None else str(v))
+        self.n += 1
+        return problems
+
+    def snapshot(self) -> tuple[int, dict[str, Any]]:
+        """Copies of the first ``n`` rows of every column (called with the recorder's lock held)."""
+        n = self.n
+        cols: dict[str, Any] = {}
+        for name in self.order:
+            if name in self.floats:
+                cols[name] = self.floats[name][:n]
+            else:
+                cols[name] = self.strings[name][:n]
+        return n, cols
+
+
+def _table(cols: Mapping[str, Any]) -> pa.Table:
+    arrays = {}
+    for name, col in cols.items():
+        if isinstance(col, array):
+            arrays[name] = pa.array(np.frombuffer(col, dtype=np.float64) if len(col) else np.zeros(0))
+        else:
+            arrays[name] = pa.array(col, type=pa.string())
+    ordered = [c for c in CORE_COLUMNS if c in arrays] + [c for c in arrays if c not in CORE_COLUMNS]
+    return pa.table({c: arrays[c] for c in ordered})
+
+
+class FlightRecorder:
+    """One flight's files in ``out_dir``.
+
+    * ``meta``: written at the top of metrics.json (``controller``, ``trajectory``,
+      ``rate_hz``, ``vehicle``, ``duration_s``, ... as the flight knows them;
+      ``rate_hz`` is also the metrics' sample period);
+    * ``config``: the resolved configuration (``FlightConfig.resolved_dict()``),
+      written at ``open`` as config.json and config.toml (re-flyable with ``--config``);
+    * ``rerun``: the flight's :class:`RerunLog` or ``None``; ``open`` opens it,
+      ``log_event`` forwards to it, ``close`` closes it. Ticks are *not* forwarded
+      (``RerunLog.log_tick`` needs the attitude): the loop calls it directly.
+
+    Usage: ``rec.open()``; per tick ``rec.log_tick(row)``; ``rec.log_event(t, kind, text)``;
+    at the end ``metrics = rec.close(extra_metrics)``.
+    """
+
+    def __init__(
+        self,
+        out_dir: Path,
+        *,
+        meta: Mapping[str, Any],
+        config: Mapping[str, Any],
+        rerun: RerunLog | None = None,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+    ) -> None:
+        self.out_dir = Path(out_dir)
+        self.meta = dict(meta)
+        self.config = dict(config)
+        self.rerun = rerun
+        self.flush_interval_s = flush_interval_s
+        self.errors: list[str] = []
+        self.write_errors = 0
+        self.samples_written = 0
+        self.metrics: dict[str, Any] | None = None
+        self._cols = _Columns()
+        self._lock = threading.Lock()
+        self._io_lock = threading.Lock()
+        self._wake = threading.Condition(threading.Lock())
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self._events: Any = None
+        self._opened = False
+        self._closed = False
+        self._bad_values = 0
+
+    @property
+    def rows(self) -> int:
+        return self._cols.n
+
+    # --- lifecycle ---------------------------------------------------------------
+
+    def open(self) -> None:
+        """Create the folder, check it is writable, write the config, start the writer.
+
+        Raises :class:`RecorderError` with one sentence if the folder is unusable.
+        """
+        if self._opened:
+            return
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            probe = self.out_dir / f".write-test-{os.getpid()}"
+            probe.write_bytes(b"")
+            probe.unlink()
+            self._events = (self.out_dir / EVENTS_FILE).open("a", encoding="utf-8")
+        except OSError as exc:
+            raise RecorderError(f"cannot write the recording to {str(self.out_dir)!r}: "
+                                f"{exc.strerror or exc}") from None
+        self._opened = True
+        self._write_config()
+        if self.rerun is not None:
+            self.rerun.open()
+            self.errors.extend(f"rerun: {e}" for e in self.rerun.errors)
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+
+    def __enter__(self) -> FlightRecorder:
+        self.open()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        if not self._closed:
+            self.close()
+
+    # --- per tick / per event -----------------------------------------------------
+
+    def log_tick(self, row: Mapping[str, float | str | None]) -> None:
+        """Append one row: the INTERFACES.md samples columns (``t, stamp, x, y, z, yaw,
+        x_ref, y_ref, z_ref, yaw_ref, u_x, u_y, u_z, u_yaw, phase``) plus any extras
+        (``latency_ms``, raw commands, source ages ...). Missing values become NaN
+        (or null for strings). Never raises."""
+        try:
+            with self._lock:
+                problems = self._cols.append(row)
+        except Exception as exc:
+            self._fail(f"log_tick: {exc}")
+            return
+        if problems:
+            self._bad_values += len(problems)
+            if self._bad_values <= 10:
+                for p in problems:
+                    self._fail(f"log_tick: {p}")
+
+    def log_event(self, t_s: float, kind: str, text: str) -> None:
+        """Append ``{"t": t_s, "wall_time": ISO UTC, "kind", "text"}`` to events.jsonl (flushed)
+        and forward it to the Rerun log. Never raises."""
+        line = json.dumps({"t": t_s if math.isfinite(t_s) else None,
+                           "wall_time": datetime.now(UTC).isoformat(timespec="milliseconds"),
+                           "kind": kind, "text": text})
+        try:
+            with self._io_lock:
+                if self._events is None:
+                    raise OSError("the recorder is not open")
+                self._events.write(line + "\n")
+                self._events.flush()
+        except (OSError, ValueError) as exc:
+            self._fail(f"events.jsonl: {exc}")
+        if self.rerun is not None:
+            self.rerun.log_event(t_s, kind, text)
+
+    # --- writing -----------------------------------------------------------------
+
+    def flush(self) -> bool:
+        """Rewrite samples.parquet now (atomically). Returns False on a write error (counted)."""
+        with self._lock:
+            n, cols = self._cols.snapshot()
+        try:
+            table = _table(cols)
+            with self._io_lock:
+                self._atomic(SAMPLES_FILE, lambda p: pq.write_table(table, p))
+        except Exception as exc:
+            self._fail(f"{SAMPLES_FILE}: {exc}")
+            return False
+        self.samples_written = n
+        return True
+
+    def _run(self) -> None:
+        interval = self.flush_interval_s
+        written = 0
+        while True:
+            with self._wake:
+                if not self._stop:
+                    self._wake.wait(interval)
+                if self._stop:
+                    return
+            if self._cols.n == written:
+                continue
+            started = time.monotonic()
+            if self.flush():
+                written = self.samples_written
+            took = time.monotonic() - started
+            interval = max(self.flush_interval_s, took / _WRITER_DUTY)
+
+    def close(self, extra_metrics: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Stop the writer, write the final samples.parquet, metrics.json and config; close
+        events.jsonl and the Rerun log. Returns the metrics dict (also in ``self.metrics``).
+
+        metrics.json holds ``meta``, ``"metrics"`` (:func:`gcs.flight_metrics.compute_metrics`
+        over the track phase), ``"loop"`` (ticks = rows, overruns and the ``latency_ms``
+        column's p50/p99/max) and ``extra_metrics`` merged in (a ``"loop"`` dict there
+        updates the loop section, e.g. ``{"loop": {"overruns": 3}}``; any other key is
+        added or replaces). Never raises; idempotent (a second call returns the same dict).
+        """
+        if self._closed and self.metrics is not None:
+            return self.metrics
+        self._closed = True
+        with self._wake:
+            self._stop = True
+            self._wake.notify_all()
+        if self._thread is not None:
+            self._thread.join(30.0)
+            self._thread = None
+        metrics = self._build_metrics(dict(extra_metrics or {}))
+        if self._opened:
+            self.flush()
+            self._write_json(METRICS_FILE, metrics)
+            self._write_config()
+            with self._io_lock:
+                if self._events is not None:
+                    with contextlib.suppress(OSError):
+                        self._events.close()
+                    self._events = None
+        if self.rerun is not None:
+            self.rerun.close()
+            self.errors.extend(f"rerun: {e}" for e in self.rerun.errors if f"rerun: {e}" not in self.errors)
+        self.metrics = metrics
+        return metrics
+
+    def _build_metrics(self, extra: dict[str, Any]) -> dict[str, Any]:
+        with self._lock:
+            n, cols = self._cols.snapshot()
+        out: dict[str, Any] = dict(self.meta)
+        rate = float(self.meta.get("rate_hz", 0) or 0)
+        try:
+            if n and "phase" in cols and rate > 0:
+                out["metrics"] = compute_metrics(_table(cols), rate)
+            else:
+                out["metrics"] = {}
+        except Exception as exc:
+            self._fail(f"metrics: {exc}")
+            out["metrics"] = {}
+        lat_col = cols.get("latency_ms")
+        latency = np.frombuffer(lat_col, dtype=np.float64) if isinstance(lat_col, array) and n else np.zeros(0)
+        loop = loop_stats(latency, 0, n)
+        loop.update(extra.pop("loop", {}) or {})
+        out["loop"] = loop
+        if "duration_s" not in out:
+            out["duration_s"] = self._tracked_s(cols, rate)
+        out.update(extra)
+        if self.errors:
+            out.setdefault("recorder_errors", list(self.errors[:20]))
+        return out
+
+    @staticmethod
+    def _tracked_s(cols: Mapping[str, Any], rate_hz: float) -> float:
+        if "t" not in cols or "phase" not in cols or not len(cols["t"]):
+            return 0.0
+        t = np.frombuffer(cols["t"], dtype=np.float64)
+        mask = np.array([p == "track" for p in cols["phase"]])
+        if not mask.any():
+            return 0.0
+        span = float(np.nanmax(t[mask]) - np.nanmin(t[mask]))
+        return span + (1.0 / rate_hz if rate_hz > 0 else 0.0)
+
+    def _write_config(self) -> None:
+        self._write_json(CONFIG_JSON, self.config)
+        try:
+            text = toml_dumps(self.config)
+            with self._io_lock:
+                self._atomic(CONFIG_TOML, lambda p: Path(p).write_text(text, encoding="utf-8"))
+        except Exception as exc:
+            self._fail(f"{CONFIG_TOML}: {exc}")
+
+    def _write_json(self, name: str, obj: Any) -> None:
+        try:
+            text = json.dumps(obj, indent=2, default=str, allow_nan=False)
+        except ValueError:
+            # NaN/inf are not JSON: write them as null rather than lose the file.
+            text = json.dumps(_nan_to_none(obj), indent=2, default=str)
+        try:
+            with self._io_lock:
+                self._atomic(name, lambda p: Path(p).write_text(text + "\n", encoding="utf-8"))
+        except Exception as exc:
+            self._fail(f"{name}: {exc}")
+
+    def _atomic(self, name: str, write: Any) -> None:
+        final = self.out_dir / name
+        tmp = self.out_dir / f".{name}.tmp"
+        write(str(tmp))
+        os.replace(tmp, final)
+
+    def _fail(self, msg: str) -> None:
+        self.write_errors += 1
+        if len(self.errors) < 100:
+            self.errors.append(msg)
+
+
+def _nan_to_none(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, Mapping):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_nan_to_none(v) for v in obj]
+    return obj

@@ -138,8 +138,7 @@ class HOD:
     def reset(self, z0: float) -> None:
         """Restart at rest on ``z0``: x = [z0, 0, ..., 0], t = 0."""
         z = P.finite_input("hod.reset z0", z0)
-        self._x = np.zeros(self._order)
-        self._x[0] = z
+        self._x = self._at_rest(z)
         self._z_prev = z
         self._t_s = 0.0
         self._ready = True
@@ -166,8 +165,7 @@ class HOD:
         if self._ready:
             x0, z_prev, t0 = self._x, self._z_prev, self._t_s
         else:
-            x0, z_prev, t0 = np.zeros(self._order), zk, 0.0
-            x0[0] = zk
+            x0, z_prev, t0 = self._at_rest(zk), zk, 0.0
         ad, bd0, bd1 = self._disc.matrices(dt)
         x = ad @ x0
         if self._hold == "foh":
@@ -186,6 +184,11 @@ class HOD:
         if step.hod is not self:
             raise ValueError("HOD.accept: the step was proposed by another HOD")
         self._x, self._z_prev, self._t_s, self._ready = step.x, step.z, step.t_s, True
+
+    def _at_rest(self, z: float) -> NDArray[np.float64]:
+        x = np.zeros(self._order)
+        x[0] = z  # x~_1 = x_1 = z; the derivative states are zero
+        return x
 
     def _observe(self, x: NDArray[np.float64], z: float, t_s: float) -> NDArray[np.float64]:
         x1, x2, x3 = float(x[0]), float(x[1]), float(x[2])

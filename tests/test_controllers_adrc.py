@@ -1,4 +1,7 @@
-"""ADRC: the observer estimates the total disturbance, the law tracks, saturation does not wind it up."""
+"""ADRC: the observer estimates the total disturbance and cancels it, even with a wrong b0.
+
+Tracking toy plants and saturation: tests/test_controllers_closed_loop.py.
+"""
 
 from __future__ import annotations
 
@@ -47,28 +50,6 @@ def test_wrong_b0_only_slows_it_down() -> None:
         errs.append(ref - y)
     late = np.abs(np.array(errs[int(10 / H) :]))
     assert late.max() < 0.008  # measured 0.0051
-
-
-def _step_under_limit(report: bool) -> float:
-    law = make_law("adrc", "z")
-    p, v, u, peak = 0.0, 0.0, 0.0, 0.0
-    law.reset(2.0, 0.0)
-    for _ in range(int(25.0 / H)):
-        for _ in range(2):
-            p += H / 2 * v
-            v += H / 2 * (u - v) / 0.1
-        u = max(min(law.update(2.0, p, H), 0.25), -0.25)
-        if report:
-            law.applied(u)
-        peak = max(peak, p)
-    return peak - 2.0
-
-
-def test_observer_fed_the_applied_command_does_not_wind_up() -> None:
-    # measured: no overshoot when the saturated command is reported; 1.65 m when the
-    # observer believes the unlimited command reached the plant
-    assert _step_under_limit(report=True) < 0.01
-    assert _step_under_limit(report=False) > 0.5
 
 
 def test_reset_u0_is_bumpless() -> None:

@@ -145,3 +145,45 @@ def test_hodfc_is_model_independent(plant_name: str) -> None:
     recovered = figures(simulate(make_law("hodfc", "z"), plant, d_step))[2]
     calm = figures(simulate(make_law("hodfc", "z"), plant, 0.0))[2]
     assert recovered <= 1.1 * calm + 2e-3, (recovered, calm)
+
+
+# --- saturation: the applied command is what keeps the integrating parts from winding up ---
+
+# Measured on a 2 m height step, integrator + 0.1 s lag, caller clipping |u| <= 0.25 m/s:
+# (overshoot, max |e| after 12 s) in m, with the clipped command reported / not reported.
+# Not reported, each law believes the plant got the unlimited command: HODFC's filter and
+# PID's integrator integrate what never happened, ADRC's observer mistakes the missing
+# command for a disturbance.
+SATURATED_STEP = {
+    "hodfc": ((0.000, 0.012), (1.027, 1.027)),
+    "pid": ((0.004, 0.004), (0.704, 0.678)),
+    "adrc": ((0.000, 0.000), (1.647, 1.647)),
+}
+
+
+def saturated_step(law: ChannelLaw, *, report: bool, u_limit: float | None = 0.25) -> np.ndarray:
+    return simulate(
+        law, lag_plant(1.0, 0.1), 0.0, ref=lambda t: 2.0, t_end=25.0, u_limit=u_limit, report_applied=report
+    )
+
+
+def overshoot_and_late_error(rows: np.ndarray) -> tuple[float, float]:
+    t, e = rows[:, 0], rows[:, 1]  # e = 2 m - position
+    return float(-e.min()), float(np.abs(e[t >= 12.0]).max())
+
+
+@pytest.mark.parametrize("law_name", list(SATURATED_STEP))
+def test_reporting_the_applied_command_prevents_windup(law_name: str) -> None:
+    (good_over, good_late), (naive_over, naive_late) = SATURATED_STEP[law_name]
+    over, late = overshoot_and_late_error(saturated_step(make_law(law_name, "z"), report=True))
+    assert over <= good_over + 0.01 and late <= 1.3 * good_late + 0.005, (over, late)
+    over, late = overshoot_and_late_error(saturated_step(make_law(law_name, "z"), report=False))
+    assert over >= 0.7 * naive_over and late >= 0.7 * naive_late, (over, late)
+
+
+def test_a_laws_own_limits_count_as_applied() -> None:
+    """With u_min/u_max set on the law, not calling applied() is the same as reporting."""
+    own = saturated_step(make_law("pid", "z", {"u_min": -0.25, "u_max": 0.25}), report=False, u_limit=None)
+    reported = saturated_step(make_law("pid", "z"), report=True)
+    np.testing.assert_array_equal(own, reported)
+    assert np.abs(own[:, 2]).max() == 0.25

@@ -78,29 +78,6 @@ def test_control_filter_is_the_exact_first_order_lag() -> None:
         assert law.diagnostics["u_hat"] == u
 
 
-def _step_under_limit(report: bool) -> float:
-    """2 m height step, integrator + 0.1 s lag, caller clips |u| <= 0.25 m/s; returns overshoot (m)."""
-    law = make_law("hodfc", "z")
-    p, v, u, peak = 0.0, 0.0, 0.0, 0.0
-    law.reset(2.0, 0.0)
-    for _ in range(int(25.0 / H)):
-        for _ in range(2):
-            p += H / 2 * v
-            v += H / 2 * (u - v) / 0.1
-        u = max(min(law.update(2.0, p, H), 0.25), -0.25)
-        if report:
-            law.applied(u)
-        peak = max(peak, p)
-    return peak - 2.0
-
-
-def test_feeding_the_applied_command_is_the_natural_anti_windup() -> None:
-    # measured: 0.0 m overshoot when the saturated command is reported, 1.03 m when the
-    # filter is fed the unlimited command (it then integrates what the plant never got)
-    assert _step_under_limit(report=True) < 0.01
-    assert _step_under_limit(report=False) > 0.5
-
-
 def test_reset_u0_is_bumpless() -> None:
     law = make_law("hodfc", "z")
     law.reset(1.0, 1.0, u0=0.2)

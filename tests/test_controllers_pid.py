@@ -1,33 +1,18 @@
-"""PID: Table 2 gains, back-calculation anti-windup under saturation, filtered derivative, bumpless reset."""
+"""PID: Table 2 gains, integral action, filtered derivative, bumpless reset.
+
+Anti-windup under saturation (against the naive PID that is not told): test_controllers_closed_loop.py.
+"""
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 
 from controllers import PID, make_law
 from controllers.defaults import PAPER_PID
 
 H = 1.0 / 120.0
-
-
-def step_under_limit(law: PID, *, report: bool, limit: float = 0.25, t_end: float = 30.0) -> np.ndarray:
-    """2 m step on an integrator with a 0.1 s velocity lag; the caller clips |u| <= limit."""
-    p, v, rows = 0.0, 0.0, []
-    law.reset(2.0, 0.0)
-    u = 0.0
-    for k in range(1, int(t_end / H) + 1):
-        for _ in range(2):  # exact enough: 240 Hz Euler on a 0.1 s lag
-            p += H / 2 * v
-            v += H / 2 * (u - v) / 0.1
-        u = law.update(2.0, p, H)
-        u = min(max(u, -limit), limit)
-        if report:
-            law.applied(u)
-        rows.append((k * H, p, u))
-    return np.array(rows)
 
 
 def test_table2_gains_are_the_defaults() -> None:
@@ -37,29 +22,6 @@ def test_table2_gains_are_the_defaults() -> None:
         assert isinstance(law, PID)
         assert law.gains == gains
     assert dict(PAPER_PID["z"]) == {"kp": 2.0, "ki": 0.2, "kd": 0.01}
-
-
-def test_back_calculation_prevents_windup_where_a_naive_pid_overshoots() -> None:
-    """Same law and gains; the naive one never hears of the saturation (its integrator
-    integrates the whole error), the other reports the applied command."""
-    good = step_under_limit(PID(2.0, 0.2, 0.01), report=True)
-    naive = step_under_limit(PID(2.0, 0.2, 0.01), report=False)
-    good_over = good[:, 1].max() - 2.0
-    naive_over = naive[:, 1].max() - 2.0
-    # measured: overshoot 4 mm vs 0.70 m; within 2 cm from 8.3 s on vs not by 30 s
-    assert good_over < 0.02
-    assert naive_over > 0.5
-    late = good[:, 0] >= 12.0
-    assert np.abs(good[late, 1] - 2.0).max() < 0.02
-    assert np.abs(naive[late, 1] - 2.0).max() > 0.3
-
-
-def test_own_output_limits_are_taken_as_applied() -> None:
-    """With u_min/u_max set on the law, not calling applied() gives the anti-windup result."""
-    own = step_under_limit(PID(2.0, 0.2, 0.01, u_min=-0.25, u_max=0.25), report=False, t_end=10.0)
-    reported = step_under_limit(PID(2.0, 0.2, 0.01), report=True, t_end=10.0)
-    np.testing.assert_allclose(own, reported, atol=1e-12)
-    assert np.abs(own[:, 2]).max() <= 0.25
 
 
 def test_integral_action_removes_a_constant_disturbance() -> None:

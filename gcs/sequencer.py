@@ -91,7 +91,7 @@ PX4_STREAM_BEFORE_OFFBOARD_S = 0.5
 # Height tolerance for "takeoff height reached" (m).
 TAKEOFF_TOLERANCE_M = 0.10
 # Once on the ground, how long to wait for the autopilot's auto-disarm before disarming ourselves (s).
-AUTO_DISARM_WAIT_S = 2.0
+AUTO_DISARM_WAIT_S = 4.0
 
 
 class Flavour(enum.StrEnum):
@@ -720,6 +720,27 @@ class Sequencer:
             self._set_phase(t_s, Phase.TRACK, f"for {self.cfg.track_duration_s:g} s")
             self.reference = TrackRef(t_s)
             self.track_end_s = t_s + self.cfg.track_duration_s
+
+    def planned_track_start_s(self, t_s: float) -> float:
+        """When tracking starts (flight clock, s): exact from the approach on, else an estimate
+        from the remaining plan (climb, settle, approach, settle) that may move as the flight goes."""
+        ref = self.reference
+        if self.track_end_s is not None:
+            return self.track_end_s - self.cfg.track_duration_s
+        settle = self.cfg.settle_s
+        if self.phase is Phase.APPROACH:
+            settle_from = ref.end_s if isinstance(ref, RampRef) else self._step_since_s
+            return max(t_s, settle_from + settle)
+        start = self.cfg.start_pos_enu_m
+        h = self.cfg.takeoff_height_m
+        p = self._last_pose
+        here = p.pos_enu_m if p is not None else (start[0], start[1], 0.0)
+        approach = ramp_duration_s(math.dist((here[0], here[1], h), start), self.cfg.approach_speed_mps)
+        if self.phase is Phase.TAKEOFF and isinstance(ref, RampRef):
+            climb_end = max(t_s, ref.end_s)
+        else:
+            climb_end = t_s + ramp_duration_s(h - here[2], self.cfg.takeoff_speed_mps)
+        return climb_end + settle + approach + settle
 
     def _track(self, t_s: float) -> None:
         if self.track_end_s is not None and t_s >= self.track_end_s:

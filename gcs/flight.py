@@ -1,0 +1,856 @@
+"""The flight loop: mocap in -> fusion -> sequencer -> reference -> four channel laws -> limits ->
+MAVLink out, once per tick, plus recording, failsafes and the operator's Ctrl-C.
+
+One thread runs the loop. Zenoh callbacks (mocap samples, lockstep clock ticks) only put items on a
+thread-safe queue; the loop takes them off, stamps them with the flight clock and decides when a
+tick runs. Three clocks (``loop.mode``):
+
+* ``lockstep`` — the SITL plant is the clock master (docs/PROTOCOL.md, Lockstep): the flight clock
+  is the sim time of the last tick on ``sim/<vehicle>/clock``; a mocap sample's arrival time is the
+  sim time of the last tick received before it. On tick ``k`` the loop drains MAVLink until it has
+  received the plant's ``mavlink_tx_count`` messages (0.5 s wall deadline, then a counted
+  ``lockstep_sync_miss``), runs once, and sends exactly one setpoint with
+  ``time_boot_ms = round(t_k * 1000)`` — zero velocity when it is not controlling — after any
+  commands, heartbeat and odometry. A repeated tick is answered by resending that setpoint. No tick
+  for ``wall_watchdog_s`` (5 s) of wall time aborts the flight.
+* ``mocap`` — a tick on each new sample of the primary (most trusted) source, on the monotonic
+  clock; when the primary is silent, on any source's sample, and without any sample on a fallback
+  timer, so that the failsafes still run.
+* ``timer`` — a fixed-rate monotonic timer, ``next += period``; a tick that starts more than one
+  period late is an overrun (counted), and the schedule skips ahead instead of bursting.
+
+Per tick: the sequencer decides what to send (none, zero velocity, or the laws) and where to go
+(:attr:`gcs.sequencer.Sequencer.reference`); :class:`ControlCore` runs the four channel laws, then
+the limits (horizontal speed as a vector, vertical speed, yaw rate, and the geofence: at or beyond a
+face of the box, no command further out), reports the limited command back to each law
+(``law.applied``), and the command is converted ENU -> NED with :mod:`gcs.frames`. A NaN never
+reaches the wire (the link refuses it; the laws never return one). Each tick measures the latency
+from the newest mocap sample's arrival (monotonic clock) to the setpoint leaving, and every tick is
+recorded (:class:`gcs.recorder.FlightRecorder`, :class:`gcs.rerun_log.RerunLog`).
+
+``samples.parquet`` column ``t`` is seconds since the trajectory started. Before the tracking phase
+it is negative and counts towards the sequencer's planned start (exact from the approach on; during
+take-off an estimate that may move); ``time_s`` is the flight clock since the flight began.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gcs import frames, simproto
+from gcs.config import FlightConfig, GeofenceConfig, LimitsConfig
+from gcs.errors import FlightAborted
+from gcs.fusion import FusedPose, Fusion
+from gcs.sequencer import (
+    Flavour,
+    HoldRef,
+    Outcome,
+    Output,
+    Phase,
+    PoseView,
+    RampRef,
+    Say,
+    SendCommand,
+    Sequencer,
+    SequencerConfig,
+    TrackRef,
+)
+from gcs.trajectories import Trajectory, make_trajectory
+
+LOCKSTEP_DRAIN_DEADLINE_S = 0.5
+WALL_WATCHDOG_S = 5.0
+# Without any mocap sample, mocap mode still ticks this many periods after the last tick.
+MOCAP_FALLBACK_PERIODS = 1.5
+# The queue is polled at least this often (s of wall time) so Ctrl-C and watchdogs are prompt.
+_POLL_S = 0.05
+_PROGRESS_PERIOD_S = 0.2
+_CHANNELS = ("z", "yaw", "x", "y")
+
+
+class FlightInterrupted(FlightAborted):
+    """The operator stopped the flight with Ctrl-C (the vehicle was landed or left holding)."""
+
+    exit_code = 130
+
+
+# --- the pure control core -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class CommandEnu:
+    """A velocity command in the world ENU frame (m/s) and a yaw rate about +z (rad/s, CCW positive)."""
+
+    vel_enu_mps: tuple[float, float, float]
+    yaw_rate_radps: float
+
+    def to_ned(self) -> tuple[tuple[float, float, float], float]:
+        """``(vel_ned_mps (north, east, down), yaw_rate_ned_radps (clockwise positive))``."""
+        v = frames.enu_to_ned(self.vel_enu_mps)
+        return (float(v[0]), float(v[1]), float(v[2])), frames.yaw_rate_enu_to_ned(self.yaw_rate_radps)
+
+    def by_channel(self) -> dict[str, float]:
+        return {"x": self.vel_enu_mps[0], "y": self.vel_enu_mps[1], "z": self.vel_enu_mps[2],
+                "yaw": self.yaw_rate_radps}
+
+
+ZERO_COMMAND = CommandEnu((0.0, 0.0, 0.0), 0.0)
+
+
+@dataclass
+class ControlCore:
+    """The four channel laws plus limits and geofence. Pure: time comes in as ``dt_s``.
+
+    ``laws`` maps "z", "yaw", "x", "y" to a ``controllers.ChannelLaw``; positions ENU (m), yaw ENU (rad).
+    """
+
+    laws: Mapping[str, Any]
+    limits: LimitsConfig
+    geofence: GeofenceConfig
+    counters: dict[str, int] = field(default_factory=dict)
+    raw: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, controller: str, gains: Mapping[Any, Mapping[str, Any]], limits: LimitsConfig,
+              geofence: GeofenceConfig) -> ControlCore:
+        from controllers import make_law
+
+        laws = {ch: make_law(controller, ch, dict(gains.get(ch, {}))) for ch in _CHANNELS}
+        return cls(laws, limits, geofence)
+
+    def reset(self, ref_pos_enu_m: Any, ref_yaw_rad: float, pos_enu_m: Any, yaw_rad: float) -> None:
+        """Bumpless restart of every law on the current reference and measurement."""
+        refs, meas = _channels(ref_pos_enu_m, ref_yaw_rad), _channels(pos_enu_m, yaw_rad)
+        for ch, law in self.laws.items():
+            law.reset(refs[ch], meas[ch])
+
+    def step(self, ref_pos_enu_m: Any, ref_yaw_rad: float, pos_enu_m: Any, yaw_rad: float,
+             dt_s: float) -> CommandEnu:
+        """One control tick: laws, then limits and geofence; the limited command is reported to the laws."""
+        refs, meas = _channels(ref_pos_enu_m, ref_yaw_rad), _channels(pos_enu_m, yaw_rad)
+        u = {ch: float(self.laws[ch].update(refs[ch], meas[ch], dt_s)) for ch in _CHANNELS}
+        self.raw = dict(u)
+        cmd = self.limit(u, pos_enu_m)
+        for ch, value in cmd.by_channel().items():
+            self.laws[ch].applied(value)
+        return cmd
+
+    def limit(self, u: Mapping[str, float], pos_enu_m: Any) -> CommandEnu:
+        """Speed limits (horizontal as a vector, so the direction is kept), then the geofence."""
+        lim = self.limits
+        ux, uy = u["x"], u["y"]
+        speed = math.hypot(ux, uy)
+        if speed > lim.max_xy_speed_mps:
+            s = lim.max_xy_speed_mps / speed
+            ux, uy = ux * s, uy * s
+            self._count("limit_xy")
+        uz = _clamp(u["z"], lim.max_z_speed_mps)
+        if uz != u["z"]:
+            self._count("limit_z")
+        uyaw = _clamp(u["yaw"], lim.max_yaw_rate_radps)
+        if uyaw != u["yaw"]:
+            self._count("limit_yaw")
+        vel = [ux, uy, uz]
+        lo, hi = self.geofence.min_enu_m, self.geofence.max_enu_m
+        for i in range(3):
+            p = float(pos_enu_m[i])
+            if (p >= hi[i] and vel[i] > 0.0) or (p <= lo[i] and vel[i] < 0.0):
+                vel[i] = 0.0
+                self._count("geofence")
+        return CommandEnu((vel[0], vel[1], vel[2]), uyaw)
+
+    def _count(self, name: str) -> None:
+        self.counters[name] = self.counters.get(name, 0) + 1
+
+
+def _clamp(v: float, m: float) -> float:
+    return max(-m, min(m, v))
+
+
+def _channels(pos: Any, yaw: float) -> dict[str, float]:
+    return {"x": float(pos[0]), "y": float(pos[1]), "z": float(pos[2]), "yaw": float(yaw)}
+
+
+def check_plan(traj: Trajectory, duration_s: float, cfg: FlightConfig) -> None:
+    """Refuse, before anything is sent, a plan that leaves the geofence or the speed limits."""
+    lo, hi = traj.extent(duration_s)
+    box_lo, box_hi = cfg.geofence.min_enu_m, cfg.geofence.max_enu_m
+    for i, axis in enumerate("xyz"):
+        if lo[i] < box_lo[i] or hi[i] > box_hi[i]:
+            raise FlightAborted(
+                f"the trajectory {traj.name} spans {axis} = {lo[i]:.2f}..{hi[i]:.2f} m, outside the geofence "
+                f"{box_lo[i]:g}..{box_hi[i]:g} m (geofence.min_enu_m / max_enu_m)")
+    h = cfg.flight.takeoff_height_m
+    if not box_lo[2] < h < box_hi[2]:
+        raise FlightAborted(f"flight.takeoff_height_m = {h:g} m is outside the geofence height "
+                            f"{box_lo[2]:g}..{box_hi[2]:g} m")
+
+
+# --- the loop --------------------------------------------------------------------------------------
+
+
+class _InOrderSession:
+    """A Zenoh session as the subscriber adapters see it, whose subscriber callbacks run directly on
+    Zenoh's network thread (``Callback(..., indirect=False)``) instead of one Python thread per
+    subscriber (zenoh-python's default). Only then do a step's poses reach the queue before the
+    step's clock tick, as the plant publishes them (docs/PROTOCOL.md, Lockstep 1): with a thread per
+    subscriber about a quarter of the poses arrived after their step's tick, and lockstep
+    flights were not repeatable. (Belongs in gcs.mocap_zenoh; kept here until it moves there.)
+    """
+
+    def __init__(self, session: Any) -> None:
+        self._session = session
+
+    def declare_subscriber(self, key: str, handler: Any, **kw: Any) -> Any:
+        import zenoh
+
+        if callable(handler) and not isinstance(handler, zenoh.handlers.Callback):
+            handler = zenoh.handlers.Callback(handler, indirect=False)
+        return self._session.declare_subscriber(key, handler, **kw)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._session, name)
+
+
+@dataclass(frozen=True, slots=True)
+class _RefPose:
+    pos_enu_m: tuple[float, float, float]
+    yaw_rad: float
+
+
+@dataclass
+class FlightResult:
+    """What a flight ended with. ``metrics`` is metrics.json's content."""
+
+    outcome: Outcome
+    message: str
+    record_dir: Path
+    metrics: dict[str, Any]
+    sim_time_s: float | None = None
+    wall_time_s: float = 0.0
+
+    @property
+    def completed(self) -> bool:
+        return self.outcome is Outcome.COMPLETED
+
+    def raise_if_not_completed(self) -> None:
+        if self.outcome is Outcome.COMPLETED:
+            return
+        if self.outcome in (Outcome.INTERRUPTED, Outcome.HELD):
+            raise FlightInterrupted(self.message)
+        raise FlightAborted(self.message)
+
+
+class Flight:
+    """One flight. Build it (pure: no sockets), then :meth:`run` it once.
+
+    ``record_dir``: the folder for the flight's files. ``expected_flavour``: refuse a vehicle of
+    the other autopilot. ``log``: where phase changes and events are printed (``None``: nowhere).
+    ``progress``: a callable given a one-line status about 5 times a second (``None``: none).
+    ``plant_alive``/``plant_stderr``: for ``--sim``, so a plant that dies mid-flight ends it.
+    """
+
+    def __init__(self, cfg: FlightConfig, *, record_dir: Path, expected_flavour: Flavour | None = None,
+                 log: Callable[[str, str], None] | None = None, progress: Callable[[str], None] | None = None,
+                 plant_alive: Callable[[], bool] | None = None, plant_stderr: Callable[[], str] | None = None,
+                 meta: Mapping[str, Any] | None = None, wall_watchdog_s: float = WALL_WATCHDOG_S) -> None:
+        self.cfg = cfg
+        self.record_dir = Path(record_dir)
+        self.mode = cfg.loop.mode
+        self.period_s = 1.0 / cfg.loop.rate_hz
+        self.traj = make_trajectory(cfg.trajectory.name, cfg.trajectory.params)
+        self.duration_s = float(cfg.trajectory.duration_s or self.traj.default_duration_s)
+        check_plan(self.traj, self.duration_s, cfg)
+        start_pos, start_yaw = self.traj.start_pose()
+        self.seq_cfg = SequencerConfig(
+            start_pos_enu_m=(float(start_pos[0]), float(start_pos[1]), float(start_pos[2])),
+            start_yaw_rad=float(start_yaw), track_duration_s=self.duration_s,
+            takeoff_height_m=cfg.flight.takeoff_height_m, takeoff_speed_mps=cfg.flight.takeoff_speed_mps,
+            approach_speed_mps=cfg.flight.approach_speed_mps,
+            approach_yaw_rate_radps=min(0.5, cfg.limits.max_yaw_rate_radps),
+            settle_s=cfg.flight.settle_s, land_timeout_s=cfg.flight.land_timeout_s,
+            command_timeout_s=cfg.mavlink.command_timeout_s, command_retries=cfg.mavlink.command_retries,
+            heartbeat_timeout_s=cfg.mavlink.heartbeat_timeout_s, mocap_timeout_s=cfg.mavlink.heartbeat_timeout_s,
+            hold_after_s=cfg.failsafe.hold_after_s, land_after_s=cfg.failsafe.land_after_s,
+            link_description=cfg.mavlink.connection, expected_flavour=expected_flavour)
+        self.core = ControlCore.build(cfg.controller, cfg.gains, cfg.limits, cfg.geofence)
+        self.fusion = Fusion(cfg.sources, cfg.fusion)
+        # Mocap mode ticks on the most trusted source (the fusion's first choice).
+        self.primary = min(range(len(cfg.sources)), key=lambda i: (cfg.sources[i].sigma_m, i))
+        self.log = log
+        self.progress = progress
+        self.plant_alive = plant_alive
+        self.plant_stderr = plant_stderr
+        self.meta = dict(meta or {})
+        self.wall_watchdog_s = wall_watchdog_s
+        self.seq: Sequencer | None = None
+        self.counters: dict[str, int] = {}
+        self._q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self._interrupts = 0
+        self._interrupts_handled = 0
+        self._ran = False
+        #: True once the loop runs (Ctrl-C then lands instead of stopping the start-up).
+        self.loop_started = False
+        # loop state
+        self._mono0 = 0.0
+        self._last_tick_now: float | None = None
+        self._last_tick_mono = 0.0  # when the last tick ran (monotonic)
+        self._last_clock_mono = 0.0  # when the last lockstep clock tick arrived (monotonic)
+        self._last_sample_mono: float | None = None  # newest accepted sample (monotonic)
+        self._latency_from_mono: float | None = None
+        self._last_primary_mono = -math.inf
+        self._last_fused_seq = -1
+        self._last_law_t: float | None = None
+        self._prev_output = Output.NONE
+        self._last_cmd = ZERO_COMMAND
+        self._last_setpoint: tuple[int, tuple[float, float, float], float] | None = None
+        self._next_odometry_s = -math.inf
+        self._overruns = 0
+        self._ticks = 0
+        # lockstep state
+        self._last_step: int | None = None
+        self._sim_t: float | None = None
+        self._early_samples: list[tuple[int, bytes, float]] = []
+        self._rx_offset = 0
+        self._sync_misses = 0
+        self._first_sim_t: float | None = None
+        self._next_timer_mono = 0.0
+        self._last_progress_mono = -math.inf
+        self._last_plant_check = 0.0
+        self._link: Any = None
+        self._recorder: Any = None
+        self._rerun: Any = None
+        self._law_errors = 0
+        self._tick_info: simproto.ClockTick | None = None
+
+    # --- inputs from other threads (Zenoh callbacks, signal handlers) ------------------------------
+
+    def on_sample(self, idx: int, payload: bytes) -> None:
+        """Zenoh thread: a mocap payload of source ``idx``."""
+        self._q.put(("pose", idx, payload, time.monotonic()))
+
+    def on_clock(self, tick: simproto.ClockTick) -> None:
+        """Zenoh thread: a lockstep clock tick."""
+        self._q.put(("clock", tick, time.monotonic()))
+
+    def interrupt(self) -> None:
+        """Ctrl-C (signal-safe): the first lands under control, the second holds position and exits."""
+        self._interrupts += 1
+
+    # --- running ------------------------------------------------------------------------------------
+
+    def run(self, *, start_plant: Callable[[], None] | None = None) -> FlightResult:
+        """Fly. Opens the MAVLink link, then calls ``start_plant`` (``--sim``), then opens Zenoh and
+        the recording; always closes them. Returns the outcome; raises :class:`FlightAborted` only
+        when the flight could not start at all (link, Zenoh, recording folder)."""
+        if self._ran:
+            raise RuntimeError("a Flight runs once")
+        self._ran = True
+        from gcs.mavlink_link import MavlinkLink, load_signing_key
+        from gcs.mocap_zenoh import ClockSubscriber, MocapSubscriber
+        from gcs.recorder import FlightRecorder
+        from gcs.rerun_log import RerunLog
+        from gcs.zenoh_conf import open_session
+
+        cfg = self.cfg
+        key = load_signing_key(cfg.mavlink.signing_key) if cfg.mavlink.signing_key is not None else None
+        link = MavlinkLink(cfg.mavlink.connection, source_system=cfg.mavlink.source_system,
+                           source_component=cfg.mavlink.source_component, target_system=cfg.mavlink.target_system,
+                           signing_key=key)
+        wall0 = time.monotonic()
+        session = mocap = clock = recorder = None
+        try:
+            link.open()
+            self._link = link
+            if start_plant is not None:
+                start_plant()
+            session = open_session(cfg.zenoh.options())
+            self._rerun = RerunLog(self.record_dir / "flight.rrd", mode=cfg.viewer, url=cfg.viewer_url,
+                                   recording_id=self.record_dir.name)
+            meta = {"controller": cfg.controller, "trajectory": cfg.trajectory.name, "duration_s": self.duration_s,
+                    "rate_hz": cfg.loop.rate_hz, "vehicle": cfg.vehicle, "loop_mode": self.mode, **self.meta}
+            recorder = FlightRecorder(self.record_dir, meta=meta, config=cfg.resolved_dict(), rerun=self._rerun)
+            recorder.open()
+            self._recorder = recorder
+            self._rerun.log_reference_path(self.traj.path(self.duration_s))
+            if self._rerun.viewer_url:
+                self._say_raw("viewer", f"Rerun viewer at {self._rerun.viewer_url}")
+            ordered = _InOrderSession(session)
+            mocap = MocapSubscriber(ordered, [s.key for s in cfg.sources], self.on_sample)
+            if self.mode == "lockstep":
+                clock = ClockSubscriber(ordered, cfg.vehicle, self.on_clock)
+            self._mono0 = time.monotonic()
+            self._loop()
+        finally:
+            for sub in (clock, mocap):
+                if sub is not None:
+                    sub.close()
+            if session is not None:
+                try:
+                    session.close()
+                except Exception:  # closing a session that lost its peer; nothing to release
+                    pass
+            wall = time.monotonic() - wall0
+            metrics: dict[str, Any] = {}
+            if recorder is not None:
+                metrics = recorder.close(self._extra_metrics(link, wall))
+            link.close()
+        seq = self.seq
+        outcome = seq.outcome if seq is not None and seq.outcome is not None else Outcome.ABORTED
+        message = seq.message if seq is not None else "the flight did not start"
+        sim_t = None
+        if self._sim_t is not None and self._first_sim_t is not None:
+            sim_t = self._sim_t - self._first_sim_t
+        return FlightResult(outcome, message, self.record_dir, metrics, sim_time_s=sim_t, wall_time_s=wall)
+
+    def _extra_metrics(self, link: Any, wall_s: float) -> dict[str, Any]:
+        seq = self.seq
+        loop: dict[str, Any] = {"overruns": self._overruns, "mode": self.mode}
+        if self.mode == "lockstep":
+            loop["lockstep_sync_miss"] = self._sync_misses
+            if self._sim_t is not None and self._first_sim_t is not None and wall_s > 0:
+                sim = self._sim_t - self._first_sim_t
+                loop["sim_time_s"] = sim
+                loop["wall_time_s"] = wall_s
+                loop["speedup"] = sim / wall_s
+        now = self._last_tick_now if self._last_tick_now is not None else 0.0
+        health = []
+        for h in self.fusion.health(now):
+            health.append({"name": h.name, "key": h.key, "accepted": h.accepted, "rejected": h.rejected,
+                           "reanchors": h.reanchors, "excluded": h.excluded})
+        return {
+            "loop": loop,
+            "outcome": seq.outcome.value if seq is not None and seq.outcome is not None else "aborted",
+            "outcome_message": seq.message if seq is not None else "the flight did not start",
+            "flavour": seq.flavour.value if seq is not None and seq.flavour is not None else None,
+            "counters": {"flight": dict(self.counters), "sequencer": dict(seq.counters) if seq else {},
+                         "limits": dict(self.core.counters), "mavlink": dict(link.counters)},
+            "sources": health,
+        }
+
+    def _loop(self) -> None:
+        self.loop_started = True
+        self._next_timer_mono = time.monotonic()
+        self._last_tick_mono = self._last_clock_mono = time.monotonic()
+        while True:
+            self._handle_interrupts()
+            if self.seq is not None and self.seq.finished:
+                return
+            now = self._wait_tick()
+            if now is None:
+                continue
+            self._tick(now)
+            if self.seq is not None and self.seq.finished:
+                return
+
+    def _handle_interrupts(self) -> None:
+        while self._interrupts_handled < self._interrupts:
+            self._interrupts_handled += 1
+            t = self._last_tick_now if self._last_tick_now is not None else 0.0
+            if self.seq is None:
+                self.seq = Sequencer(self.seq_cfg, t)
+            if self._interrupts_handled == 1:
+                acts = self.seq.request_land(t)
+            else:
+                acts = self.seq.request_hold_exit(t)
+            self._carry_out(t, acts)
+
+    # --- clocks -------------------------------------------------------------------------------------
+
+    def _wait_tick(self) -> float | None:
+        if self.mode == "lockstep":
+            return self._wait_lockstep()
+        if self.mode == "timer":
+            return self._wait_timer()
+        return self._wait_mocap()
+
+    def _get(self, timeout_s: float) -> tuple[Any, ...] | None:
+        try:
+            return self._q.get(timeout=max(0.0, min(timeout_s, _POLL_S)))
+        except queue.Empty:
+            return None
+
+    def _absorb_sample(self, idx: int, payload: bytes, arrival_s: float, mono: float) -> bool:
+        reason = self.fusion.add_sample(idx, arrival_s, payload)
+        if reason is not None:
+            self._count(f"mocap_rejected_{reason.value}")
+            return False
+        self._last_sample_mono = mono if self._last_sample_mono is None else max(self._last_sample_mono, mono)
+        if idx == self.primary:
+            self._last_primary_mono = mono
+        return True
+
+    def _wait_lockstep(self) -> float | None:
+        item = self._get(_POLL_S)
+        mono = time.monotonic()
+        if item is None:
+            self._check_watchdogs(mono)
+            return None
+        if item[0] == "pose":
+            _, idx, payload, arrived = item
+            if self._sim_t is None:
+                self._early_samples.append((idx, payload, arrived))
+            else:
+                self._absorb_sample(idx, payload, self._sim_t, arrived)
+            return None
+        _, tick, arrived = item
+        self._last_clock_mono = mono
+        if self._last_step is not None and tick.step == self._last_step:
+            self._count("lockstep_repeated_tick")
+            self._resend_last_setpoint()
+            return None
+        if self._last_step is not None and tick.step < self._last_step:
+            self._count("lockstep_old_tick")
+            return None
+        self._last_step = tick.step
+        self._sim_t = tick.sim_time_s
+        if self._first_sim_t is None:
+            self._first_sim_t = tick.sim_time_s
+            for idx, payload, at in self._early_samples:
+                self._absorb_sample(idx, payload, tick.sim_time_s, at)
+            self._early_samples.clear()
+        self._tick_info = tick
+        return float(tick.sim_time_s)
+
+    def _wait_mocap(self) -> float | None:
+        fallback = self._last_tick_mono + MOCAP_FALLBACK_PERIODS * self.period_s
+        item = self._get(fallback - time.monotonic())
+        if item is None:
+            mono = time.monotonic()
+            self._check_watchdogs(mono)
+            return mono - self._mono0 if mono >= fallback else None
+        # Take everything queued, so that a loop that fell behind ticks once on the newest data
+        # instead of on each stale sample in turn.
+        trigger = False
+        while item is not None:
+            if item[0] == "pose":
+                _, idx, payload, arrived = item
+                primary_silent = arrived - self._last_primary_mono > MOCAP_FALLBACK_PERIODS * self.period_s
+                if self._absorb_sample(idx, payload, arrived - self._mono0, arrived):
+                    trigger = trigger or idx == self.primary or primary_silent
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                item = None
+        mono = time.monotonic()
+        if trigger and mono - self._last_tick_mono >= 0.5 * self.period_s:
+            return mono - self._mono0
+        return None
+
+    def _wait_timer(self) -> float | None:
+        mono = time.monotonic()
+        if mono >= self._next_timer_mono:
+            if mono - self._next_timer_mono > self.period_s:
+                self._overruns += 1
+            self._next_timer_mono += self.period_s
+            if self._next_timer_mono <= mono:  # far behind: skip ahead rather than burst
+                self._next_timer_mono = mono + self.period_s
+            return mono - self._mono0
+        item = self._get(self._next_timer_mono - mono)
+        if item is not None and item[0] == "pose":
+            _, idx, payload, arrived = item
+            self._absorb_sample(idx, payload, arrived - self._mono0, arrived)
+        self._check_watchdogs(time.monotonic())
+        return None
+
+    def _check_watchdogs(self, mono: float) -> None:
+        if mono - self._last_plant_check >= 0.5 and self.plant_alive is not None:
+            self._last_plant_check = mono
+            if not self.plant_alive():
+                tail = self.plant_stderr() if self.plant_stderr is not None else ""
+                self._abort("the SITL plant exited during the flight" + (f"; its stderr ends with:\n{tail}"
+                                                                          if tail else ""))
+                return
+        if self.mode == "lockstep" and mono - self._last_clock_mono > self.wall_watchdog_s:
+            what = "no lockstep clock tick" if self._last_step is None else "the lockstep clock stopped:"
+            self._abort(f"{what} from the plant on {simproto.clock_key(self.cfg.vehicle)} for "
+                        f"{self.wall_watchdog_s:g} s of wall time")
+
+    def _abort(self, message: str) -> None:
+        t = self._last_tick_now if self._last_tick_now is not None else 0.0
+        if self.seq is None:
+            self.seq = Sequencer(self.seq_cfg, t)
+        self._carry_out(t, self.seq.abort(t, message))
+
+    # --- one tick ------------------------------------------------------------------------------------
+
+    def _tick(self, now: float) -> None:
+        started = self._last_tick_mono = time.monotonic()
+        link = self._link
+        if self.seq is None:
+            self.seq = Sequencer(self.seq_cfg, now)
+            self._say_raw("flight", f"flight clock started ({self.mode} mode, {self.cfg.loop.rate_hz:g} Hz)")
+        seq = self.seq
+        dt_tick = now - self._last_tick_now if self._last_tick_now is not None else self.period_s
+        self._last_tick_now = now
+        self._ticks += 1
+        if self.mode == "lockstep" and self._tick_info is not None:
+            events = self._drain(self._tick_info.mavlink_tx_count)
+        else:
+            events = link.poll()
+        acts: list[Any] = []
+        for ev in events:
+            acts += seq.on_event(now, ev)
+        fused = self.fusion.fuse(now)
+        new_pose = fused is not None and fused.seq != self._last_fused_seq
+        pose_age = fused.age_s if fused is not None else self.fusion.last_pose_age(now)
+        view = None
+        if fused is not None:
+            p = fused.pos_enu_m
+            view = PoseView((float(p[0]), float(p[1]), float(p[2])), float(fused.yaw_rad))
+        ready, detail = True, ""
+        if seq.phase is Phase.PREFLIGHT:
+            ready, detail = self._mocap_ready(now)
+        acts += seq.tick(now, view, pose_age, ready, detail)
+        self._carry_out(now, acts)
+
+        ref = self._reference(now, view)
+        cmd = self._command(now, seq.output, ref, fused, new_pose)
+        if fused is not None:
+            self._last_fused_seq = fused.seq
+        self._prev_output = seq.output
+
+        link.maybe_send_heartbeat(now)
+        self._maybe_odometry(now, fused)
+        if cmd is not None:
+            self._send_setpoint(now, cmd)
+        elif self.mode == "lockstep":
+            self._send_setpoint(now, ZERO_COMMAND)  # the plant advances on exactly one setpoint per tick
+        sent_mono = time.monotonic()
+        latency_ms = math.nan
+        if self._last_sample_mono is not None and self._last_sample_mono != self._latency_from_mono:
+            latency_ms = (sent_mono - self._last_sample_mono) * 1000.0
+            self._latency_from_mono = self._last_sample_mono
+        if sent_mono - started > self.period_s and self.mode != "timer":
+            self._overruns += 1
+        self._record(now, fused, ref, cmd, latency_ms, pose_age, dt_tick)
+        self._maybe_progress(now, fused, ref)
+
+    def _drain(self, tx_count: int) -> list[Any]:
+        """Receive MAVLink until the plant's ``tx_count`` messages are in (wall deadline)."""
+        link = self._link
+        sysid = self.cfg.mavlink.target_system or link.target_system or 1
+        need = tx_count - self._rx_offset
+        events: list[Any] = link.poll()
+        deadline = time.monotonic() + LOCKSTEP_DRAIN_DEADLINE_S
+        while link.rx_count(sysid) < need:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                # Lost datagrams (or messages sent before we listened): count and re-baseline.
+                self._sync_misses += 1
+                self._rx_offset += need - link.rx_count(sysid)
+                break
+            link.wait_readable(min(remaining, 0.05))
+            events += link.poll()
+        return events
+
+    def _mocap_ready(self, now: float) -> tuple[bool, str]:
+        bad = []
+        for h in self.fusion.health(now):
+            if not h.healthy:
+                age = "never" if math.isinf(h.age_s) else f"{h.age_s:.2f} s ago"
+                rej = ", ".join(f"{k} {v}" for k, v in h.rejected.items()) or "none"
+                bad.append(f"source {h.name!r}: {h.accepted} samples accepted (last {age}), rejected: {rej}")
+        return not bad, "; ".join(bad)
+
+    def _reference(self, now: float, view: PoseView | None) -> _RefPose:
+        seq = self.seq
+        assert seq is not None
+        ref = seq.reference
+        if isinstance(ref, TrackRef):
+            s = self.traj.sample(now - ref.t0_s)
+            p = s.pos_enu_m
+            return _RefPose((float(p[0]), float(p[1]), float(p[2])), float(s.yaw_rad))
+        if isinstance(ref, HoldRef | RampRef):
+            pos, yaw = ref.at(now)
+            return _RefPose(pos, yaw)
+        if view is not None:
+            return _RefPose(view.pos_enu_m, view.yaw_rad)
+        return _RefPose((math.nan, math.nan, math.nan), math.nan)
+
+    def _command(self, now: float, output: Output, ref: _RefPose, fused: FusedPose | None,
+                 new_pose: bool) -> CommandEnu | None:
+        if output is Output.NONE:
+            self._last_law_t = None
+            return None
+        if output is Output.ZERO:
+            self._last_law_t = None
+            self._last_cmd = ZERO_COMMAND
+            return ZERO_COMMAND
+        if fused is None:
+            # Between the fusion's staleness limit and the hold failsafe: ride through on the last command.
+            self._count("ride_through_ticks")
+            return self._last_cmd
+        pos, yaw = fused.pos_enu_m, float(fused.yaw_rad)
+        try:
+            if self._prev_output is not Output.CONTROL or self._last_law_t is None:
+                self.core.reset(ref.pos_enu_m, ref.yaw_rad, pos, yaw)
+                self._last_law_t = now - self.period_s
+                new_pose = True
+            if not new_pose:
+                return self._last_cmd
+            dt = now - self._last_law_t
+            if dt <= 0.0:
+                return self._last_cmd
+            cmd = self.core.step(ref.pos_enu_m, ref.yaw_rad, pos, yaw, dt)
+            self._last_law_t = now
+        except ValueError as exc:  # controllers.ControllerInputError: refuse the tick, never send garbage
+            self._law_errors += 1
+            self._count("law_errors")
+            if self._law_errors <= 3:
+                self._say_raw("error", f"control law refused its input: {exc}; sending zero velocity")
+            self._last_law_t = None
+            cmd = ZERO_COMMAND
+        self._last_cmd = cmd
+        return cmd
+
+    def _time_boot_ms(self, now: float) -> int:
+        if self.mode == "lockstep":
+            return simproto.lockstep_answer_ms(now)
+        return int(now * 1000.0)
+
+    def _send_setpoint(self, now: float, cmd: CommandEnu) -> None:
+        from gcs.mavlink_link import NonFiniteValue
+
+        vel_ned, yaw_rate_ned = cmd.to_ned()
+        ms = self._time_boot_ms(now)
+        try:
+            self._link.send_velocity_ned(ms, vel_ned, yaw_rate_ned)
+        except NonFiniteValue:
+            self._count("setpoint_refused_nonfinite")
+            vel_ned, yaw_rate_ned = (0.0, 0.0, 0.0), 0.0
+            self._link.send_velocity_ned(ms, vel_ned, yaw_rate_ned)
+        self._last_setpoint = (ms, vel_ned, yaw_rate_ned)
+
+    def _resend_last_setpoint(self) -> None:
+        if self._last_setpoint is not None:
+            ms, vel, rate = self._last_setpoint
+            self._link.send_velocity_ned(ms, vel, rate)
+            self._count("lockstep_resent")
+
+    def _maybe_odometry(self, now: float, fused: FusedPose | None) -> None:
+        mode = self.cfg.mavlink.odometry
+        if mode == "none" or fused is None or now < self._next_odometry_s:
+            return
+        from gcs.mavlink_link import NonFiniteValue
+
+        period = 1.0 / self.cfg.mavlink.odometry_rate_hz
+        self._next_odometry_s = max(self._next_odometry_s + period, now + 0.5 * period)
+        sigma = min(s.sigma_m for s in self.cfg.sources)
+        try:
+            if mode == "odometry":
+                self._link.send_odometry(int(now * 1e6), fused.pos_enu_m, fused.quat_enu_xyzw, pos_sigma_m=sigma)
+            else:
+                self._link.send_vision_position_estimate(int(now * 1e6), fused.pos_enu_m, fused.quat_enu_xyzw,
+                                                         pos_sigma_m=sigma)
+        except NonFiniteValue:
+            self._count("odometry_refused_nonfinite")
+
+    # --- actions, recording, progress ---------------------------------------------------------------
+
+    def _carry_out(self, now: float, actions: list[Any]) -> None:
+        for a in actions:
+            if isinstance(a, SendCommand):
+                if self._link is not None and self._link.is_open:
+                    self._link.send_command_long(a.command, a.params, a.confirmation)
+                self._event(now, "command", f"sent: {a.label}" + (f" (retry {a.confirmation})"
+                                                                     if a.confirmation else ""))
+            elif isinstance(a, Say):
+                kind = {"error": "error", "warn": "warning"}.get(a.level, a.kind)
+                if a.kind == "outcome" and a.level == "error":
+                    kind = "abort"
+                self._event(now, kind, a.text)
+
+    def _event(self, now: float, kind: str, text: str) -> None:
+        if self._recorder is not None:
+            self._recorder.log_event(self._t_traj(now), kind, text)
+        if self.log is not None:
+            flight_s = now - self.seq.t0_s if self.seq is not None else 0.0
+            self.log(kind, f"{flight_s:7.2f} s  {text}")
+
+    def _say_raw(self, kind: str, text: str) -> None:
+        self._event(self._last_tick_now if self._last_tick_now is not None else 0.0, kind, text)
+
+    def _t_traj(self, now: float) -> float:
+        seq = self.seq
+        if seq is None:
+            return 0.0
+        return now - seq.planned_track_start_s(now)
+
+    def _record(self, now: float, fused: FusedPose | None, ref: _RefPose, cmd: CommandEnu | None,
+                latency_ms: float, pose_age_s: float, dt_tick: float) -> None:
+        seq = self.seq
+        assert seq is not None
+        t = self._t_traj(now)
+        nan = math.nan
+        if fused is not None:
+            p = fused.pos_enu_m
+            x, y, z, yaw, stamp = float(p[0]), float(p[1]), float(p[2]), float(fused.yaw_rad), fused.stamp_s
+        else:
+            x = y = z = yaw = stamp = nan
+        u = cmd.by_channel() if cmd is not None else dict.fromkeys(_CHANNELS, nan)
+        row = {
+            "t": t, "stamp": stamp, "x": x, "y": y, "z": z, "yaw": yaw,
+            "x_ref": ref.pos_enu_m[0], "y_ref": ref.pos_enu_m[1], "z_ref": ref.pos_enu_m[2], "yaw_ref": ref.yaw_rad,
+            "u_x": u["x"], "u_y": u["y"], "u_z": u["z"], "u_yaw": u["yaw"], "phase": seq.phase.value,
+            "time_s": now - seq.t0_s, "latency_ms": latency_ms,
+            "pose_age_ms": pose_age_s * 1000.0 if math.isfinite(pose_age_s) else nan,
+            "output": seq.output.value, "dt_ms": dt_tick * 1000.0,
+            "sources_used": float(len(fused.sources_used)) if fused is not None else 0.0,
+        }
+        if seq.output is Output.CONTROL and self.core.raw:
+            for ch in _CHANNELS:
+                row[f"u_raw_{ch}"] = self.core.raw[ch]
+        self._recorder.log_tick(row)
+        scalars = {"latency_ms": latency_ms} if math.isfinite(latency_ms) else None
+        self._rerun.log_tick(t, fused, ref, u, scalars=scalars)
+
+    def _maybe_progress(self, now: float, fused: FusedPose | None, ref: _RefPose) -> None:
+        if self.progress is None:
+            return
+        mono = time.monotonic()
+        if mono - self._last_progress_mono < _PROGRESS_PERIOD_S:
+            return
+        self._last_progress_mono = mono
+        seq = self.seq
+        assert seq is not None
+        parts = [f"{seq.phase.value:<13}"]
+        if seq.phase is Phase.TRACK and seq.track_end_s is not None:
+            parts.append(f"{max(0.0, seq.track_end_s - now):5.1f} s left")
+        else:
+            parts.append(f"t {self._t_traj(now):+7.1f} s")
+        if fused is not None and all(math.isfinite(v) for v in ref.pos_enu_m):
+            p = fused.pos_enu_m
+            exy = math.hypot(ref.pos_enu_m[0] - p[0], ref.pos_enu_m[1] - p[1])
+            ez = ref.pos_enu_m[2] - p[2]
+            eyaw = frames.wrap_pi(ref.yaw_rad - fused.yaw_rad)
+            parts.append(f"err xy {exy * 100:5.1f} cm  z {ez * 100:+5.1f} cm  yaw {math.degrees(eyaw):+5.1f} deg")
+        else:
+            parts.append("no pose")
+        if self.mode == "lockstep" and self._first_sim_t is not None:
+            wall = mono - self._mono0
+            if wall > 0:
+                parts.append(f"x{(now - self._first_sim_t) / wall:.1f} real time")
+        self.progress("  ".join(parts))
+
+    def _count(self, name: str) -> None:
+        self.counters[name] = self.counters.get(name, 0) + 1
+
+
+def summary_rows(metrics: Mapping[str, Any]) -> list[tuple[str, str, str, str]]:
+    """(channel, MAE, IAE, ITAE) strings for the summary table, in the paper's units (m / rad)."""
+    rows = []
+    m = metrics.get("metrics", {}) or {}
+    for ch in ("x", "y", "z", "yaw", "xy"):
+        vals = m.get(ch) or {}
+
+        def fmt(v: Any) -> str:
+            return "-" if v is None or not isinstance(v, int | float) or not math.isfinite(v) else f"{v:.4f}"
+
+        rows.append((ch, fmt(vals.get("mae")), fmt(vals.get("iae")), fmt(vals.get("itae"))))
+    return rows

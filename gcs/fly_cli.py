@@ -1,0 +1,289 @@
+"""``gcs fly``: fly a trajectory with HODFC, PID or ADRC — a real vehicle, or the SITL plant with ``--sim``.
+
+Options build a :class:`gcs.config.FlightConfig` (``--config FILE.toml`` first, then the options on
+top); ``--sim`` starts ``plant_sim`` as a child process with matching endpoints and stops it
+afterwards. A completed flight exits 0 and prints a summary table; anything else (no heartbeat, no
+mocap, a refused command, a failsafe landing, Ctrl-C) prints one sentence and exits non-zero.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+from contextlib import ExitStack
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+from rich.text import Text
+
+from gcs.cli import app
+from gcs.config import FlightConfig, load_config
+from gcs.errors import UserFacingError
+from gcs.sequencer import Flavour
+
+#: Without --duration or trajectory.duration_s: periodic trajectories fly two laps.
+_TWO_LAPS = {"circle"}
+
+
+class FlyUsageError(UserFacingError, ValueError):
+    """Options that do not fit together."""
+
+
+class Controller(StrEnum):
+    hodfc = "hodfc"
+    pid = "pid"
+    adrc = "adrc"
+
+
+class Autopilot(StrEnum):
+    px4 = "px4"
+    ardupilot = "ardupilot"
+
+
+class LoopMode(StrEnum):
+    mocap = "mocap"
+    timer = "timer"
+    lockstep = "lockstep"
+
+
+def _traj_params(items: list[str] | None) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise FlyUsageError(f"--traj-param {item!r} must look like NAME=VALUE (e.g. radius_m=1.5)")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise FlyUsageError(f"--traj-param {item!r}: {value!r} is not a number") from None
+    return out
+
+
+def _viewer(viewer: str | None, viewer_url: str | None) -> tuple[str | None, str | None]:
+    if viewer is None:
+        return None, viewer_url
+    if viewer.startswith("rerun"):
+        return "connect", viewer
+    mode, sep, url = viewer.partition("=")
+    if mode not in ("spawn", "serve", "connect", "none"):
+        raise FlyUsageError(f"--viewer {viewer!r} must be spawn, serve, connect (with --viewer-url URL or "
+                            "connect=URL), none, or a rerun+http:// URL")
+    return mode, (url if sep else viewer_url)
+
+
+def default_duration_s(name: str, params: dict[str, float], traj_default_s: float) -> float:
+    """The tracking time when none is given: two laps of a circle (2 x 2 pi / omega), else the
+    trajectory's own default."""
+    if name in _TWO_LAPS:
+        from gcs.trajectories import make_trajectory
+
+        omega = float(make_trajectory(name, params).params.get("omega_radps", 0.0))
+        if omega > 0:
+            return 2.0 * 2.0 * math.pi / omega
+    return traj_default_s
+
+
+def build_config(*, config: Path | None, controller: str | None, traj: str | None, duration: float | None,
+                 traj_param: list[str] | None, mavlink: str | None, mocap_key: list[str] | None,
+                 zenoh_connect: list[str] | None, zenoh_listen: list[str] | None, viewer: str | None,
+                 viewer_url: str | None, record: Path | None, vehicle: str | None, loop_mode: str | None,
+                 sim: bool, lockstep: bool) -> FlightConfig:
+    """The flight's configuration: the TOML file, then the command-line options on top."""
+    if lockstep and not sim:
+        raise FlyUsageError("--lockstep needs --sim (for an external lockstep plant use --loop-mode lockstep)")
+    if lockstep and loop_mode not in (None, "lockstep"):
+        raise FlyUsageError(f"--lockstep runs the loop on the plant's clock; --loop-mode {loop_mode} contradicts it")
+    vmode, vurl = _viewer(viewer, viewer_url)
+    overrides: dict[str, Any] = {
+        "vehicle": vehicle,
+        "controller": controller,
+        "trajectory.name": traj,
+        "trajectory.duration_s": duration,
+        "mavlink.connection": mavlink,
+        "zenoh.connect": list(zenoh_connect) if zenoh_connect else None,
+        "zenoh.listen": list(zenoh_listen) if zenoh_listen else None,
+        "viewer": vmode,
+        "viewer_url": vurl,
+        "record.dir": str(record) if record is not None else None,
+        "loop.mode": "lockstep" if lockstep else loop_mode,
+    }
+    if traj is not None and _file_trajectory_name(config) not in (None, traj):
+        # Another trajectory than the file's: start from its own parameters, not the file's.
+        overrides["trajectory.params"] = {}
+    for name, value in _traj_params(traj_param).items():
+        overrides[f"trajectory.params.{name}"] = value
+    cfg = load_config(config, overrides)
+    if mocap_key:
+        # Keep each source's frame and trust from the file; replace its key.
+        sources = []
+        for i, key in enumerate(mocap_key):
+            base = cfg.sources[i].model_dump(mode="json") if i < len(cfg.sources) else {}
+            sources.append({**base, "key": key})
+        overrides["sources"] = sources
+        cfg = load_config(config, overrides)
+    if cfg.trajectory.duration_s is None:
+        from gcs.trajectories import make_trajectory
+
+        t = make_trajectory(cfg.trajectory.name, cfg.trajectory.params)
+        overrides["trajectory.duration_s"] = default_duration_s(cfg.trajectory.name, dict(cfg.trajectory.params),
+                                                               t.default_duration_s)
+        cfg = load_config(config, overrides)
+    return cfg
+
+
+def _file_trajectory_name(config: Path | None) -> str | None:
+    """The trajectory name a config file sets (None: none, or the file is unreadable: load_config says why)."""
+    if config is None:
+        return None
+    import tomllib
+
+    try:
+        data = tomllib.loads(Path(config).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+    name = data.get("trajectory", {}).get("name") if isinstance(data.get("trajectory"), dict) else None
+    return name if isinstance(name, str) else None
+
+
+def print_summary(console: Console, result: Any, cfg: FlightConfig) -> None:
+    """The metrics table (MAE/IAE/ITAE per channel and xy), loop figures and the recording folder."""
+    from gcs.flight import summary_rows
+
+    m = result.metrics
+    tracked = any(v is not None for v in ((m.get("metrics") or {}).get("xy") or {}).values())
+    if tracked:
+        table = Table(title=f"{cfg.controller} on {cfg.trajectory.name}: {result.outcome.value}",
+                      title_justify="left")
+        table.add_column("channel")
+        table.add_column("MAE", justify="right")
+        table.add_column("IAE", justify="right")
+        table.add_column("ITAE", justify="right")
+        units = {"x": "m", "y": "m", "z": "m", "yaw": "rad", "xy": "m"}
+        for ch, mae, iae, itae in summary_rows(m):
+            table.add_row(f"{ch} ({units[ch]})", mae, iae, itae)
+        console.print(table)
+    else:
+        console.print(f"{cfg.controller} on {cfg.trajectory.name}: {result.outcome.value}, no tracking phase to score")
+    loop = m.get("loop", {}) or {}
+    lat = loop.get("latency_ms", {}) or {}
+
+    def ms(v: Any) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
+    console.print(f"loop: {loop.get('ticks', 0)} ticks at {cfg.loop.rate_hz:g} Hz ({cfg.loop.mode}), "
+                  f"overruns {loop.get('overruns', 0)}; pose->setpoint latency p50 {ms(lat.get('p50'))} ms, "
+                  f"p99 {ms(lat.get('p99'))} ms, max {ms(lat.get('max'))} ms", soft_wrap=True)
+    if "speedup" in loop:
+        console.print(f"lockstep: {loop['sim_time_s']:.1f} s sim in {loop['wall_time_s']:.1f} s wall "
+                      f"({loop['speedup']:.1f}x real time), sync misses {loop.get('lockstep_sync_miss', 0)}",
+                      soft_wrap=True)
+    console.print(f"recording: {result.record_dir}", soft_wrap=True)
+
+
+@app.command()
+def fly(
+    controller: Annotated[Controller | None, typer.Option("--controller", help="Control law for all four channels. (default: hodfc)")] = None,
+    traj: Annotated[str | None, typer.Option("--traj", help="Trajectory: hover, step-z, step-yaw, sine-z, sine-yaw, circle, figure8, helix or csv:PATH. (default: hover)")] = None,
+    duration: Annotated[float | None, typer.Option("--duration", help="Tracking time, s. (default: two laps of a circle, else the trajectory's own)")] = None,
+    traj_param: Annotated[list[str] | None, typer.Option("--traj-param", help="Trajectory parameter NAME=VALUE (repeatable), e.g. radius_m=1.5.")] = None,
+    sim: Annotated[bool, typer.Option("--sim", help="Start the SITL plant as a child process with matching endpoints.")] = False,
+    lockstep: Annotated[bool, typer.Option("--lockstep", help="With --sim: run plant and loop in lockstep (deterministic, faster than real time).")] = False,
+    autopilot: Annotated[Autopilot | None, typer.Option("--autopilot", help="With --sim: the autopilot flavour to emulate. (default: px4)")] = None,
+    airframe: Annotated[str | None, typer.Option("--airframe", help="With --sim: airframe parameter set (indoor, heavy). (default: indoor)")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="With --sim: seed of the plant's randomness. (default: 0)")] = None,
+    mavlink: Annotated[str | None, typer.Option("--mavlink", help="MAVLink connection, pymavlink syntax. (default: udpin:127.0.0.1:14550)")] = None,
+    mocap_key: Annotated[list[str] | None, typer.Option("--mocap-key", help="Mocap source key expression (repeatable: one per source). (default: vrpn_mocap/VEHICLE/pose)")] = None,
+    zenoh_connect: Annotated[list[str] | None, typer.Option("--zenoh-connect", help="Zenoh endpoint to connect to (repeatable). (default: tcp/127.0.0.1:7447)")] = None,
+    zenoh_listen: Annotated[list[str] | None, typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable).")] = None,
+    viewer: Annotated[str | None, typer.Option("--viewer", help="Rerun viewer: spawn, serve, connect (URL via --viewer-url or connect=URL, or give the URL), none. (default: none)")] = None,
+    viewer_url: Annotated[str | None, typer.Option("--viewer-url", help="Viewer URL for --viewer connect (or the port to use for spawn/serve).")] = None,
+    record: Annotated[Path | None, typer.Option("--record", help="Write the flight's files directly into DIR. (default: a new folder under recordings/)")] = None,
+    config: Annotated[Path | None, typer.Option("--config", help="Flight configuration TOML (gcs/data/default.toml lists every key); options override it.")] = None,
+    vehicle: Annotated[str | None, typer.Option("--vehicle", help="Vehicle name (default mocap key vrpn_mocap/NAME/pose). (default: drone1)")] = None,
+    loop_mode: Annotated[LoopMode | None, typer.Option("--loop-mode", help="Tick on each mocap frame, on a fixed-rate timer, or on the plant's lockstep clock. (default: mocap; lockstep with --sim --lockstep)")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No live progress line and no event log; the summary still prints.")] = False,
+) -> None:
+    """Fly a trajectory: connect, pre-flight checks, arm, take off, approach the start, track, land, record.
+
+    Exit 0 only for a completed flight. Ctrl-C lands under control; a second Ctrl-C leaves the vehicle
+    holding position and exits.
+    """
+    from gcs.flight import Flight
+    from gcs.recorder import default_run_dir
+
+    if not sim and (autopilot is not None or airframe is not None or seed is not None):
+        raise FlyUsageError("--autopilot, --airframe and --seed describe the SITL plant: they need --sim")
+    cfg = build_config(config=config, controller=controller.value if controller else None, traj=traj,
+                       duration=duration, traj_param=traj_param, mavlink=mavlink, mocap_key=mocap_key,
+                       zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer, viewer_url=viewer_url,
+                       record=record, vehicle=vehicle, loop_mode=loop_mode.value if loop_mode else None,
+                       sim=sim, lockstep=lockstep)
+    record_dir = cfg.record.dir if cfg.record.dir is not None else default_run_dir(
+        cfg.record.root, cfg.controller, cfg.trajectory.name)
+
+    out = Console()
+    err = Console(stderr=True)
+    show_progress = not quiet and err.is_terminal
+    expected = Flavour(autopilot.value) if autopilot is not None else None
+    child = None
+    meta: dict[str, Any] = {}
+    if sim:
+        from gcs.sim_child import TRUTH_FILE, SimChild, plant_config_for_flight
+
+        plant_cfg = plant_config_for_flight(
+            cfg, lockstep=lockstep, truth_log=Path(record_dir) / TRUTH_FILE,
+            overrides={"autopilot": autopilot.value if autopilot else None, "airframe": airframe, "seed": seed})
+        expected = Flavour(plant_cfg["autopilot"])
+        child = SimChild(plant_cfg)
+        meta["sim"] = {k: plant_cfg.get(k) for k in ("autopilot", "airframe", "seed", "lockstep")}
+    Path(record_dir).mkdir(parents=True, exist_ok=True)
+
+    live: Live | None = None
+
+    def log(kind: str, line: str) -> None:
+        if quiet:
+            return
+        style = {"error": "bold red", "abort": "bold red", "warning": "yellow", "failsafe": "yellow"}.get(kind, "")
+        (live.console if live is not None else err).print(Text(line, style=style))
+
+    def progress(line: str) -> None:
+        if live is not None:
+            live.update(Text(line), refresh=True)
+
+    flight = Flight(cfg, record_dir=Path(record_dir), expected_flavour=expected, log=log,
+                    progress=progress if show_progress else None,
+                    plant_alive=(lambda: child.alive) if child is not None else None,
+                    plant_stderr=child.stderr_tail if child is not None else None, meta=meta)
+    if not quiet:
+        where = f"SITL plant ({expected.value if expected else 'px4'}{', lockstep' if lockstep else ''})" if sim \
+            else cfg.mavlink.connection
+        err.print(f"flying {cfg.trajectory.name} for {flight.duration_s:g} s with {cfg.controller} via {where}; "
+                  f"recording to {record_dir}")
+
+    def on_sigint(_signum: int, _frame: Any) -> None:
+        if not flight.loop_started:
+            raise KeyboardInterrupt  # still starting (plant, sessions): stop right here, cleaned up below
+        flight.interrupt()
+
+    def start_plant() -> None:
+        if child is not None:
+            child.start()
+
+    with ExitStack() as stack:
+        if child is not None:
+            stack.callback(child.stop)
+        if show_progress:
+            live = stack.enter_context(Live(Text(""), console=err, auto_refresh=False, transient=True))
+        previous = signal.signal(signal.SIGINT, on_sigint)
+        stack.callback(signal.signal, signal.SIGINT, previous)
+        result = flight.run(start_plant=start_plant if child is not None else None)
+    # The plant has stopped here: its truth log is complete.
+    print_summary(out, result, cfg)
+    sys.stdout.flush()
+    result.raise_if_not_completed()

@@ -39,9 +39,12 @@ def fly_command(record: Path, *extra: str, quiet: bool = True) -> list[str]:
 
 def run_fly(record: Path, *extra: str, timeout_s: float = FLY_TIMEOUT_S) -> subprocess.CompletedProcess[str]:
     """Run a flight to its end (killed, and the test failed, after ``timeout_s`` of wall time)."""
-    env = {**os.environ, "COLUMNS": "120"}
-    return subprocess.run(fly_command(record, *extra), capture_output=True, text=True, timeout=timeout_s, env=env,
+    env = {**os.environ, "COLUMNS": "200"}
+    proc = subprocess.run(fly_command(record, *extra), capture_output=True, text=True, timeout=timeout_s, env=env,
                           stdin=subprocess.DEVNULL)
+    # Rich wraps long lines; tests compare sentences with the whitespace normalised.
+    return subprocess.CompletedProcess(proc.args, proc.returncode, " ".join(proc.stdout.split()),
+                                       " ".join(proc.stderr.split()))
 
 
 def read_truth(path: Path) -> dict[str, np.ndarray]:

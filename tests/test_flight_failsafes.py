@@ -1,0 +1,216 @@
+"""Failsafes of ``gcs fly``, end to end against the SITL plant; outcomes asserted from the plant's
+ground truth (truth.csv), not from what the ground station believes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.helpers import wait_for
+from tests.test_fly_e2e import (
+    assert_landed_and_disarmed,
+    contains,
+    events,
+    fly_command,
+    read_samples,
+    read_truth,
+    run_fly,
+)
+
+
+def _speed_xy(truth: dict[str, np.ndarray]) -> np.ndarray:
+    out: np.ndarray = np.hypot(truth["vx"], truth["vy"])
+    return out
+
+
+def _at(truth: dict[str, np.ndarray], col: str, t0: float, t1: float) -> np.ndarray:
+    sel = (truth["t"] >= t0) & (truth["t"] < t1)
+    out: np.ndarray = truth[col][sel]
+    return out
+
+
+@pytest.mark.e2e
+def test_mocap_cut_mid_flight_holds_then_lands(tmp_path: Path) -> None:
+    # Every mocap sample from sim time 20 s on is lost (the circle is tracked from about 15.7 s).
+    cut = 20.0
+    cfg = tmp_path / "cut.toml"
+    cfg.write_text(f'[[sim.sources]]\nkey = "vrpn_mocap/drone1/pose"\ndropouts = [[{cut}, 1000.0]]\n')
+    rec = tmp_path / "rec"
+    proc = run_fly(rec, "--sim", "--lockstep", "--config", str(cfg), "--traj", "circle", "--duration", "30")
+    assert proc.returncode == 3, proc.stderr
+    assert "mocap lost for more than 1 s: landed by the failsafe" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    truth = read_truth(rec / "truth.csv")
+    speed = _speed_xy(truth)
+    # Flying the circle (0.72 m/s) when the mocap went.
+    assert _at(truth, "t", cut - 0.5, cut).size and np.mean(speed[(truth["t"] > cut - 0.5) & (truth["t"] < cut)]) > 0.5
+    # Hold (zero velocity) from 0.1 s after the cut: stopped at height well before the 1 s land deadline.
+    hold = (truth["t"] > cut + 0.6) & (truth["t"] < cut + 1.0)
+    assert np.all(speed[hold] < 0.15), f"still moving at {speed[hold].max():.2f} m/s during the hold"
+    assert np.all(np.abs(truth["z"][hold] - 1.0) < 0.15)
+    # Then the autopilot lands (NAV_LAND) where it stopped, and disarms.
+    assert_landed_and_disarmed(truth)
+    hold_xy = np.array([truth["x"][hold][-1], truth["y"][hold][-1]])
+    assert np.hypot(*(np.array([truth["x"][-1], truth["y"][-1]]) - hold_xy)) < 0.3
+    descending = (truth["t"] > cut + 1.5) & (truth["t"] < cut + 2.0)
+    assert np.all(truth["vz"][descending] < -0.1)
+    assert contains(list(truth["mode"][truth["t"] > cut + 1.2]), "AUTO.LAND")
+    s = read_samples(rec / "samples.parquet")
+    phases = list(dict.fromkeys(s["phase"]))
+    assert phases[-4:] == ["hold", "failsafe_land", "landed", "done"]
+    # No NaN ever left as a command, with or without a pose.
+    sent = s["output"] != "none"
+    assert np.all(np.isfinite(s["u_x"][sent])) and np.all(s["u_x"][s["phase"] == "hold"] == 0.0)
+
+
+@pytest.mark.e2e
+def test_no_heartbeat_is_a_clear_error(tmp_path: Path) -> None:
+    cfg = tmp_path / "hb.toml"
+    cfg.write_text("[mavlink]\nheartbeat_timeout_s = 1.0\n")
+    rec = tmp_path / "rec"
+    # No plant at all: nothing answers on the MAVLink port.
+    proc = run_fly(rec, "--config", str(cfg), "--traj", "hover", timeout_s=60.0)
+    assert proc.returncode == 3
+    assert "error: no heartbeat from a vehicle within 1 s on udpin:127.0.0.1:" in proc.stderr
+    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
+    assert (rec / "events.jsonl").is_file()
+
+
+@pytest.mark.e2e
+def test_no_mocap_is_a_clear_error(tmp_path: Path) -> None:
+    cfg = tmp_path / "nomocap.toml"
+    cfg.write_text("[sim]\nsources = []\n")
+    rec = tmp_path / "rec"
+    proc = run_fly(rec, "--sim", "--lockstep", "--config", str(cfg), "--traj", "hover", timeout_s=120.0)
+    assert proc.returncode == 3, proc.stderr
+    assert "error: no healthy mocap within 5 s: source 'vrpn_mocap/drone1/pose': 0 samples accepted" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    truth = read_truth(rec / "truth.csv")
+    assert truth["armed"].max() == 0.0, "armed without mocap"
+
+
+class Flying:
+    """``gcs fly`` running in the background; always killed and reaped at the end."""
+
+    def __init__(self, record: Path, *extra: str) -> None:
+        self.record = record
+        env = {**os.environ, "COLUMNS": "200"}
+        self.proc = subprocess.Popen(fly_command(record, *extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     stdin=subprocess.DEVNULL, text=True, env=env)
+        self.stdout = self.stderr = ""
+
+    def wait_event(self, text: str, timeout_s: float) -> None:
+        def seen() -> bool:
+            assert self.proc.poll() is None, f"gcs fly exited early: {self.proc.poll()}"
+            return any(text in e["text"] for e in events(self.record))
+
+        wait_for(seen, timeout_s, f"event {text!r}", poll_s=0.05)
+
+    def finish(self, timeout_s: float) -> int:
+        out, err = self.proc.communicate(timeout=timeout_s)
+        # Rich wraps long lines; compare sentences with the whitespace normalised.
+        self.stdout, self.stderr = " ".join(out.split()), " ".join(err.split())
+        return self.proc.returncode
+
+    def plant_pid(self) -> int:
+        children = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text().split()
+        assert children, "gcs fly has no child process"
+        return int(children[0])
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.communicate(timeout=30)
+
+
+@pytest.fixture
+def flying() -> Iterator[list[Flying]]:
+    started: list[Flying] = []
+    try:
+        yield started
+    finally:
+        for f in started:
+            f.close()
+
+
+@pytest.mark.e2e
+def test_ctrl_c_lands_and_disarms(tmp_path: Path, flying: list[Flying]) -> None:
+    rec = tmp_path / "rec"
+    f = Flying(rec, "--sim", "--lockstep", "--traj", "circle", "--duration", "60")
+    flying.append(f)
+    f.wait_event("approach -> track", 120.0)
+    f.proc.send_signal(signal.SIGINT)
+    code = f.finish(120.0)
+    assert code == 130, f.stderr
+    assert "Ctrl-C: landed before the trajectory ended" in f.stderr
+    assert "Traceback" not in f.stderr
+    truth = read_truth(rec / "truth.csv")
+    assert_landed_and_disarmed(truth)
+    s = read_samples(rec / "samples.parquet")
+    track = s["phase"] == "track"
+    assert 0 < track.sum() < 30 * 120, "the flight did not stop early"
+    assert (rec / "metrics.json").is_file()
+    kinds = [e["text"] for e in events(rec)]
+    assert contains(kinds, "landing under control")
+
+
+@pytest.mark.e2e
+def test_second_ctrl_c_holds_position_and_exits(tmp_path: Path, flying: list[Flying]) -> None:
+    rec = tmp_path / "rec"
+    f = Flying(rec, "--sim", "--lockstep", "--traj", "hover", "--duration", "60")
+    flying.append(f)
+    f.wait_event("approach -> track", 120.0)
+    f.proc.send_signal(signal.SIGINT)
+    f.wait_event("landing under control", 30.0)
+    f.proc.send_signal(signal.SIGINT)
+    code = f.finish(60.0)
+    assert code == 130, f.stderr
+    assert "second Ctrl-C: asked the vehicle to hold position in AUTO.LOITER and exited" in f.stderr
+    truth = read_truth(rec / "truth.csv")
+    # Left in the air (the autopilot holds it), not landed by us.
+    assert truth["armed"][-1] == 1.0 and truth["z"][-1] > 0.5
+
+
+@pytest.mark.e2e
+def test_lockstep_watchdog_when_the_plant_stops_ticking(tmp_path: Path, flying: list[Flying]) -> None:
+    rec = tmp_path / "rec"
+    f = Flying(rec, "--sim", "--lockstep", "--traj", "hover", "--duration", "60")
+    flying.append(f)
+    f.wait_event("approach -> track", 120.0)
+    plant = f.plant_pid()
+    os.kill(plant, signal.SIGSTOP)  # frozen: no more clock ticks
+    try:
+        started = time.monotonic()
+        code = f.finish(60.0)
+    finally:
+        try:
+            os.kill(plant, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    assert code == 3, f.stderr
+    assert "the lockstep clock stopped: from the plant on sim/drone1/clock for 5 s of wall time" in f.stderr
+    assert time.monotonic() - started < 60.0
+    # The ground station stopped its plant on the way out (SIGTERM, then SIGKILL for a frozen one).
+    wait_for(lambda: not Path(f"/proc/{plant}").exists() or "Z" in Path(f"/proc/{plant}/stat").read_text().split()[2],
+             20.0, "the plant to be gone")
+
+
+def test_fly_options_that_do_not_fit_are_refused(tmp_path: Path) -> None:
+    proc = run_fly(tmp_path / "r", "--lockstep", "--traj", "hover", timeout_s=60.0)
+    assert proc.returncode == 2 and "--lockstep needs --sim" in proc.stderr
+    proc = run_fly(tmp_path / "r", "--autopilot", "px4", "--traj", "hover", timeout_s=60.0)
+    assert proc.returncode == 2 and "need --sim" in proc.stderr
+    proc = run_fly(tmp_path / "r", "--traj", "hover", "--traj-param", "radius", timeout_s=60.0)
+    assert proc.returncode == 2 and "NAME=VALUE" in proc.stderr
+    proc = run_fly(tmp_path / "r", "--traj", "nosuch", timeout_s=60.0)
+    assert proc.returncode == 2 and "nosuch" in proc.stderr and "Traceback" not in proc.stderr
+    # A circle bigger than the geofence is refused before anything is sent.
+    proc = run_fly(tmp_path / "r", "--traj", "circle", "--traj-param", "radius_m=5", timeout_s=60.0)
+    assert proc.returncode == 3 and "outside the geofence" in proc.stderr

@@ -300,7 +300,8 @@ class Flight:
         self._mono0 = 0.0
         self._last_tick_now: float | None = None
         self._last_tick_mono = 0.0  # when the last tick ran (monotonic)
-        self._last_clock_mono = 0.0  # when the last lockstep clock tick arrived (monotonic)
+        self._last_clock_mono = 0.0  # when the lockstep clock last advanced (monotonic)
+        self._repeats_at_progress = 0
         self._last_sample_mono: float | None = None  # newest accepted sample (monotonic)
         self._latency_from_mono: float | None = None
         self._last_primary_mono = -math.inf
@@ -499,7 +500,6 @@ class Flight:
                 self._absorb_sample(idx, payload, self._sim_t, arrived)
             return None
         _, tick, arrived = item
-        self._last_clock_mono = mono
         if self._last_step is not None and tick.step == self._last_step:
             self._count("lockstep_repeated_tick")
             self._resend_last_setpoint()
@@ -507,6 +507,10 @@ class Flight:
         if self._last_step is not None and tick.step < self._last_step:
             self._count("lockstep_old_tick")
             return None
+        # The watchdog counts progress: a plant re-sending one tick (e.g. it rejects our setpoints)
+        # is as stuck as a silent one.
+        self._last_clock_mono = mono
+        self._repeats_at_progress = self.counters.get("lockstep_repeated_tick", 0)
         self._last_step = tick.step
         self._sim_t = tick.sim_time_s
         if self._first_sim_t is None:
@@ -567,9 +571,16 @@ class Flight:
                                                                           if tail else ""))
                 return
         if self.mode == "lockstep" and mono - self._last_clock_mono > self.wall_watchdog_s:
-            what = "no lockstep clock tick" if self._last_step is None else "the lockstep clock stopped:"
-            self._abort(f"{what} from the plant on {simproto.clock_key(self.cfg.vehicle)} for "
-                        f"{self.wall_watchdog_s:g} s of wall time")
+            if self._last_step is None:
+                self._abort(f"no lockstep clock tick from the plant on {simproto.clock_key(self.cfg.vehicle)} for "
+                            f"{self.wall_watchdog_s:g} s of wall time (is it running with lockstep = true?)")
+            elif self.counters.get("lockstep_repeated_tick", 0) > self._repeats_at_progress:
+                self._abort(f"the lockstep clock is stuck at step {self._last_step}: the plant keeps re-sending it "
+                            f"and has not taken a setpoint for {self.wall_watchdog_s:g} s of wall time (does it "
+                            "reject our MAVLink, e.g. a different signing key?)")
+            else:
+                self._abort(f"the lockstep clock stopped: no tick from the plant on "
+                            f"{simproto.clock_key(self.cfg.vehicle)} for {self.wall_watchdog_s:g} s of wall time")
 
     def _abort(self, message: str) -> None:
         t = self._last_tick_now if self._last_tick_now is not None else 0.0

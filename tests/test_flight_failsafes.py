@@ -214,3 +214,24 @@ def test_fly_options_that_do_not_fit_are_refused(tmp_path: Path) -> None:
     # A circle bigger than the geofence is refused before anything is sent.
     proc = run_fly(tmp_path / "r", "--traj", "circle", "--traj-param", "radius_m=5", timeout_s=60.0)
     assert proc.returncode == 3 and "outside the geofence" in proc.stderr
+
+
+@pytest.mark.e2e
+def test_signed_flight_and_a_wrong_key(tmp_path: Path) -> None:
+    key, other = tmp_path / "lab.key", tmp_path / "other.key"
+    key.write_text("ab" * 32 + "\n")
+    other.write_text("a different lab\n")
+    same = tmp_path / "same.toml"
+    same.write_text(f'[mavlink]\nsigning_key = "{key}"\n')
+    proc = run_fly(tmp_path / "ok", "--sim", "--lockstep", "--config", str(same), "--traj", "hover", "--duration", "2")
+    assert proc.returncode == 0, proc.stderr
+    # The plant signs with another key: nothing of ours is accepted, nothing of its is heard.
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text(f'[mavlink]\nsigning_key = "{key}"\nheartbeat_timeout_s = 2.0\n[sim]\nsigning_key = "{other}"\n')
+    proc = run_fly(tmp_path / "lock", "--sim", "--lockstep", "--config", str(wrong), "--traj", "hover", timeout_s=90.0)
+    assert proc.returncode == 3
+    assert "the lockstep clock is stuck at step 0" in proc.stderr and "signing key" in proc.stderr
+    proc = run_fly(tmp_path / "rt", "--sim", "--config", str(wrong), "--traj", "hover", timeout_s=90.0)
+    assert proc.returncode == 3
+    assert "no heartbeat from a vehicle within 2 s" in proc.stderr
+    assert read_truth(tmp_path / "rt" / "truth.csv")["armed"].max() == 0.0

@@ -194,7 +194,7 @@ class FixedMocap:
 def rig(tmp_path: Path) -> Iterator[Any]:
     started: list[Any] = []
 
-    def make(frame: str) -> tuple[Any, ScriptedPx4]:
+    def make(frame: str, loop_mode: str = "mocap") -> tuple[Any, ScriptedPx4]:
         udp, tcp = free_udp_port(), free_tcp_port()
         ep = f"tcp/127.0.0.1:{tcp}"
         key = "vrpn_mocap/drone1/pose"
@@ -206,7 +206,7 @@ def rig(tmp_path: Path) -> Iterator[Any]:
             "trajectory.name": "hover", "trajectory.duration_s": 0.5,
             "sources": [{"key": key, "frame": frame}],
             "mavlink.connection": f"udpin:127.0.0.1:{udp}", "zenoh.connect": [ep],
-            "flight.settle_s": 0.2, "loop.mode": "mocap",
+            "flight.settle_s": 0.2, "loop.mode": loop_mode,
         })
         return cfg, veh
 
@@ -217,9 +217,10 @@ def rig(tmp_path: Path) -> Iterator[Any]:
             thing.stop()
 
 
-@pytest.mark.parametrize("frame", FRAMES)
-def test_flight_loop_commands_back_toward_the_reference_on_the_wire(frame: str, rig: Any, tmp_path: Path) -> None:
-    cfg, veh = rig(frame)
+@pytest.mark.parametrize(("frame", "loop_mode"), [(f, "mocap") for f in FRAMES] + [("enu", "timer")])
+def test_flight_loop_commands_back_toward_the_reference_on_the_wire(frame: str, loop_mode: str, rig: Any,
+                                                                    tmp_path: Path) -> None:
+    cfg, veh = rig(frame, loop_mode)
     # The vehicle hangs 0.5 m east of the hover point with its nose 0.3 rad left: approach takes it back.
     flight = Flight(cfg, record_dir=tmp_path / frame)
     result = flight.run()
@@ -234,3 +235,9 @@ def test_flight_loop_commands_back_toward_the_reference_on_the_wire(frame: str, 
     assert max(rate) > 0.02, "no clockwise (positive NED) yaw-rate command"
     assert min(rate) > -0.005, f"a counter-clockwise command {min(rate)} rad/s"
     assert max(abs(s[0]) for s in sp) < 0.005 and max(abs(s[2]) for s in sp) < 0.02
+    loop = result.metrics["loop"]
+    assert loop["mode"] == loop_mode and loop["latency_ms"]["p50"] is not None
+    # At most one tick per mocap frame (120 Hz) or timer period, never a burst (a slow machine
+    # only lowers the rate, so this bound does not depend on its speed).
+    ticks_per_s = loop["ticks"] / result.wall_time_s
+    assert ticks_per_s < 130.0, f"{ticks_per_s:.0f} ticks per second"

@@ -1,0 +1,234 @@
+"""``gcs sim`` / ``plant-sim``: start the SITL plant standalone.
+
+One command function, :func:`sim`, registered on the main ``gcs`` app and on a
+standalone app for the ``plant-sim`` console script (:func:`main`). Options build a
+:class:`~plant_sim.config.PlantConfig`: ``--config FILE.toml`` first, then every option
+given on the command line overrides it. It prints where it listens and what it
+publishes, then ``plant ready`` once Zenoh and MAVLink are open; SIGINT / SIGTERM stop
+it cleanly (truth log flushed, sessions closed, exit 0).
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+
+from gcs.cli import app
+from gcs.errors import UserFacingError
+from plant_sim.config import PlantConfigError, SourceConfig, make_config, read_toml
+
+_SOURCE_FIELDS = tuple(SourceConfig.model_fields)
+
+
+class Flavour(StrEnum):
+    px4 = "px4"
+    ardupilot = "ardupilot"
+
+
+def parse_source(spec: str) -> dict[str, Any]:
+    """``key=K,frame=enu,rate_hz=120,...`` -> a source dict (validated later by PlantConfig).
+
+    Vectors use ``:`` (``bias_enu_m=0.01:0:0``), lists of windows ``;``
+    (``dropouts=1.0:1.5;3:3.2``).
+    """
+    out: dict[str, Any] = {}
+    for item in filter(None, (p.strip() for p in spec.split(","))):
+        name, eq, value = item.partition("=")
+        name = name.strip()
+        if not eq:
+            raise PlantConfigError(f"--source item {item!r} is not NAME=VALUE (names: {', '.join(_SOURCE_FIELDS)})")
+        if name not in _SOURCE_FIELDS:
+            raise PlantConfigError(f"--source has unknown field {name!r} (allowed: {', '.join(_SOURCE_FIELDS)})")
+        try:
+            if name == "bias_enu_m":
+                out[name] = [float(c) for c in value.split(":")]
+            elif name == "dropouts":
+                out[name] = [[float(c) for c in w.split(":")] for w in value.split(";") if w.strip()]
+            else:
+                out[name] = value.strip()
+        except ValueError:
+            raise PlantConfigError(f"--source field {name}={value!r} is not a number list") from None
+    return out
+
+
+def build_config_dict(config: Path | None, overrides: dict[str, Any]) -> dict[str, Any]:
+    data = read_toml(config) if config is not None else {}
+    for k, v in overrides.items():
+        if v is None:
+            continue
+        if k in ("px4", "ardupilot"):
+            data[k] = {**data.get(k, {}), **v}
+        else:
+            data[k] = v
+    return data
+
+
+def sim(
+    autopilot: Annotated[
+        Flavour | None, typer.Option("--autopilot", help="Autopilot flavour: px4 or ardupilot. [default: px4]")
+    ] = None,
+    airframe: Annotated[
+        str | None, typer.Option("--airframe", help="Airframe name: indoor (default) or heavy.")
+    ] = None,
+    vehicle: Annotated[
+        str | None, typer.Option("--vehicle", help="Vehicle name, the key prefix sim/NAME/... [default: drone1]")
+    ] = None,
+    source: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--source",
+            help="A mocap source (repeatable; replaces the config's sources): comma-separated NAME=VALUE of "
+            "key, frame (enu|ned|yup), frame_id, rate_hz, noise_pos_m, noise_att_rad, latency_s, clock_offset_s, "
+            "bias_enu_m (X:Y:Z), dropouts (T0:T1;T0:T1), occlusion_rate_hz, occlusion_mean_s. E.g. "
+            "key=vrpn_mocap/drone1/pose,frame=enu,rate_hz=120,noise_pos_m=0.0005,latency_s=0.004. "
+            "Default: vrpn_mocap/VEHICLE/pose, enu, 120 Hz, 0.3 mm, 0.002 rad, 4 ms.",
+        ),
+    ] = None,
+    rate: Annotated[float | None, typer.Option("--rate", help="I/O (lockstep) rate, Hz. [default: 120]")] = None,
+    physics_rate: Annotated[
+        float | None, typer.Option("--physics-rate", help="Physics integration rate, Hz. [default: 960]")
+    ] = None,
+    mavlink: Annotated[
+        str | None,
+        typer.Option("--mavlink", help="MAVLink connection (pymavlink syntax). [default: udpout:127.0.0.1:14550]"),
+    ] = None,
+    zenoh_listen: Annotated[
+        list[str] | None,
+        typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable). [default: tcp/127.0.0.1:7447]"),
+    ] = None,
+    zenoh_connect: Annotated[
+        list[str] | None, typer.Option("--zenoh-connect", help="Zenoh endpoint to connect to (repeatable).")
+    ] = None,
+    lockstep: Annotated[
+        bool | None,
+        typer.Option(
+            "--lockstep/--no-lockstep",
+            help="Lockstep: be the clock master on sim/VEHICLE/clock and wait for the ground station's "
+            "setpoint every step (docs/PROTOCOL.md). [default: real time]",
+        ),
+    ] = None,
+    lockstep_timeout: Annotated[
+        float | None,
+        typer.Option(
+            "--lockstep-timeout", help="Wall seconds without an answer before free-running at real time. [default: 5]"
+        ),
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of all randomness (same seed, same flight). [default: 0]")] = None,
+    duration: Annotated[
+        float | None, typer.Option("--duration", help="Stop after this many sim seconds. [default: until stopped]")
+    ] = None,
+    truth_log: Annotated[
+        Path | None, typer.Option("--truth-log", help="Write the true state to this CSV once per step.")
+    ] = None,
+    signing_key: Annotated[
+        Path | None,
+        typer.Option(
+            "--signing-key",
+            help="MAVLink 2 signing key file (64 hex digits, or a passphrase whose SHA-256 is the key); "
+            "unsigned or wrongly signed messages are then rejected.",
+        ),
+    ] = None,
+    config: Annotated[
+        Path | None, typer.Option("--config", help="A PlantConfig TOML file; the options above override it.")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="Print only 'plant ready' and errors.")] = False,
+) -> None:
+    """Run the SITL plant: a quadrotor that speaks MAVLink like PX4/ArduPilot and publishes mocap over Zenoh.
+
+    It prints where it listens and what it publishes, then `plant ready` once Zenoh and MAVLink are open.
+    Ctrl-C (or SIGTERM) stops it cleanly.
+    """
+    overrides: dict[str, Any] = {
+        "autopilot": autopilot.value if autopilot is not None else None,
+        "airframe": airframe,
+        "vehicle": vehicle,
+        "sources": [parse_source(s) for s in source] if source else None,
+        "rate_hz": rate,
+        "physics_rate_hz": physics_rate,
+        "mavlink": mavlink,
+        "zenoh_listen": list(zenoh_listen) if zenoh_listen else None,
+        "zenoh_connect": list(zenoh_connect) if zenoh_connect else None,
+        "lockstep": lockstep,
+        "lockstep_timeout_s": lockstep_timeout,
+        "seed": seed,
+        "duration_s": duration,
+        "truth_log": str(truth_log) if truth_log is not None else None,
+        "signing_key": str(signing_key) if signing_key is not None else None,
+    }
+    data = build_config_dict(config, overrides)
+    if zenoh_connect and "zenoh_listen" not in data:
+        # Connecting to a router/bridge (often on the default port): do not also claim the default listen port.
+        data["zenoh_listen"] = []
+    cfg = make_config(data)
+
+    from plant_sim.runner import Plant
+
+    def out(line: str) -> None:
+        if not quiet:
+            print(line, flush=True)
+
+    plant = Plant(cfg)
+    stop = threading.Event()
+
+    def _stop(signum: int, frame: Any) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        plant.open()
+        for line in plant.describe():
+            out(line)
+        print("plant ready", flush=True)
+        stats = plant.run(stop)
+    finally:
+        plant.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    out(
+        f"plant stopped: {stats.steps} steps, {stats.sim_time_s:.3f} s sim in {stats.wall_time_s:.3f} s wall "
+        f"({stats.sim_per_wall:.2f}x), overruns {stats.overruns}, lockstep timeouts {stats.lockstep_timeouts}"
+    )
+    if not quiet:
+        nonzero = {k: v for k, v in sorted(stats.counters.items()) if v}
+        out("counters: " + ", ".join(f"{k}={v}" for k, v in nonzero.items()))
+
+
+app.command("sim")(sim)
+
+_standalone = typer.Typer(
+    name="plant-sim",
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    help=sim.__doc__,
+)
+_standalone.command()(sim)
+
+
+def main() -> None:
+    """The ``plant-sim`` console script: the same command as ``gcs sim``."""
+    err = Console(stderr=True)
+    try:
+        _standalone(standalone_mode=False)
+    except UserFacingError as exc:
+        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        err.print("aborted")
+        sys.exit(130)
+    except SystemExit:
+        raise
+    except Exception as exc:
+        import click
+
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        raise

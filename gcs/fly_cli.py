@@ -214,6 +214,33 @@ def fly(
     Exit 0 only for a completed flight. Ctrl-C lands under control; a second Ctrl-C leaves the vehicle
     holding position and exits.
     """
+    from gcs.flight import FlightInterrupted
+
+    holder: dict[str, Any] = {}
+
+    def on_sigint(_signum: int, _frame: Any) -> None:
+        flight = holder.get("flight")
+        if flight is None or not flight.loop_started:
+            raise KeyboardInterrupt  # still starting (plant, sessions): stop here, cleaned up on the way out
+        flight.interrupt()
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        _fly(holder, controller=controller, traj=traj, duration=duration, traj_param=traj_param, sim=sim,
+             lockstep=lockstep, autopilot=autopilot, airframe=airframe, seed=seed, mavlink=mavlink,
+             mocap_key=mocap_key, zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer,
+             viewer_url=viewer_url, record=record, config=config, vehicle=vehicle, loop_mode=loop_mode, quiet=quiet)
+    except KeyboardInterrupt:
+        raise FlightInterrupted("Ctrl-C before the flight started: stopped; nothing was commanded") from None
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _fly(holder: dict[str, Any], *, controller: Controller | None, traj: str | None, duration: float | None,
+         traj_param: list[str] | None, sim: bool, lockstep: bool, autopilot: Autopilot | None, airframe: str | None,
+         seed: int | None, mavlink: str | None, mocap_key: list[str] | None, zenoh_connect: list[str] | None,
+         zenoh_listen: list[str] | None, viewer: str | None, viewer_url: str | None, record: Path | None,
+         config: Path | None, vehicle: str | None, loop_mode: LoopMode | None, quiet: bool) -> None:
     from gcs.flight import Flight
     from gcs.recorder import default_run_dir
 
@@ -266,10 +293,7 @@ def fly(
         err.print(f"flying {cfg.trajectory.name} for {flight.duration_s:g} s with {cfg.controller} via {where}; "
                   f"recording to {record_dir}")
 
-    def on_sigint(_signum: int, _frame: Any) -> None:
-        if not flight.loop_started:
-            raise KeyboardInterrupt  # still starting (plant, sessions): stop right here, cleaned up below
-        flight.interrupt()
+    holder["flight"] = flight
 
     def start_plant() -> None:
         if child is not None:
@@ -280,8 +304,6 @@ def fly(
             stack.callback(child.stop)
         if show_progress:
             live = stack.enter_context(Live(Text(""), console=err, auto_refresh=False, transient=True))
-        previous = signal.signal(signal.SIGINT, on_sigint)
-        stack.callback(signal.signal, signal.SIGINT, previous)
         result = flight.run(start_plant=start_plant if child is not None else None)
     # The plant has stopped here: its truth log is complete.
     print_summary(out, result, cfg)

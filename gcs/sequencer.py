@@ -409,7 +409,11 @@ class Sequencer:
             return self._flush()
         armed = self.heartbeat is not None and self.heartbeat.armed
         if self.phase is Phase.PREFLIGHT or not armed:
+            arm_sent = self.phase is Phase.ARMING and self._step == "arm"
             self._finish(t_s, Outcome.INTERRUPTED, f"{reason}: stopped before takeoff")
+            if arm_sent:
+                # The arm command may be taking effect as we stop: do not leave it armed on the ground.
+                self._actions.append(SendCommand(MAV_CMD_COMPONENT_ARM_DISARM, _p(0.0), "disarm"))
             return self._flush()
         self._say(f"{reason}: landing under control (press Ctrl-C again to hold position and exit)",
                   level="warn", kind="operator")

@@ -235,3 +235,22 @@ def test_signed_flight_and_a_wrong_key(tmp_path: Path) -> None:
     assert proc.returncode == 3
     assert "no heartbeat from a vehicle within 2 s" in proc.stderr
     assert read_truth(tmp_path / "rt" / "truth.csv")["armed"].max() == 0.0
+
+
+@pytest.mark.e2e
+def test_ctrl_c_while_starting_stops_cleanly(tmp_path: Path, flying: list[Flying]) -> None:
+    f = Flying(tmp_path / "rec", "--sim", "--lockstep", "--traj", "hover")
+
+    def plant_started() -> bool:
+        assert f.proc.poll() is None, "gcs fly exited early"
+        return bool(Path(f"/proc/{f.proc.pid}/task/{f.proc.pid}/children").read_text().split())
+
+    flying.append(f)
+    wait_for(plant_started, 60.0, "the plant child process")
+    plant = f.plant_pid()
+    f.proc.send_signal(signal.SIGINT)
+    code = f.finish(60.0)
+    assert code == 130, f.stderr
+    assert "Ctrl-C" in f.stderr and "Traceback" not in f.stderr
+    wait_for(lambda: not Path(f"/proc/{plant}").exists() or "Z" in Path(f"/proc/{plant}/stat").read_text().split()[2],
+             20.0, "the plant to be gone")

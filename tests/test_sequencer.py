@@ -376,6 +376,20 @@ def test_ctrl_c_before_takeoff_ends_without_arming() -> None:
     assert seq.finished and seq.outcome is Outcome.INTERRUPTED and "before takeoff" in seq.message
 
 
+def test_ctrl_c_while_the_arm_command_is_out_disarms() -> None:
+    def stop_when_arming(t: float, seq: Sequencer, veh: ScriptedVehicle) -> None:
+        if seq.outcome is None and any(c.command == MAV_CMD_COMPONENT_ARM_DISARM for _, c in veh.commands):
+            for a in seq.request_land(1000.0 + t):
+                if isinstance(a, SendCommand):
+                    veh.handle(1000.0 + t, a)
+
+    veh = ScriptedVehicle(Flavour.PX4)
+    run = fly(veh, hook=stop_when_arming)
+    assert run.seq.outcome is Outcome.INTERRUPTED and "before takeoff" in run.seq.message
+    assert [c.command for _, c in veh.commands][-2:] == [MAV_CMD_COMPONENT_ARM_DISARM] * 2
+    assert veh.commands[-1][1].params[0] == 0.0 and not veh.armed
+
+
 def test_heartbeat_lost_in_flight_aborts() -> None:
     stop_at: list[float] = []
 

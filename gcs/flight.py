@@ -35,6 +35,7 @@ take-off an estimate that may move); ``time_s`` is the flight clock since the fl
 
 from __future__ import annotations
 
+import gc
 import math
 import queue
 import time
@@ -435,19 +436,41 @@ class Flight:
         }
 
     def _loop(self) -> None:
+        # Everything built so far (modules, sessions, laws) lives for the whole flight: move it out
+        # of the collector's way, so that a full collection cannot stall a tick for tens of ms.
+        gc.collect()
+        gc.freeze()
         self.loop_started = True
         self._next_timer_mono = time.monotonic()
         self._last_tick_mono = self._last_clock_mono = time.monotonic()
-        while True:
-            self._handle_interrupts()
-            if self.seq is not None and self.seq.finished:
-                return
-            now = self._wait_tick()
-            if now is None:
-                continue
-            self._tick(now)
-            if self.seq is not None and self.seq.finished:
-                return
+        try:
+            while True:
+                self._handle_interrupts()
+                if self.seq is not None and self.seq.finished:
+                    return
+                now = self._wait_tick()
+                if now is None:
+                    continue
+                self._tick(now)
+                if self.seq is not None and self.seq.finished:
+                    return
+        except Exception as exc:
+            self._emergency_land(exc)
+            raise
+
+    def _emergency_land(self, exc: Exception) -> None:
+        """A bug in the loop: ask the autopilot to land (best effort) before the error propagates."""
+        from gcs.sequencer import AIRBORNE_PHASES, MAV_CMD_NAV_LAND
+
+        seq = self.seq
+        text = f"internal error {type(exc).__name__}: {exc}"
+        try:
+            if seq is not None and seq.phase in AIRBORNE_PHASES and self._link is not None:
+                self._link.send_command_long(MAV_CMD_NAV_LAND, ())
+                text += "; sent NAV_LAND"
+            self._say_raw("error", text)
+        except Exception:  # already failing; the original error is what matters
+            pass
 
     def _handle_interrupts(self) -> None:
         while self._interrupts_handled < self._interrupts:

@@ -9,6 +9,7 @@ import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -254,3 +255,38 @@ def test_ctrl_c_while_starting_stops_cleanly(tmp_path: Path, flying: list[Flying
     assert "Ctrl-C" in f.stderr and "Traceback" not in f.stderr
     wait_for(lambda: not Path(f"/proc/{plant}").exists() or "Z" in Path(f"/proc/{plant}/stat").read_text().split()[2],
              20.0, "the plant to be gone")
+
+
+def test_an_internal_error_in_flight_asks_the_autopilot_to_land(tmp_path: Path) -> None:
+    from gcs.config import load_config
+    from gcs.flight import CommandEnu, Flight
+    from gcs.sequencer import MAV_CMD_NAV_LAND, Phase
+    from tests.helpers import free_tcp_port, free_udp_port
+    from tests.test_flight_frames import FixedMocap, ScriptedPx4
+
+    udp, tcp = free_udp_port(), free_tcp_port()
+    ep, key = f"tcp/127.0.0.1:{tcp}", "vrpn_mocap/drone1/pose"
+    mocap = FixedMocap(ep, key, "enu", (0.0, 0.0, 1.0), 0.0).start()
+    veh = ScriptedPx4(udp).start()
+    try:
+        cfg = load_config(None, {"trajectory.name": "hover", "trajectory.duration_s": 30.0,
+                                 "mavlink.connection": f"udpin:127.0.0.1:{udp}", "zenoh.connect": [ep],
+                                 "flight.settle_s": 0.2})
+        flight = Flight(cfg, record_dir=tmp_path / "rec")
+        real_step = flight.core.step
+
+        def step_then_fail(ref_pos: Any, ref_yaw: float, pos: Any, yaw: float, dt_s: float) -> CommandEnu:
+            assert flight.seq is not None
+            if flight.seq.phase is Phase.TRACK:
+                raise RuntimeError("a bug in the loop")
+            return real_step(ref_pos, ref_yaw, pos, yaw, dt_s)
+
+        flight.core.step = step_then_fail  # type: ignore[method-assign,assignment]
+        with pytest.raises(RuntimeError, match="a bug in the loop"):
+            flight.run()
+        wait_for(lambda: MAV_CMD_NAV_LAND in veh.commands, 5.0, "NAV_LAND at the vehicle")
+        assert any("internal error RuntimeError" in e["text"] and "sent NAV_LAND" in e["text"]
+                   for e in events(tmp_path / "rec"))
+    finally:
+        veh.stop()
+        mocap.stop()

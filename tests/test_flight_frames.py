@@ -108,6 +108,7 @@ class ScriptedPx4:
         self.armed = False
         self.mode = 4 << 16 | 3 << 24  # AUTO.LOITER
         self.setpoints: list[tuple[float, float, float, float]] = []
+        self.commands: list[int] = []
         self.bad_mask = 0
         self._disarm_at: float | None = None
         self._stop = threading.Event()
@@ -144,6 +145,7 @@ class ScriptedPx4:
                     self.bad_mask += 1
                 self.setpoints.append((msg.vx, msg.vy, msg.vz, msg.yaw_rate))
             elif msg.get_type() == "COMMAND_LONG":
+                self.commands.append(msg.command)
                 if msg.command == m.MAV_CMD_DO_SET_MODE:
                     self.mode = int(msg.param2) << 16 | int(msg.param3) << 24
                 elif msg.command == m.MAV_CMD_COMPONENT_ARM_DISARM:

@@ -73,13 +73,13 @@ def build_config_dict(config: Path | None, overrides: dict[str, Any]) -> dict[st
 
 def sim(
     autopilot: Annotated[
-        Flavour | None, typer.Option("--autopilot", help="Autopilot flavour: px4 or ardupilot. [default: px4]")
+        Flavour | None, typer.Option("--autopilot", help="Autopilot flavour: px4 or ardupilot. Default: px4.")
     ] = None,
     airframe: Annotated[
         str | None, typer.Option("--airframe", help="Airframe name: indoor (default) or heavy.")
     ] = None,
     vehicle: Annotated[
-        str | None, typer.Option("--vehicle", help="Vehicle name, the key prefix sim/NAME/... [default: drone1]")
+        str | None, typer.Option("--vehicle", help="Vehicle name, the key prefix sim/NAME/... Default: drone1.")
     ] = None,
     source: Annotated[
         list[str] | None,
@@ -92,17 +92,17 @@ def sim(
             "Default: vrpn_mocap/VEHICLE/pose, enu, 120 Hz, 0.3 mm, 0.002 rad, 4 ms.",
         ),
     ] = None,
-    rate: Annotated[float | None, typer.Option("--rate", help="I/O (lockstep) rate, Hz. [default: 120]")] = None,
+    rate: Annotated[float | None, typer.Option("--rate", help="I/O (lockstep) rate, Hz. Default: 120.")] = None,
     physics_rate: Annotated[
-        float | None, typer.Option("--physics-rate", help="Physics integration rate, Hz. [default: 960]")
+        float | None, typer.Option("--physics-rate", help="Physics integration rate, Hz. Default: 960.")
     ] = None,
     mavlink: Annotated[
         str | None,
-        typer.Option("--mavlink", help="MAVLink connection (pymavlink syntax). [default: udpout:127.0.0.1:14550]"),
+        typer.Option("--mavlink", help="MAVLink connection (pymavlink syntax). Default: udpout:127.0.0.1:14550."),
     ] = None,
     zenoh_listen: Annotated[
         list[str] | None,
-        typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable). [default: tcp/127.0.0.1:7447]"),
+        typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable). Default: tcp/127.0.0.1:7447."),
     ] = None,
     zenoh_connect: Annotated[
         list[str] | None, typer.Option("--zenoh-connect", help="Zenoh endpoint to connect to (repeatable).")
@@ -112,18 +112,18 @@ def sim(
         typer.Option(
             "--lockstep/--no-lockstep",
             help="Lockstep: be the clock master on sim/VEHICLE/clock and wait for the ground station's "
-            "setpoint every step (docs/PROTOCOL.md). [default: real time]",
+            "setpoint every step (docs/PROTOCOL.md). Default: real time.",
         ),
     ] = None,
     lockstep_timeout: Annotated[
         float | None,
         typer.Option(
-            "--lockstep-timeout", help="Wall seconds without an answer before free-running at real time. [default: 5]"
+            "--lockstep-timeout", help="Wall seconds without an answer before free-running at real time. Default: 5."
         ),
     ] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="Seed of all randomness (same seed, same flight). [default: 0]")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of all randomness (same seed, same flight). Default: 0.")] = None,
     duration: Annotated[
-        float | None, typer.Option("--duration", help="Stop after this many sim seconds. [default: until stopped]")
+        float | None, typer.Option("--duration", help="Stop after this many sim seconds. Default: until stopped.")
     ] = None,
     truth_log: Annotated[
         Path | None, typer.Option("--truth-log", help="Write the true state to this CSV once per step.")

@@ -245,7 +245,9 @@ class LockstepDriver:
             self.poses.append(Pose(key, tick.sim_time_s, payload, decode_pose_stamped(payload)))
         self._pending_poses.clear()
         if not self.drain(tick.mavlink_tx_count):
+            # Lost datagrams never arrive: count the miss and re-base on the plant's count.
             self.stats.sync_misses += 1
+            self.stats.rx_from_plant = tick.mavlink_tx_count
         return tick
 
     def sync(self, timeout_s: float = 10.0) -> simproto.ClockTick:
@@ -254,6 +256,25 @@ class LockstepDriver:
             self._held = self._receive_tick(timeout_s)
             self.tick = self._held
         return self._held
+
+    def resync(self, timeout_s: float = 10.0) -> simproto.ClockTick:
+        """After a pause: drop queued ticks but the newest (keeping their poses), and hold that one."""
+        self._held = None
+        newest: bytes | None = None
+        end = time.monotonic() + timeout_s
+        while newest is None or not self._events.empty():
+            try:
+                kind, payload = self._events.get(timeout=max(0.01, end - time.monotonic()))
+            except queue.Empty:
+                if time.monotonic() > end:
+                    raise AssertionError(f"no clock tick from the plant within {timeout_s} s") from None
+                continue
+            if kind == "pose":
+                self._pending_poses.append(payload)
+            else:
+                newest = payload
+        self._events.put(("tick", newest))
+        return self.sync(timeout_s)
 
     def step(self, n: int = 1, timeout_s: float = 10.0) -> simproto.ClockTick:
         """Answer ``n`` ticks with the current :attr:`setpoint`, then wait for the next one (held).

@@ -36,35 +36,37 @@ from plant_sim.config import SourceConfig
 _EPS_S = 1e-9
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+# Plain floats rather than numpy arrays: one sample is a handful of scalars, and numpy's
+# per-call overhead would make the emulator the slowest part of a lockstep step.
+def _quat_mul(a: Quat, b: Quat) -> Quat:
     """Hamilton product of (x, y, z, w) quaternions: ``a * b``."""
     ax, ay, az, aw = a
     bx, by, bz, bw = b
-    return np.array(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ]
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
     )
 
 
-def _rotvec_quat(rv: np.ndarray) -> np.ndarray:
+def _rotvec_quat(rx: float, ry: float, rz: float) -> Quat:
     """Rotation vector (rad) -> quaternion (x, y, z, w)."""
-    angle = float(np.linalg.norm(rv))
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
     if angle < 1e-12:
-        return np.array([0.5 * rv[0], 0.5 * rv[1], 0.5 * rv[2], 1.0]) / math.sqrt(1.0 + 0.25 * angle * angle)
-    axis = rv / angle
-    s = math.sin(0.5 * angle)
-    return np.array([axis[0] * s, axis[1] * s, axis[2] * s, math.cos(0.5 * angle)])
+        n = math.sqrt(1.0 + 0.25 * angle * angle)
+        return (0.5 * rx / n, 0.5 * ry / n, 0.5 * rz / n, 1.0 / n)
+    k = math.sin(0.5 * angle) / angle
+    return (rx * k, ry * k, rz * k, math.cos(0.5 * angle))
 
 
-@dataclass
-class _Truth:
-    t_s: float
-    pos_enu_m: np.ndarray
-    quat_enu_xyzw: np.ndarray
+def _normalised(q: Quat) -> Quat:
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
 @dataclass
@@ -112,6 +114,8 @@ class MocapSource:
         """(delivery time s, payload) of every sample due by sim time ``t_s`` not yet delivered."""
         out: list[tuple[float, bytes]] = []
         cfg = self.cfg
+        bx, by, bz = cfg.bias_enu_m
+        sp, sa = cfg.noise_pos_m, cfg.noise_att_rad
         while self._n / cfg.rate_hz <= t_s + _EPS_S:
             d = self._n / cfg.rate_hz
             s = d - cfg.latency_s
@@ -122,20 +126,19 @@ class MocapSource:
             if cfg.occlusion_rate_hz > 0.0 and self._occluded(s):
                 self.stats.dropped_occlusion += 1
                 continue
-            pos, q = truth.at(s)
-            noise = self.noise_rng.standard_normal(6)
-            pos = pos + np.asarray(cfg.bias_enu_m) + cfg.noise_pos_m * noise[:3]
-            if cfg.noise_att_rad > 0.0:
-                q = _quat_mul(q, _rotvec_quat(cfg.noise_att_rad * noise[3:]))
-                q /= np.linalg.norm(q)
+            (px, py, pz), q = truth.at(s)
+            n = self.noise_rng.standard_normal(6).tolist()
+            pos = (px + bx + sp * n[0], py + by + sp * n[1], pz + bz + sp * n[2])
+            if sa > 0.0:
+                q = _normalised(_quat_mul(q, _rotvec_quat(sa * n[3], sa * n[4], sa * n[5])))
             p_src, q_src = enu_to_source(pos, q, cfg.frame)
-            out.append((d, encode_pose_stamped(
-                    s + cfg.clock_offset_s,
-                    (float(p_src[0]), float(p_src[1]), float(p_src[2])),
-                    (float(q_src[0]), float(q_src[1]), float(q_src[2]), float(q_src[3])),
-                    cfg.frame_id,
-                )
-            ))
+            payload = encode_pose_stamped(
+                s + cfg.clock_offset_s,
+                (float(p_src[0]), float(p_src[1]), float(p_src[2])),
+                (float(q_src[0]), float(q_src[1]), float(q_src[2]), float(q_src[3])),
+                cfg.frame_id,
+            )
+            out.append((d, payload))
             self.stats.published += 1
         return out
 
@@ -145,31 +148,36 @@ class _History:
 
     def __init__(self, keep_s: float) -> None:
         self._keep_s = keep_s
-        self._buf: deque[_Truth] = deque()
+        self._buf: deque[tuple[float, Vec3, Quat]] = deque()
 
     def push(self, t_s: float, pos_enu_m: np.ndarray, quat_enu_xyzw: np.ndarray) -> None:
-        self._buf.append(_Truth(t_s, np.array(pos_enu_m, dtype=np.float64), np.array(quat_enu_xyzw, dtype=np.float64)))
-        while len(self._buf) > 2 and self._buf[1].t_s < t_s - self._keep_s:
+        p = pos_enu_m.tolist() if isinstance(pos_enu_m, np.ndarray) else list(pos_enu_m)
+        q = quat_enu_xyzw.tolist() if isinstance(quat_enu_xyzw, np.ndarray) else list(quat_enu_xyzw)
+        self._buf.append((float(t_s), (p[0], p[1], p[2]), (q[0], q[1], q[2], q[3])))
+        while len(self._buf) > 2 and self._buf[1][0] < t_s - self._keep_s:
             self._buf.popleft()
 
-    def at(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+    def at(self, s: float) -> tuple[Vec3, Quat]:
         buf = self._buf
         if not buf:
             raise RuntimeError("no true pose recorded yet")
-        if s <= buf[0].t_s:
-            return buf[0].pos_enu_m.copy(), buf[0].quat_enu_xyzw.copy()
-        if s >= buf[-1].t_s:
-            return buf[-1].pos_enu_m.copy(), buf[-1].quat_enu_xyzw.copy()
+        if s <= buf[0][0]:
+            return buf[0][1], buf[0][2]
+        if s >= buf[-1][0]:
+            return buf[-1][1], buf[-1][2]
         # Newest first: exposures are close to now.
         for i in range(len(buf) - 1, 0, -1):
-            a, b = buf[i - 1], buf[i]
-            if a.t_s <= s <= b.t_s:
-                w = 0.0 if b.t_s == a.t_s else (s - a.t_s) / (b.t_s - a.t_s)
-                pos = a.pos_enu_m + w * (b.pos_enu_m - a.pos_enu_m)
-                qb = b.quat_enu_xyzw if float(np.dot(a.quat_enu_xyzw, b.quat_enu_xyzw)) >= 0 else -b.quat_enu_xyzw
-                q = a.quat_enu_xyzw + w * (qb - a.quat_enu_xyzw)
-                return pos, q / np.linalg.norm(q)
-        return buf[0].pos_enu_m.copy(), buf[0].quat_enu_xyzw.copy()
+            ta, pa, qa = buf[i - 1]
+            tb, pb, qb = buf[i]
+            if ta <= s <= tb:
+                w = 0.0 if tb == ta else (s - ta) / (tb - ta)
+                pos = (pa[0] + w * (pb[0] - pa[0]), pa[1] + w * (pb[1] - pa[1]), pa[2] + w * (pb[2] - pa[2]))
+                if qa == qb:
+                    return pos, qa
+                sign = 1.0 if qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3] >= 0.0 else -1.0
+                q = tuple(a + w * (sign * b - a) for a, b in zip(qa, qb, strict=True))
+                return pos, _normalised((q[0], q[1], q[2], q[3]))
+        return buf[0][1], buf[0][2]
 
 
 class MocapEmulator:

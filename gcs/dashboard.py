@@ -1,45 +1,167 @@
-"""The Rerun blueprint of the live dashboard and of replays: one layout, so the first view is useful.
+"""The dashboard's look, in one place: the Rerun blueprint (layout) and the series styles.
 
-Entity layout (logged by :mod:`gcs.rerun_log`):
+The live viewer, the saved ``flight.rrd`` and ``gcs replay`` all use :func:`make_blueprint`, so the
+first view is useful without clicking: the 3D view on the left; on the right one row per channel (z, yaw, x, y: reference vs actual, error, control output), their time axes linked,
+and along the bottom the event log, fusion health per source and the loop's latency and overruns.
 
-* ``world/...``            3D: reference path, flown path, vehicle pose with heading, geofence box
-* ``channels/<ch>/ref|actual|error|cmd``  per channel z, yaw, x, y (m or rad; commands m/s or rad/s)
-* ``health/<source>/...``  fusion health per mocap source (rate, age, rejections)
-* ``loop/...``             loop latency (ms) and overruns
-* ``events``               text log: connection, modes, arming, takeoff, disturbances, failsafes, landing
+Entity layout (logged by :class:`gcs.rerun_log.RerunLog`; ENU world frame, SI units):
+
+* ``world``                    view coordinates: right-handed, z up (ENU)
+* ``world/path/reference``     static line strip: the planned path (m)
+* ``world/path/actual``        line strip: the flown path so far (m), 10 Hz points
+* ``world/reference_point``    point: where the reference is now (m), 10 Hz
+* ``world/vehicle``            Transform3D per tick: position (m) and attitude (quaternion x y z w);
+  its body axes (x red forward, y green left, z blue up) and ``world/vehicle/heading`` (an arrow
+  along body +x) show the heading; ``world/vehicle/body`` a box the size of the airframe
+* ``world/geofence``           static wireframe box: the configured geofence (m)
+* ``channels/<ch>/ref|actual|error|cmd``  for ch in z, yaw, x, y: Scalars per tick. ref, actual and
+  error = ref - actual in m (rad for yaw, error wrapped to [-pi, pi)); cmd the applied ENU velocity
+  command in m/s (yaw rate in rad/s)
+* ``health/<source>/rate_hz|age_ms|rejected``  per mocap source, ~10 Hz: accepted-sample rate (Hz),
+  age of the newest accepted sample (ms), rejections so far (count, all reasons)
+* ``loop/latency_ms``          per tick with a new pose: newest pose's arrival to setpoint sent (ms)
+* ``loop/overruns``            per tick: ticks that overran their period so far (count)
+* ``telemetry/<name>``         any extra per-tick scalar the flight passes (not in the layout)
+* ``events``                   TextLog: connection, mode changes, arming, take-off, disturbances,
+  failsafes, landing (level WARN for failsafes/warnings/disturbances, ERROR for errors/aborts)
+
+Timelines: ``flight_time`` (s since the trajectory started; negative before it) and ``wall_time``.
+
+Styles stay the same across flights: the reference is a thin grey line; a flight's own series
+(actual, error, command, flown path, heading arrow) take its controller's colour (HODFC orange, PID
+blue, ADRC green), so two recordings of different controllers open together are told apart at a
+glance. Series are named after the channel and the controller ("z hodfc"), units in view titles.
+
+``gcs replay RUN_A RUN_B`` overlays flights by moving each run's series one level down
+(``channels/z/actual`` -> ``channels/z/actual/<run tag>``); the views select ``$origin/actual/**``
+etc., so the same blueprint shows one flight or several.
 """
 
 from __future__ import annotations
 
+import re
+from collections.abc import Sequence
 from typing import Any
 
-CHANNEL_TITLES: tuple[tuple[str, str], ...] = (
-    ("z", "height z [m] / u_T [m/s]"),
-    ("yaw", "yaw ψ [rad] / u_ψ [rad/s]"),
-    ("x", "x east [m] / u_x [m/s]"),
-    ("y", "y north [m] / u_y [m/s]"),
+#: (channel, quantity title with unit, command title with unit)
+CHANNEL_TITLES: tuple[tuple[str, str, str], ...] = (
+    ("z", "height z [m]", "u_T vertical speed [m/s]"),
+    ("yaw", "yaw ψ [rad]", "u_ψ yaw rate [rad/s]"),
+    ("x", "x east [m]", "u_x [m/s]"),
+    ("y", "y north [m]", "u_y [m/s]"),
+)
+CHANNELS: tuple[str, ...] = tuple(ch for ch, _, _ in CHANNEL_TITLES)
+UNITS: dict[str, tuple[str, str]] = {"z": ("m", "m/s"), "yaw": ("rad", "rad/s"), "x": ("m", "m/s"),
+                                     "y": ("m", "m/s")}
+#: (quantity, view title) of the health views, one line per source in each.
+HEALTH_SERIES: tuple[tuple[str, str], ...] = (
+    ("rate_hz", "mocap rate [Hz]"),
+    ("age_ms", "pose age [ms]"),
+    ("rejected", "rejected [count]"),
 )
 
+Rgb = tuple[int, int, int]
+#: A flight's colour, by controller (on the viewer's dark background).
+CONTROLLER_COLORS: dict[str, Rgb] = {"hodfc": (255, 140, 30), "pid": (60, 150, 255), "adrc": (70, 200, 90)}
+OTHER_COLOR: Rgb = (190, 120, 255)
+#: Colours for further runs of a controller already shown (overlays of two HODFC flights).
+ALTERNATE_COLORS: tuple[Rgb, ...] = ((255, 90, 160), (0, 210, 210), (230, 220, 60), (160, 160, 255))
+#: Health lines, by the source's position in the configuration.
+SOURCE_COLORS: tuple[Rgb, ...] = ((150, 90, 220), (0, 170, 170), (200, 170, 0), (220, 80, 120))
+REFERENCE_COLOR: Rgb = (170, 170, 170)
+GEOFENCE_COLOR: Rgb = (230, 60, 60)
+REFERENCE_WIDTH = 1.5
+ACTUAL_WIDTH = 2.0
 
-def make_blueprint() -> Any:
-    """3D on the left; the four channels stacked on the right (linked by the shared timeline);
-    health, loop latency and the event log below."""
+
+def controller_color(controller: str | None) -> Rgb:
+    """The colour of a flight flown with ``controller`` (fixed, so it is the same in every recording)."""
+    return CONTROLLER_COLORS.get((controller or "").lower(), OTHER_COLOR)
+
+
+def entity_part(name: str) -> str:
+    """A source name as one entity-path part: characters other than letters, digits, ``_`` and ``-``
+    become ``_`` (a mocap key ``vrpn_mocap/drone1/pose`` -> ``vrpn_mocap_drone1_pose``)."""
+    part = re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_")
+    return part or "source"
+
+
+def source_color(index: int) -> Rgb:
+    """The colour of the ``index``-th mocap source's health lines."""
+    return SOURCE_COLORS[index % len(SOURCE_COLORS)]
+
+
+def series_names(channel: str, controller: str | None) -> dict[str, str]:
+    """The legend names of one channel's four series (the same in every recording of a controller)."""
+    who = controller or "flight"
+    return {"ref": f"{channel} reference", "actual": f"{channel} {who}", "error": f"{channel} error {who}",
+            "cmd": f"u_{channel} {who}"}
+
+
+def make_blueprint(sources: Sequence[str] = (), *, overlay: bool = False) -> Any:
+    """The dashboard layout (a ``rerun.blueprint.Blueprint``).
+
+    ``sources``: the mocap sources' names (as given to :meth:`gcs.rerun_log.RerunLog.log_health`);
+    with them the health row has one view per quantity listing every source, without them a single
+    view of everything under ``health``. ``overlay``: several runs in one recording (``gcs replay
+    RUN_A RUN_B``): the event log shows which run an event belongs to.
+    """
     import rerun.blueprint as rrb
+    import rerun.blueprint.encodings as rrbe
 
-    channels = rrb.Vertical(
-        *(rrb.TimeSeriesView(origin=f"channels/{ch}", name=title) for ch, title in CHANNEL_TITLES),
-        name="channels",
+    linked = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
+
+    def series_view(name: str, contents: list[str], *, legend: bool = False) -> Any:
+        return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=linked,
+                                  plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftTop, visible=legend))
+
+    rows = []
+    for ch, title, cmd_title in CHANNEL_TITLES:
+        base = f"/channels/{ch}"
+        unit = UNITS[ch][0]
+        rows.append(rrb.Horizontal(
+            series_view(f"{title}: reference vs actual", [f"+ {base}/ref/**", f"+ {base}/actual/**"], legend=True),
+            series_view(f"{ch} error [{unit}]", [f"+ {base}/error/**"]),
+            series_view(cmd_title, [f"+ {base}/cmd/**"]),
+            column_shares=[2, 1, 1],
+            name=f"channel {ch}",
+        ))
+    parts = [entity_part(s) for s in sources]
+    if parts:
+        health = [series_view(title, [f"+ /health/{p}/{q}/**" for p in parts], legend=len(parts) > 1)
+                  for q, title in HEALTH_SERIES]
+    else:
+        health = [series_view("fusion health per source", ["+ /health/**"], legend=True)]
+    health += [series_view("loop latency [ms]", ["+ /loop/latency_ms/**"]),
+               series_view("overruns [count]", ["+ /loop/overruns/**"])]
+    left = rrb.Spatial3DView(
+        origin="/world", name="3D (ENU, m)",
+        eye_controls=rrb.EyeControls3D(position=(3.2, -4.6, 3.4), look_target=(0.0, 0.0, 0.9),
+                                       eye_up=(0.0, 0.0, 1.0)),
     )
-    bottom = rrb.Horizontal(
-        rrb.TimeSeriesView(origin="health", name="fusion health per source"),
-        rrb.TimeSeriesView(origin="loop", name="loop latency [ms] and overruns"),
-        rrb.TextLogView(origin="events", name="events"),
-    )
+    events = rrb.TextLogView(origin="/events", name="events", columns=rrb.TextLogColumns(text_log_columns=[
+        rrbe.TextLogColumn("EntityPath", visible=overlay), rrbe.TextLogColumn("LogLevel"),
+        rrbe.TextLogColumn("Body")]))
+    bottom = rrb.Horizontal(events, *health,
+                            column_shares=[4.0] + [1.5] * len(health), name="events and health")
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.Horizontal(rrb.Spatial3DView(origin="world", name="3D (ENU)"), channels, column_shares=[2, 3]),
+            rrb.Horizontal(left, rrb.Vertical(*rows, name="channels"), column_shares=[2, 3]),
             bottom,
-            row_shares=[3, 1],
+            row_shares=[4, 1.2],
         ),
-        collapse_panels=True,
+        rrb.TimePanel(timeline="flight_time", state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        auto_views=False,
     )
+
+
+def sources_in(entity_paths: Sequence[str]) -> list[str]:
+    """The source parts found under ``/health/`` in a recording's entity paths (for replays)."""
+    out: list[str] = []
+    for p in entity_paths:
+        bits = str(p).strip("/").split("/")
+        if len(bits) >= 3 and bits[0] == "health" and bits[1] not in out:
+            out.append(bits[1])
+    return out

@@ -229,3 +229,7 @@ def list_runs(
                       _fmt(float(m.get("duration_s", float("nan")))), mae("xy"), mae("z"), mae("yaw"),
                       str(m.get("status", "complete" if m else "incomplete")))
     Console().print(table if count else f"no flights in {root}")
+
+
+# `gcs replay` (gcs.replay) is registered with the report commands it belongs with.
+from gcs import replay as _replay  # noqa: E402,F401

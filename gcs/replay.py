@@ -1,0 +1,297 @@
+"""``gcs replay``: open saved flights in the Rerun viewer, on the dashboard's layout.
+
+``gcs replay RUN`` opens ``RUN/flight.rrd`` with the blueprint of :func:`gcs.dashboard.make_blueprint`
+(saved as an ``.rbl`` file next to it and passed to the viewer, so the layout is the live one even
+for a recording that carries none). ``gcs replay RUN_A RUN_B`` overlays two flights in the same
+plots: it writes one recording holding both runs, each run's series one level down
+(``channels/z/actual/a_hodfc``, ``channels/z/actual/b_pid``; its 3D items under ``world/a_hodfc/``),
+named and coloured per run (the controller's colour; a second run of the same controller gets
+another), aligned on ``flight_time`` (both start their trajectory at 0). ``--separate`` instead opens
+the two recordings side by side in the viewer's recording list, one shown at a time.
+
+The viewer is the ``rerun`` binary of the rerun-sdk install: native by default; ``--serve`` hosts the
+web viewer on 127.0.0.1 only and prints the URL to open in a browser; ``--print-command`` prints what
+would be launched (after writing the blueprint and overlay files) and exits, for scripts and tests.
+Generated files go to ``RUN_A/replay/`` (``--out`` to choose; a temporary folder when that is not
+writable).
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from gcs import dashboard
+from gcs.cli import app
+from gcs.errors import UserFacingError
+from gcs.rerun_log import web_viewer_url
+
+RRD_FILE = "flight.rrd"
+BLUEPRINT_FILE = "dashboard.rbl"
+APPLICATION_ID = "hodfc-gcs"
+
+
+class ReplayError(UserFacingError, ValueError):
+    """A run folder without a readable flight.rrd, or no viewer to open it with."""
+
+
+@dataclass(frozen=True)
+class ReplayRun:
+    """One saved flight: its folder, ``flight.rrd``, and what metrics.json/config.json say about it."""
+
+    path: Path
+    rrd: Path
+    controller: str
+    trajectory: str
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+
+def load_replay_run(path: Path) -> ReplayRun:
+    """Check ``path`` is a flight folder with a readable ``flight.rrd`` (raises :class:`ReplayError`)."""
+    import json
+
+    from rerun.chunk import RrdReader
+
+    path = Path(path)
+    if not path.is_dir():
+        raise ReplayError(f"{path} is not a folder: give a flight's recording folder (see `gcs runs`)")
+    rrd = path / RRD_FILE
+    if not rrd.is_file():
+        raise ReplayError(f"{path} has no {RRD_FILE}: not a flight recording, or one made without Rerun")
+    try:
+        if not RrdReader(rrd).recordings():
+            raise ReplayError(f"{rrd} holds no recording")
+    except ReplayError:
+        raise
+    except Exception as exc:  # rerun raises several types for damaged or foreign files
+        raise ReplayError(f"{rrd} cannot be read as a Rerun recording: {exc}") from None
+    meta: dict[str, Any] = {}
+    for name in ("metrics.json", "config.json"):
+        try:
+            meta = json.loads((path / name).read_text())
+            break
+        except (OSError, ValueError):
+            continue
+    controller = str(meta.get("controller", "?"))
+    traj = meta.get("trajectory", "?")
+    trajectory = str(traj.get("name", "?") if isinstance(traj, dict) else traj)
+    return ReplayRun(path, rrd, controller, trajectory)
+
+
+def viewer_executable() -> str:
+    """The ``rerun`` binary of the rerun-sdk install (:func:`gcs.rerun_log.viewer_executable`)."""
+    from gcs.rerun_log import viewer_executable as find
+
+    exe = find()
+    if exe is None:
+        raise ReplayError("the Rerun viewer is not installed (it comes with rerun-sdk: pip install rerun-sdk)")
+    return exe
+
+
+def run_tags(runs: Sequence[ReplayRun]) -> list[str]:
+    """One entity-path tag per run: ``a_hodfc``, ``b_pid``, ..."""
+    return [f"{chr(ord('a') + i)}_{dashboard.entity_part(r.controller.lower())}" for i, r in enumerate(runs)]
+
+
+def run_colors(runs: Sequence[ReplayRun]) -> list[dashboard.Rgb]:
+    """Each run's colour: its controller's, or an alternate one when an earlier run has that colour."""
+    used: list[dashboard.Rgb] = []
+    spare = list(dashboard.ALTERNATE_COLORS)
+    for r in runs:
+        c = dashboard.controller_color(r.controller)
+        if c in used:
+            c = spare.pop(0) if spare else c
+        used.append(c)
+    return used
+
+
+def overlay_path(entity: str, tag: str) -> str | None:
+    """Where an entity of one run goes in an overlay (``None``: dropped, the overlay has its own).
+
+    ``/world`` (view coordinates) stays; ``/world/X`` -> ``/world/<tag>/X``; ``/__properties`` is
+    dropped; anything else moves one level down: ``/channels/z/actual`` -> ``/channels/z/actual/<tag>``.
+    """
+    e = "/" + entity.strip("/")
+    if e.startswith("/__properties"):
+        return None
+    if e == "/world":
+        return e
+    if e.startswith("/world/"):
+        return f"/world/{tag}/{e[len('/world/'):]}"
+    return f"{e}/{tag}"
+
+
+def write_overlay(runs: Sequence[ReplayRun], out: Path, *, blueprint: Any) -> Path:
+    """Write one recording holding every run (see the module docstring) to ``out``; returns it."""
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from gcs.rerun_log import log_health_styles, log_styles
+
+    tags, colors = run_tags(runs), run_colors(runs)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id="overlay-" + "-vs-".join(r.name for r in runs))
+    try:
+        rec.set_sinks(rr.FileSink(str(tmp)))
+        rec.send_blueprint(blueprint)
+        rec.send_recording_name(" vs ".join(f"{r.controller} {r.trajectory} ({t[0].upper()})"
+                                            for r, t in zip(runs, tags, strict=True)))
+        for run, tag, color in zip(runs, tags, colors, strict=True):
+            label = f"{run.controller} {tag[0].upper()}"
+            sources: list[str] = []
+            chunks = []
+            for chunk in RrdReader(run.rrd).stream():
+                if run is not runs[0] and chunk.entity_path == "/world":
+                    continue
+                target = overlay_path(chunk.entity_path, tag)
+                if target is None:
+                    continue
+                chunks.append(chunk.with_entity_path(target))
+                bits = chunk.entity_path.strip("/").split("/")
+                if len(bits) == 3 and bits[0] == "health" and bits[1] not in sources:
+                    sources.append(bits[1])
+            rec.send_chunks(chunks)
+            # Static styles win over the runs' own (temporal) ones: names and colours per run.
+            log_styles(rec, run.controller, color, suffix=tag, label=label, channels=True)
+            for part in sources:
+                log_health_styles(rec, f"health/{part}", part, 0, suffix=tag, label=label, color=color)
+        rec.flush(timeout_sec=30.0)
+    except Exception as exc:
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise ReplayError(f"cannot write the overlay recording {out}: {exc}") from None
+    rec.disconnect()
+    os.replace(tmp, out)
+    return out
+
+
+def _sources(rrd: Path) -> list[str]:
+    from rerun.chunk import RrdReader
+
+    try:
+        return dashboard.sources_in([str(p) for p in RrdReader(rrd).store().schema().entity_paths()])
+    except Exception:  # a recording without a footer still replays, on the generic health view
+        return []
+
+
+def _writable_dir(preferred: Path) -> Path:
+    try:
+        preferred.mkdir(parents=True, exist_ok=True)
+        probe = preferred / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+        return preferred
+    except OSError:
+        return Path(tempfile.mkdtemp(prefix="gcs-replay-"))
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass(frozen=True)
+class ReplayPlan:
+    """What ``gcs replay`` launches: the viewer command, the files it opens, and (``--serve``) the URL."""
+
+    command: list[str]
+    files: list[Path]
+    url: str | None = None
+
+
+def plan_replay(paths: Sequence[Path], *, serve: bool = False, separate: bool = False, out: Path | None = None,
+                web_port: int | None = None, grpc_port: int | None = None) -> ReplayPlan:
+    """Check the runs, write the blueprint (and the overlay), and build the viewer command."""
+    if not 1 <= len(paths) <= 2:
+        raise ReplayError(f"give one or two flight folders, not {len(paths)}")
+    runs = [load_replay_run(p) for p in paths]
+    if len(runs) == 2 and runs[0].path.resolve() == runs[1].path.resolve():
+        raise ReplayError(f"{runs[0].path} is given twice: give two different flights to overlay")
+    exe = viewer_executable()
+    folder = _writable_dir(out if out is not None else runs[0].path / "replay")
+    sources: list[str] = []
+    for r in runs:
+        sources += [s for s in _sources(r.rrd) if s not in sources]
+    overlay = len(runs) == 2 and not separate
+    blueprint = dashboard.make_blueprint(sources, overlay=overlay)
+    rbl = folder / BLUEPRINT_FILE
+    try:
+        blueprint.save(APPLICATION_ID, str(rbl))
+    except Exception as exc:
+        raise ReplayError(f"cannot write the blueprint {rbl}: {exc}") from None
+    if overlay:
+        files = [write_overlay(runs, folder / f"overlay_{runs[0].name}_vs_{runs[1].name}.rrd", blueprint=blueprint)]
+    else:
+        files = [r.rrd for r in runs]
+    files.append(rbl)
+    if not serve:
+        return ReplayPlan([exe, *map(str, files)], files)
+    wp = web_port if web_port else _free_port()
+    gp = grpc_port if grpc_port else _free_port()
+    cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(wp), "--port", str(gp),
+           *map(str, files)]
+    return ReplayPlan(cmd, files, web_viewer_url(wp, gp))
+
+
+@app.command()
+def replay(
+    runs: Annotated[list[Path], typer.Argument(help="One flight folder, or two to overlay (e.g. HODFC vs PID).")],
+    serve: Annotated[bool, typer.Option("--serve", help="Host the web viewer on 127.0.0.1 and print its URL "
+                                                        "instead of opening the native viewer.")] = False,
+    separate: Annotated[bool, typer.Option("--separate", help="With two runs: open them as two recordings "
+                                                              "instead of overlaying them.")] = False,
+    web_port: Annotated[int | None, typer.Option("--web-port", min=1, max=65535,
+                                                 help="With --serve: the web viewer's HTTP port. (default: a free port)")] = None,
+    grpc_port: Annotated[int | None, typer.Option("--grpc-port", min=1, max=65535,
+                                                  help="With --serve: the data server's port. (default: a free port)")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Folder for the blueprint and overlay files. "
+                                                           "(default: RUN_A/replay)")] = None,
+    print_command: Annotated[bool, typer.Option("--print-command", help="Print the viewer command and exit "
+                                                                        "without launching it.")] = False,
+) -> None:
+    """Open saved flights in the Rerun viewer with the dashboard layout; two runs are overlaid."""
+    plan = plan_replay(runs, serve=serve, separate=separate, out=out, web_port=web_port, grpc_port=grpc_port)
+    if print_command:
+        typer.echo(shlex.join(plan.command))
+        if plan.url:
+            typer.echo(plan.url)
+        return
+    if plan.url:
+        typer.echo(f"serving {', '.join(str(f) for f in plan.files)}\nopen {plan.url} in a browser "
+                   "(Ctrl-C stops the server)")
+    proc = subprocess.Popen(plan.command, start_new_session=True)
+
+    def on_term(_signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        rc = proc.wait()
+    except KeyboardInterrupt:
+        rc = 0
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    if rc not in (0, -signal.SIGTERM):
+        raise ReplayError(f"the Rerun viewer exited with status {rc} (command: {shlex.join(plan.command)})")

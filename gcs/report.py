@@ -82,6 +82,16 @@ def load_run(path: Path) -> Run:
     return Run(path, meta, columns)
 
 
+def disturbance_marks(run: Run) -> list[tuple[float, str]]:
+    """``(t, text)`` of every disturbance the flight heard (the samples' ``disturbance`` column: the
+    description at the tick it was heard, empty elsewhere), in time order."""
+    col = run.columns.get("disturbance")
+    if col is None or "t" not in run.columns:
+        return []
+    t = run.columns["t"]
+    return [(float(t[i]), str(v)) for i, v in enumerate(col) if isinstance(v, str) and v]
+
+
 def recompute(run: Run) -> dict[str, dict[str, float | None]]:
     from gcs.flight_metrics import compute_metrics
 
@@ -121,7 +131,8 @@ def metrics_table(runs: Sequence[Run], results: Sequence[dict[str, dict[str, flo
 
 
 def plot_runs(runs: Sequence[Run], out_dir: Path) -> list[Path]:
-    """PNG figures: per channel reference vs actual, error and control output; the xy path."""
+    """PNG figures: per channel reference vs actual, error and control output; the xy path. The
+    disturbances each run heard are marked (dotted lines at their time; crosses on the path)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -142,9 +153,16 @@ def plot_runs(runs: Sequence[Run], out_dir: Path) -> list[Path]:
             err = c[ref] - c[act]
             if ch == "yaw":
                 err = (err + np.pi) % (2 * np.pi) - np.pi
-            axes[0].plot(t, c[act], lw=1.0, label=run.label)
+            line = axes[0].plot(t, c[act], lw=1.0, label=run.label)[0]
             axes[1].plot(t, err, lw=1.0, label=run.label)
             axes[2].plot(t, c[cmd], lw=1.0, label=run.label)
+            for j, (tm, text) in enumerate(disturbance_marks(run)):
+                for ax in axes:
+                    ax.axvline(tm, color=line.get_color(), ls=":", lw=1.0,
+                               label=f"disturbance ({run.meta.get('controller', '?')})" if ax is axes[0] and j == 0
+                               else None)
+                axes[0].annotate(text, (tm, 0.97), xycoords=("data", "axes fraction"), fontsize=7, rotation=90,
+                                 va="top", ha="right", color=line.get_color())
         axes[0].set_ylabel(f"{ch} [{unit}]")
         axes[1].set_ylabel(f"error [{unit}]")
         axes[2].set_ylabel(f"command [{unit}/s]")
@@ -162,7 +180,11 @@ def plot_runs(runs: Sequence[Run], out_dir: Path) -> list[Path]:
         c = run.columns
         if k == 0:
             ax.plot(c["x_ref"], c["y_ref"], "k--", lw=1.2, label="reference")
-        ax.plot(c["x"], c["y"], lw=1.0, label=run.label)
+        line = ax.plot(c["x"], c["y"], lw=1.0, label=run.label)[0]
+        for tm, _text in disturbance_marks(run):
+            i = int(np.searchsorted(c["t"], tm))
+            if i < len(c["t"]):
+                ax.plot(c["x"][i], c["y"][i], marker="x", ms=8, color=line.get_color())
     ax.set_xlabel("x east [m]")
     ax.set_ylabel("y north [m]")
     ax.set_aspect("equal", adjustable="datalim")
@@ -192,6 +214,10 @@ def report(
         if run.meta.get("incomplete"):
             console.print(f"[yellow]note:[/] {run.path} has no metrics.json (the flight did not finish); "
                           "metrics are from the samples that were saved")
+    for run in loaded:
+        for tm, text in disturbance_marks(run):
+            console.print(f"disturbance at t = {tm:.3f} s in {run.path.name}: {text}", soft_wrap=True, markup=False,
+                          highlight=False)
     if json_out is not None:
         json_out.write_text(json.dumps({str(r.path): res for r, res in zip(loaded, results, strict=True)}, indent=2))
     if not no_plots:

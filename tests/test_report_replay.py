@@ -34,7 +34,8 @@ DT = 1.0 / RATE_HZ
 ENV = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1"}
 
 
-def make_flight(folder: Path, controller: str, lag_s: float, *, n_track: int = 600) -> Path:
+def make_flight(folder: Path, controller: str, lag_s: float, *, n_track: int = 600,
+                disturb_tick: int | None = None) -> Path:
     """A flight folder as `gcs fly` writes it: 60 take-off ticks, ``n_track`` tracking ticks of a
     circle followed ``lag_s`` late, 60 landing ticks; samples, metrics, events and flight.rrd."""
     traj = make_trajectory("circle")
@@ -58,7 +59,8 @@ def make_flight(folder: Path, controller: str, lag_s: float, *, n_track: int = 6
         rec.log_tick({"t": t, "stamp": t, "x": p[0], "y": p[1], "z": p[2], "yaw": yaw,
                       "x_ref": ref.pos_enu_m[0], "y_ref": ref.pos_enu_m[1], "z_ref": ref.pos_enu_m[2],
                       "yaw_ref": ref.yaw_rad, "u_x": u["x"], "u_y": u["y"], "u_z": 0.0, "u_yaw": 0.0,
-                      "phase": phase, "latency_ms": 0.5})
+                      "phase": phase, "latency_ms": 0.5,
+                      **({"disturbance": "impulse z -0.4 [cli]"} if k == disturb_tick else {})})
         log.log_tick(t, pose, ref, u)
         log.log_loop(t, 0.5, 0)
     rec.close()
@@ -84,7 +86,8 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("recordings")
     return {"hodfc": make_flight(root / "20260101T000000Z_hodfc_circle", "hodfc", 0.1),
             "pid": make_flight(root / "20260101T000100Z_pid_circle", "pid", 0.4),
-            "hodfc2": make_flight(root / "20260101T000200Z_hodfc_circle", "hodfc", 0.2, n_track=300)}
+            "hodfc2": make_flight(root / "20260101T000200Z_hodfc_circle", "hodfc", 0.2, n_track=300,
+                                  disturb_tick=60 + 240)}
 
 
 # --- report -----------------------------------------------------------------------------------------
@@ -115,6 +118,18 @@ def test_report_two_runs_prints_the_ratio(runs: dict[str, Path], tmp_path: Path)
     ratio = res[str(runs["pid"])]["xy"]["mae"] / res[str(runs["hodfc"])]["xy"]["mae"]
     assert ratio > 2.0  # the late PID follower is worse
     assert "ratio pid/hodfc" in proc.stdout and f"{ratio:.4g}" in proc.stdout
+
+
+def test_report_marks_the_disturbances(runs: dict[str, Path], tmp_path: Path) -> None:
+    from gcs.report import disturbance_marks, load_run
+
+    run = load_run(runs["hodfc2"])
+    assert disturbance_marks(run) == [(pytest.approx(2.0), "impulse z -0.4 [cli]")]
+    assert disturbance_marks(load_run(runs["hodfc"])) == []
+    proc = gcs("report", str(runs["hodfc"]), str(runs["hodfc2"]), "--plots", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    assert f"disturbance at t = 2.000 s in {runs['hodfc2'].name}: impulse z -0.4 [cli]" in proc.stdout
+    assert (tmp_path / "z.png").stat().st_size > 10_000
 
 
 def test_runs_lists_the_recordings(runs: dict[str, Path]) -> None:

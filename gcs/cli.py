@@ -6,6 +6,7 @@ import sys
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from gcs import __version__
 from gcs.errors import UserFacingError
@@ -41,7 +42,7 @@ def main() -> None:
     try:
         app(standalone_mode=False)
     except UserFacingError as exc:
-        err.print(f"[bold red]error:[/] {exc}")
+        err.print(f"[bold red]error:[/] {escape(str(exc))}")
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt):
         err.print("aborted")

@@ -269,7 +269,6 @@ def _fly(holder: dict[str, Any], *, controller: Controller | None, traj: str | N
         expected = Flavour(plant_cfg["autopilot"])
         child = SimChild(plant_cfg)
         meta["sim"] = {k: plant_cfg.get(k) for k in ("autopilot", "airframe", "seed", "lockstep")}
-    Path(record_dir).mkdir(parents=True, exist_ok=True)
 
     live: Live | None = None
 
@@ -294,6 +293,8 @@ def _fly(holder: dict[str, Any], *, controller: Controller | None, traj: str | N
                   f"recording to {record_dir}")
 
     holder["flight"] = flight
+    # Created only once the plan is accepted; the plant writes truth.csv into it from its first step.
+    Path(record_dir).mkdir(parents=True, exist_ok=True)
 
     def start_plant() -> None:
         if child is not None:

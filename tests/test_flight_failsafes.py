@@ -196,7 +196,7 @@ def test_lockstep_watchdog_when_the_plant_stops_ticking(tmp_path: Path, flying: 
         except ProcessLookupError:
             pass
     assert code == 3, f.stderr
-    assert "the lockstep clock stopped: from the plant on sim/drone1/clock for 5 s of wall time" in f.stderr
+    assert "the lockstep clock stopped: no tick from the plant on sim/drone1/clock for 5 s of wall time" in f.stderr
     assert time.monotonic() - started < 60.0
     # The ground station stopped its plant on the way out (SIGTERM, then SIGKILL for a frozen one).
     wait_for(lambda: not Path(f"/proc/{plant}").exists() or "Z" in Path(f"/proc/{plant}/stat").read_text().split()[2],

@@ -6,8 +6,8 @@ thread-safe queue; the loop takes them off, stamps them with the flight clock an
 tick runs. Three clocks (``loop.mode``):
 
 * ``lockstep`` — the SITL plant is the clock master (docs/PROTOCOL.md, Lockstep): the flight clock
-  is the sim time of the last tick on ``sim/<vehicle>/clock``; a mocap sample's arrival time is the
-  sim time of the last tick received before it. On tick ``k`` the loop drains MAVLink until it has
+  is the sim time of the last tick on ``sim/<vehicle>/clock``; a mocap sample published for step
+  ``k`` (before tick ``k``) counts as arriving at ``t_k``. On tick ``k`` the loop drains MAVLink until it has
   received the plant's ``mavlink_tx_count`` messages (0.5 s wall deadline, then a counted
   ``lockstep_sync_miss``), runs once, and sends exactly one setpoint with
   ``time_boot_ms = round(t_k * 1000)`` — zero velocity when it is not controlling — after any
@@ -317,7 +317,7 @@ class Flight:
         # lockstep state
         self._last_step: int | None = None
         self._sim_t: float | None = None
-        self._early_samples: list[tuple[int, bytes, float]] = []
+        self._step_samples: list[tuple[int, bytes, float]] = []  # poses waiting for their tick
         self._rx_offset = 0
         self._sync_misses = 0
         self._first_sim_t: float | None = None
@@ -516,13 +516,14 @@ class Flight:
             self._check_watchdogs(mono)
             return None
         if item[0] == "pose":
+            # Published for the coming step: it counts as arriving at that step's time (PROTOCOL 2).
             _, idx, payload, arrived = item
-            if self._sim_t is None:
-                self._early_samples.append((idx, payload, arrived))
-            else:
-                self._absorb_sample(idx, payload, self._sim_t, arrived)
+            self._step_samples.append((idx, payload, arrived))
             return None
         _, tick, arrived = item
+        samples, self._step_samples = self._step_samples, []
+        for idx, payload, at in samples:
+            self._absorb_sample(idx, payload, tick.sim_time_s, at)
         if self._last_step is not None and tick.step == self._last_step:
             self._count("lockstep_repeated_tick")
             self._resend_last_setpoint()
@@ -538,9 +539,6 @@ class Flight:
         self._sim_t = tick.sim_time_s
         if self._first_sim_t is None:
             self._first_sim_t = tick.sim_time_s
-            for idx, payload, at in self._early_samples:
-                self._absorb_sample(idx, payload, tick.sim_time_s, at)
-            self._early_samples.clear()
         self._tick_info = tick
         return float(tick.sim_time_s)
 

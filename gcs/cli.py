@@ -40,7 +40,7 @@ def main() -> None:
     _register()
     err = Console(stderr=True)
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)
     except UserFacingError as exc:
         err.print(f"[bold red]error:[/] {escape(str(exc))}")
         sys.exit(exc.exit_code)
@@ -56,3 +56,6 @@ def main() -> None:
             exc.show()
             sys.exit(exc.exit_code)
         raise
+    # Non-standalone click returns a command's exit code (e.g. 130 for Ctrl-C) instead of exiting.
+    if isinstance(rc, int) and rc != 0:
+        sys.exit(rc)

@@ -49,12 +49,13 @@ def main() -> None:
         sys.exit(130)
     except SystemExit:
         raise
-    except Exception as exc:  # click's usage errors arrive here in non-standalone mode
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
+    except Exception as exc:
+        # Usage errors (unknown option, bad value) arrive here in non-standalone mode. typer 0.29
+        # vendors click privately, so recognise them by their interface rather than their class.
+        show, code = getattr(exc, "show", None), getattr(exc, "exit_code", None)
+        if callable(show) and isinstance(code, int):
+            show()
+            sys.exit(code)
         raise
     # Non-standalone click returns a command's exit code (e.g. 130 for Ctrl-C) instead of exiting.
     if isinstance(rc, int) and rc != 0:

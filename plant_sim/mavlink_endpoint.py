@@ -171,6 +171,27 @@ def parse_setpoint(
     )
 
 
+def _bind_loopback_udpout(conn: Any) -> None:
+    """Bind a ``udpout:`` socket whose destination is on loopback to 127.0.0.1 (ephemeral port).
+
+    pymavlink leaves a udpout socket unbound, so the kernel binds it to 0.0.0.0 at the first
+    send and the plant would take MAVLink (commands, setpoints) from every interface. Sending
+    to a loopback address needs no other interface, so bind to loopback before that happens.
+    """
+    import ipaddress
+    import socket
+
+    dest = getattr(conn, "destination_addr", None)
+    if not isinstance(conn, mavutil.mavudp) or conn.udp_server or dest is None:
+        return
+    try:
+        loopback = ipaddress.ip_address(socket.gethostbyname(dest[0])).is_loopback
+    except (OSError, ValueError):
+        return
+    if loopback:
+        conn.port.bind(("127.0.0.1", 0))
+
+
 class MavlinkEndpoint:
     """One MAVLink link to the ground station, speaking for system 1, component 1.
 
@@ -213,6 +234,7 @@ class MavlinkEndpoint:
         except (OSError, ValueError) as exc:
             raise MavlinkEndpointError(f"cannot open MAVLink connection {self.connection!r}: {exc}") from exc
         conn.mav.robust_parsing = True
+        _bind_loopback_udpout(conn)
         if self.signing_key is not None:
             # No allow_unsigned_callback: every unsigned or badly signed message is rejected.
             conn.setup_signing(self.signing_key, sign_outgoing=True)

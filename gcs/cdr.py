@@ -127,6 +127,12 @@ def decode_pose_stamped(payload: bytes | bytearray | memoryview) -> PoseStamped:
         raise PoseDecodeError(DecodeReason.TRUNCATED, f"{len(buf)} bytes, a PoseStamped with this frame_id needs {need + 4}")
     if len(body) > need + _MAX_TRAILING_PAD:
         raise PoseDecodeError(DecodeReason.OVERSIZED, f"{len(buf)} bytes, a PoseStamped with this frame_id has {need + 4}")
+    if any(body[need:]):
+        # End padding is zeros. Non-zero bytes there are data of a longer message: a
+        # TransformStamped with a short child_frame_id is exactly 8 bytes longer and would
+        # otherwise decode as a "pose" (its translation shifted into the position).
+        raise PoseDecodeError(DecodeReason.OVERSIZED, f"{len(buf)} bytes, of which the last {len(body) - need} "
+                              "are not zero padding (another message type, e.g. TransformStamped?)")
     raw = bytes(body[12:str_end])
     if raw[-1:] != b"\x00":
         raise PoseDecodeError(DecodeReason.BAD_STRING, "frame_id is not NUL-terminated")

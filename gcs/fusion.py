@@ -15,13 +15,16 @@ fails rejects the sample and counts it under its :class:`RejectReason`:
    step pass; a sustained flood above ``max_rate_hz`` is dropped before decoding);
 2. ``truncated`` / ``oversized`` / ``bad_encapsulation`` / ``bad_string`` - the CDR
    decoder (:mod:`gcs.cdr`);
-3. ``nonfinite`` - NaN or inf anywhere, or a coordinate beyond
+3. ``frame_changed`` - the header's ``frame_id`` differs from the one of the source's first
+   accepted sample (the source switched frames, or another publisher shares its key); such a
+   sample never re-anchors the source;
+4. ``nonfinite`` - NaN or inf anywhere, or a coordinate beyond
    :data:`MAX_ABS_POS_M` (no lab is that large; it keeps the arithmetic finite);
-4. ``bad_quaternion`` - norm zero or off 1 by more than ``quat_norm_tol``
+5. ``bad_quaternion`` - norm zero or off 1 by more than ``quat_norm_tol``
    (smaller deviations are normalised);
-5. ``duplicate`` (the stamp equals the last accepted one) / ``out_of_order``
+6. ``duplicate`` (the stamp equals the last accepted one) / ``out_of_order``
    (the stamp is older);
-6. ``jump`` - the position differs from the one predicted from the last accepted
+7. ``jump`` - the position differs from the one predicted from the last accepted
    sample (last position + estimated velocity x stamp spacing) by more than
    ``max_jump_m * max(1, dt / 0.1 s)``, or the yaw likewise by more than
    ``max_yaw_jump_rad * max(1, dt / 0.1 s)``: the limits are per 100 ms of stamp
@@ -95,6 +98,7 @@ class RejectReason(enum.StrEnum):
     OVERSIZED = "oversized"
     BAD_ENCAPSULATION = "bad_encapsulation"
     BAD_STRING = "bad_string"
+    FRAME_CHANGED = "frame_changed"
     NONFINITE = "nonfinite"
     BAD_QUATERNION = "bad_quaternion"
     OUT_OF_ORDER = "out_of_order"
@@ -173,6 +177,7 @@ class _Source:
     offset: Vec
     weight: float
     aligned: bool  # no offset and no yaw offset: skip the alignment
+    frame_id: str | None = None  # header.frame_id of the first accepted sample
     vel: Vec = field(default_factory=lambda: np.zeros(3))  # ENU m/s, from the history
     yaw_rate: float = 0.0  # rad/s
     last: _Sample | None = None
@@ -258,6 +263,8 @@ class Fusion:
             msg = cdr.decode_pose_stamped(payload)
         except cdr.PoseDecodeError as exc:
             return _FROM_DECODE[exc.reason]
+        if src.frame_id is not None and msg.frame_id != src.frame_id:
+            return RejectReason.FRAME_CHANGED
         # Scalar checks in plain floats: numpy's per-call overhead dominates at this size.
         px, py, pz = msg.position
         qx, qy, qz, qw = msg.orientation_xyzw
@@ -290,6 +297,7 @@ class Fusion:
 
         last = src.last
         if last is None:
+            src.frame_id = msg.frame_id
             self._accept(src, sample)
             return None
         if sample.stamp_ns == last.stamp_ns:

@@ -114,6 +114,7 @@ def test_every_rejection_reason_is_returned_and_counted() -> None:
     assert add(good + b"\x00" * 16) is RejectReason.OVERSIZED
     assert add(b"\x00\x02\x00\x00" + good[4:]) is RejectReason.BAD_ENCAPSULATION
     assert add(good[:12] + b"\x00\x00\x00\x00" + good[16:]) is RejectReason.BAD_STRING
+    assert add(encode_pose_stamped(1.01, (0.0, 0.0, 1.0), IDENT, "map")) is RejectReason.FRAME_CHANGED
     assert add(payload(1.01, (math.nan, 0, 1))) is RejectReason.NONFINITE
     assert add(payload(1.01, (0, 0, 1), (0, 0, math.inf, 1))) is RejectReason.NONFINITE
     assert add(payload(1.01, (2e4, 0, 1))) is RejectReason.NONFINITE
@@ -131,7 +132,7 @@ def test_every_rejection_reason_is_returned_and_counted() -> None:
     (h,) = f.health(t)
     assert h.accepted == 2
     assert h.rejected == {
-        "truncated": 1, "oversized": 1, "bad_encapsulation": 1, "bad_string": 1, "nonfinite": 3,
+        "truncated": 1, "oversized": 1, "bad_encapsulation": 1, "bad_string": 1, "frame_changed": 1, "nonfinite": 3,
         "bad_quaternion": 3, "duplicate": 1, "out_of_order": 1, "jump": 2,
     }
     assert {r.value for r in RejectReason} == set(h.rejected) | {"rate"}

@@ -66,6 +66,10 @@ class SourceConfig(_Model):
     noise_pos_m: float = Field(0.0003, ge=0.0, le=1.0, description="Position white noise std dev per axis, m.")
     noise_att_rad: float = Field(0.002, ge=0.0, le=0.5, description="Attitude noise std dev per axis, rad.")
     latency_s: float = Field(0.004, ge=0.0, le=1.0, description="Delay from exposure to delivery, s.")
+    latency_growth_s_per_s: float = Field(
+        0.0, ge=0.0, le=0.5,
+        description="Fault injection: the delay grows by this much per sim second (latency_s + growth * t), s/s.",
+    )
     clock_offset_s: float = Field(
         0.0, ge=0.0, le=2.0e9, description="Mocap clock = sim time + this, s (header.stamp)."
     )

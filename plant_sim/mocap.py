@@ -5,10 +5,14 @@ what :meth:`MocapEmulator.deliveries` returns. Per source (``SourceConfig``):
 
 * samples are exposed at ``s_n = n / rate_hz - latency_s`` and delivered at
   ``d_n = n / rate_hz`` (so a source at the I/O rate delivers exactly on the steps
-  and the ground station measures exactly ``latency_s``); the pose at ``s_n`` is
+  and the ground station measures exactly ``latency_s``; with ``latency_growth_s_per_s`` > 0,
+  a fault injection, the delay is ``latency_s + latency_growth_s_per_s * d_n``, at most
+  :data:`MAX_GROWN_LATENCY_S`); the pose at ``s_n`` is
   interpolated between the two I/O steps around it (linear position, normalised
   linear quaternion interpolation);
-* ``header.stamp = s_n + clock_offset_s`` (the mocap system's own clock);
+* ``header.stamp = s_n + clock_offset_s`` (the mocap system's own clock), plus the wall time a
+  real-time plant lost when it fell far behind and restarted its schedule
+  (:meth:`MocapEmulator.add_clock_slip`): a camera system's clock does not stop when the plant does;
 * white Gaussian noise: ``noise_pos_m`` per axis on position, ``noise_att_rad`` per
   axis as a small body-frame rotation on the attitude; plus a constant ``bias_enu_m``;
 * no sample in any ``dropouts`` window, nor during random occlusion bursts (Poisson
@@ -34,6 +38,15 @@ from gcs.frames import enu_to_source
 from plant_sim.config import SourceConfig
 
 _EPS_S = 1e-9
+#: A growing latency (``latency_growth_s_per_s``) stops growing here, s (bounds the pose history).
+MAX_GROWN_LATENCY_S = 2.0
+
+
+def _delay_s(cfg: SourceConfig, d_s: float) -> float:
+    """Delivery delay of the sample delivered at sim time ``d_s``, s."""
+    if cfg.latency_growth_s_per_s <= 0.0:
+        return cfg.latency_s
+    return min(cfg.latency_s + cfg.latency_growth_s_per_s * d_s, max(cfg.latency_s, MAX_GROWN_LATENCY_S))
 
 
 Vec3 = tuple[float, float, float]
@@ -85,10 +98,12 @@ class MocapSource:
     noise_rng: np.random.Generator
     occlusion_rng: np.random.Generator
     stats: SourceStats = field(default_factory=SourceStats)
+    clock_slip_s: float = 0.0  # wall time the plant lost; the mocap clock kept running
 
     def __post_init__(self) -> None:
         # First sample whose exposure is not before t = 0.
-        self._n = max(0, math.ceil(self.cfg.latency_s * self.cfg.rate_hz - _EPS_S))
+        self._n = max(0, math.ceil(self.cfg.latency_s * self.cfg.rate_hz / (1.0 - self.cfg.latency_growth_s_per_s)
+                                   - _EPS_S))
         self._occl_start = math.inf
         self._occl_end = -math.inf
         if self.cfg.occlusion_rate_hz > 0.0:
@@ -118,7 +133,7 @@ class MocapSource:
         sp, sa = cfg.noise_pos_m, cfg.noise_att_rad
         while self._n / cfg.rate_hz <= t_s + _EPS_S:
             d = self._n / cfg.rate_hz
-            s = d - cfg.latency_s
+            s = d - _delay_s(cfg, d)
             self._n += 1
             if self._dropped(s):
                 self.stats.dropped_dropout += 1
@@ -133,7 +148,7 @@ class MocapSource:
                 q = _normalised(_quat_mul(q, _rotvec_quat(sa * n[3], sa * n[4], sa * n[5])))
             p_src, q_src = enu_to_source(pos, q, cfg.frame)
             payload = encode_pose_stamped(
-                s + cfg.clock_offset_s,
+                s + cfg.clock_offset_s + self.clock_slip_s,
                 (float(p_src[0]), float(p_src[1]), float(p_src[2])),
                 (float(q_src[0]), float(q_src[1]), float(q_src[2]), float(q_src[3])),
                 cfg.frame_id,
@@ -192,12 +207,18 @@ class MocapEmulator:
             self.sources.append(
                 MocapSource(cfg, cfg.resolved_key(vehicle), np.random.default_rng(noise_ss), np.random.default_rng(occl_ss))
             )
-        keep = max((c.latency_s for c in sources), default=0.0) + 2.0 * io_period_s
+        keep = max((_delay_s(c, math.inf) for c in sources), default=0.0) + 2.0 * io_period_s
         self._history = _History(keep)
 
     def record(self, t_s: float, pos_enu_m: np.ndarray, quat_enu_xyzw: np.ndarray) -> None:
         """The true pose (ENU m, quaternion x, y, z, w) at sim time ``t_s``; times must increase."""
         self._history.push(t_s, pos_enu_m, quat_enu_xyzw)
+
+    def add_clock_slip(self, lost_s: float) -> None:
+        """A real-time plant skipped ``lost_s`` of wall time (it fell behind and restarted its
+        schedule): the mocap clock, which runs on wall time, is that much further ahead of sim time."""
+        for src in self.sources:
+            src.clock_slip_s += lost_s
 
     def deliveries(self, t_s: float) -> list[tuple[str, bytes]]:
         """(key, payload) of every sample due by sim time ``t_s``, in delivery-time order."""

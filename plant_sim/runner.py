@@ -385,6 +385,7 @@ class Plant:
             self.stats.overruns += 1
             if now - due > _RESYNC_AFTER_STEPS * self.dt_s:
                 wall0 = now - k * self.dt_s  # far behind: restart the schedule rather than burst
+                self.mocap.add_clock_slip(now - due)  # the mocap clock runs on wall time
             self._service(k * self.dt_s, None)
             return wall0
         self._service(k * self.dt_s, due)

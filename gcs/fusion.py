@@ -24,7 +24,11 @@ fails rejects the sample and counts it under its :class:`RejectReason`:
    (smaller deviations are normalised);
 6. ``duplicate`` (the stamp equals the last accepted one) / ``out_of_order``
    (the stamp is older);
-7. ``jump`` - the position differs from the one predicted from the last accepted
+7. ``late`` - the sample's delay (arrival time minus stamp) exceeds the smallest delay this source
+   has shown by more than :data:`MAX_LATENCY_GROWTH_S`: its latency is growing (a congested
+   network, an overloaded mocap PC) and its poses describe the past. Both clocks may be
+   offset by any amount; only the growth of their difference counts (a re-anchor starts over);
+8. ``jump`` - the position differs from the one predicted from the last accepted
    sample (last position + estimated velocity x stamp spacing) by more than
    ``max_jump_m * max(1, dt / 0.1 s)``, or the yaw likewise by more than
    ``max_yaw_jump_rad * max(1, dt / 0.1 s)``: the limits are per 100 ms of stamp
@@ -87,6 +91,8 @@ MAX_VELOCITY_BASELINE_S = 0.5
 # older (stamp time): over one 120 Hz frame, 1 mm of mocap noise would read as 0.17 m/s.
 VELOCITY_BASELINE_S = 0.05
 _HISTORY = 128
+# A sample delayed by more than this beyond the smallest delay its source has shown is 'late', s.
+MAX_LATENCY_GROWTH_S = 0.1
 # EWMA weight of a new inter-arrival interval in the rate estimate.
 RATE_EWMA_ALPHA = 0.1
 
@@ -100,6 +106,7 @@ class RejectReason(enum.StrEnum):
     BAD_STRING = "bad_string"
     FRAME_CHANGED = "frame_changed"
     NONFINITE = "nonfinite"
+    LATE = "late"
     BAD_QUATERNION = "bad_quaternion"
     OUT_OF_ORDER = "out_of_order"
     DUPLICATE = "duplicate"
@@ -178,6 +185,7 @@ class _Source:
     weight: float
     aligned: bool  # no offset and no yaw offset: skip the alignment
     frame_id: str | None = None  # header.frame_id of the first accepted sample
+    min_delay_s: float = math.inf  # smallest arrival - stamp of an accepted sample (clock offset + latency)
     vel: Vec = field(default_factory=lambda: np.zeros(3))  # ENU m/s, from the history
     yaw_rate: float = 0.0  # rad/s
     last: _Sample | None = None
@@ -304,6 +312,8 @@ class Fusion:
             return RejectReason.DUPLICATE
         if sample.stamp_ns < last.stamp_ns:
             reason: RejectReason | None = RejectReason.OUT_OF_ORDER
+        elif arrival_s - sample.stamp_s - src.min_delay_s > MAX_LATENCY_GROWTH_S:
+            return RejectReason.LATE  # not a re-anchor candidate: a clock reset shows as out of order
         else:
             reason = self._jump(last, (src.vel, src.yaw_rate), sample)
         if reason is None:
@@ -349,6 +359,7 @@ class Fusion:
             return False
         consistent = list(cands)
         cands.clear()
+        src.min_delay_s = math.inf  # a mocap clock reset moves the clock offset
         src.history.clear()
         src.history.extend(consistent[:-1])
         src.last = consistent[-2] if len(consistent) >= 2 else None
@@ -362,6 +373,7 @@ class Fusion:
             src.ewma_dt = interval if src.ewma_dt is None else (
                 (1.0 - RATE_EWMA_ALPHA) * src.ewma_dt + RATE_EWMA_ALPHA * interval)
         src.last = s
+        src.min_delay_s = min(src.min_delay_s, s.arrival_s - s.stamp_s)
         src.history.append(s)
         src.vel, src.yaw_rate = _velocity(src.history)
         src.candidates.clear()

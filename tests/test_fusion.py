@@ -106,7 +106,7 @@ def test_every_rejection_reason_is_returned_and_counted() -> None:
 
     def add(data: bytes, stamp_step: bool = True) -> RejectReason | None:
         nonlocal t
-        t += 0.01
+        t += 0.001  # arrivals keep pace with the stamps (the delay must not grow: 'late')
         return f.add_sample(0, t, data)
 
     assert add(good) is None
@@ -124,6 +124,9 @@ def test_every_rejection_reason_is_returned_and_counted() -> None:
     assert add(payload(1.0, (0, 0, 1))) is RejectReason.DUPLICATE
     assert add(payload(0.99, (0, 0, 1))) is RejectReason.OUT_OF_ORDER
     assert add(payload(1.01, (1.0, 0, 1))) is RejectReason.JUMP
+    t += 0.2  # arrives 0.2 s later than its stamp says, while the source's delay was 0.01 s
+    assert add(payload(1.015, (0, 0, 1))) is RejectReason.LATE
+    t -= 0.2
     assert add(payload(1.02, (0, 0, 1), frames.euler_to_quat(0, 0, 1.0))) is RejectReason.JUMP  # yaw jump
     # a small norm error is normalised, not rejected
     assert add(payload(1.03, (0, 0, 1), (0, 0, 0, 1.02))) is None
@@ -133,7 +136,7 @@ def test_every_rejection_reason_is_returned_and_counted() -> None:
     assert h.accepted == 2
     assert h.rejected == {
         "truncated": 1, "oversized": 1, "bad_encapsulation": 1, "bad_string": 1, "frame_changed": 1, "nonfinite": 3,
-        "bad_quaternion": 3, "duplicate": 1, "out_of_order": 1, "jump": 2,
+        "bad_quaternion": 3, "duplicate": 1, "out_of_order": 1, "jump": 2, "late": 1,
     }
     assert {r.value for r in RejectReason} == set(h.rejected) | {"rate"}
 

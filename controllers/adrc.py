@@ -31,6 +31,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from controllers import params as P
 from controllers.discretise import FohDiscretiser
@@ -97,6 +98,11 @@ class ADRC(ChannelLaw):
             "a_ref": self._hod_ref.a,
             **self._base_params(),
         }
+
+    def eso_matrices(self, dt_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(Ad, Bd0, Bd1) of the observer for one step of ``dt_s`` s (shared, read-only), inputs
+        ``[u, y]``: ``z_{k+1} = Ad z_k + Bd0 [u, y_k] + Bd1 [u, y_{k+1}]`` (``controllers.batch``)."""
+        return self._eso.matrices(P.time_step(dt_s))
 
     @property
     def diagnostics(self) -> dict[str, float]:

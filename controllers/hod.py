@@ -135,6 +135,12 @@ class HOD:
         """How many step lengths the discretisation cache holds."""
         return self._disc.cached_steps
 
+    def step_matrices(self, dt_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(Ad, Bd0, Bd1) of one step of ``dt_s`` s in the scaled coordinates (shared, read-only):
+        ``x~_{k+1} = Ad x~_k + Bd0 z_k + Bd1 z_{k+1}``. For code that steps many HODs at once
+        (``controllers.batch``) and must take exactly the steps this HOD takes."""
+        return self._disc.matrices(P.time_step(dt_s))
+
     def reset(self, z0: float) -> None:
         """Restart at rest on ``z0``: x = [z0, 0, ..., 0], t = 0."""
         z = P.finite_input("hod.reset z0", z0)

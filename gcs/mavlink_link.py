@@ -111,6 +111,8 @@ class MavlinkLink:
         self.counters: dict[str, int] = {}
         self._rx_by_sysid: dict[int, int] = {}
         self._conn: Any = None
+        self._udp = False
+        self._datagram_open = False
         self._next_heartbeat_s: float | None = None
 
     # --- lifecycle -------------------------------------------------------------------------------
@@ -127,6 +129,8 @@ class MavlinkLink:
             allow = (lambda _mav_obj, _msg_id: True) if self.accept_unsigned else None
             conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=allow)
         self._conn = conn
+        self._udp = isinstance(conn, mavutil.mavudp)
+        self._datagram_open = False
         return self
 
     def close(self) -> None:
@@ -171,12 +175,14 @@ class MavlinkLink:
         events: list[VehicleEvent] = []
         for _ in range(max_messages):
             try:
-                msg = conn.recv_msg()
+                msg, more = self._recv_udp(conn) if self._udp else (conn.recv_msg(), False)
             except (OSError, ValueError) as exc:  # a closed socket, or pymavlink giving up on bytes
                 self._count("rx_errors")
                 del exc
                 break
             if msg is None:
+                if more:  # a datagram without a whole frame: read on
+                    continue
                 break
             ev = self._absorb(msg)
             if ev is not None:
@@ -218,6 +224,32 @@ class MavlinkLink:
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
             return StatusText(int(msg.severity), text.rstrip("\x00"))
         return None
+
+    def _recv_udp(self, conn: Any) -> tuple[Any, bool]:
+        """One message over UDP: ``(message or None, whether a datagram was read)``.
+
+        Every datagram holds whole MAVLink frames, so it is parsed to its end before the next is
+        read, and bytes left that do not complete a frame (garbage, or a forged header such as
+        ``fd ff`` claiming a 255-byte payload) are dropped (counted ``rx_partial_frames_dropped``).
+        pymavlink's stream parser kept them and let them swallow the datagrams that followed:
+        one 22-byte datagram hid every heartbeat of the vehicle for as long as it was repeated."""
+        parser = conn.mav
+        if self._datagram_open:
+            msg = parser.parse_char(b"")  # another frame of the datagram read last
+            if msg is not None:
+                conn.post_message(msg)
+                return msg, True
+            self._datagram_open = False
+            if parser.buf_len():
+                parser.buf = bytearray()
+                parser.buf_index = 0
+                parser.expected_length = _mav.HEADER_LEN_V1 + 2
+                self._count("rx_partial_frames_dropped")
+        before = parser.total_bytes_received
+        msg = conn.recv_msg()
+        read = parser.total_bytes_received != before
+        self._datagram_open = read
+        return msg, read
 
     @staticmethod
     def _is_autopilot(msg: Any, src_comp: int) -> bool:

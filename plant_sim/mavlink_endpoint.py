@@ -217,6 +217,7 @@ class MavlinkEndpoint:
         self.tx_count = 0
         self.stats = EndpointStats()
         self._conn: Any = None
+        self._datagram_open = False
         self._streams = {mid: _Stream(iv) for mid, iv in DEFAULT_INTERVALS_S.items()}
         self.last_odometry: Any = None
 
@@ -327,6 +328,35 @@ class MavlinkEndpoint:
             return False
         return target_component is None or target_component in (0, self.component_id)
 
+    def _recv(self) -> Any:
+        """The next message; ``"handled"`` when a datagram held no whole frame (more may wait).
+
+        Over UDP a datagram holds whole frames: it is parsed to its end before the next is read,
+        and bytes left that do not complete a frame are dropped (counted ``partial_frames_dropped``),
+        so garbage or a forged header cannot swallow the datagrams that follow (pymavlink's stream
+        parser would keep them)."""
+        conn = self._conn
+        if not isinstance(conn, mavutil.mavudp):
+            return conn.recv_msg()
+        parser = conn.mav
+        if self._datagram_open:
+            msg = parser.parse_char(b"")
+            if msg is not None:
+                conn.post_message(msg)
+                return msg
+            self._datagram_open = False
+            if parser.buf_len():
+                parser.buf = bytearray()
+                parser.buf_index = 0
+                parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+                self.stats.inc("partial_frames_dropped")
+        before = parser.total_bytes_received
+        msg = conn.recv_msg()
+        self._datagram_open = parser.total_bytes_received != before
+        if msg is None and self._datagram_open:
+            return "handled"
+        return msg
+
     def poll(self, t_s: float) -> PollResult:
         """Handle at most one incoming message at sim time ``t_s``.
 
@@ -334,9 +364,11 @@ class MavlinkEndpoint:
         SET_POSITION_TARGET_LOCAL_NED addressed to us (the caller decides whether to
         apply it), else ``"handled"`` (commands are acknowledged here, at once).
         """
-        msg = self._conn.recv_msg()
+        msg = self._recv()
         if msg is None:
             return None
+        if msg == "handled":
+            return "handled"
         kind = msg.get_type()
         st = self.stats
         if kind == "BAD_DATA":

@@ -1,0 +1,84 @@
+"""Benchmark 3: timer jitter of the fixed-rate loop mode at 120 Hz, idle and with the other core loaded.
+
+The loop is ``gcs fly``'s own timer mode: ``gcs.flight.Flight._wait_timer`` (``next += period``
+on ``time.monotonic``, waiting on the flight's input queue with a timeout, skipping ahead when
+more than a period behind), called on a real :class:`gcs.flight.Flight` built from the default
+configuration with ``loop.mode = "timer"`` — the same code path, not a copy. Each tick does the
+work of a tick's control step (``ControlCore.step`` with HODFC) so the loop is not empty.
+
+Figures: the deviation of each interval between tick starts from the period,
+``|t_k - t_{k-1} - 1/120 s|`` (p50 / p99 / max), and the lateness of each tick start behind its
+schedule. "Loaded": one process spinning (``python -m benchmarks.peers busy``) to occupy the
+other core of a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import BenchContext, BenchResult, Helper, Target, percentile
+
+NAME = "jitter"
+TITLE = "fixed-rate 120 Hz loop (gcs fly timer mode): deviation from the period"
+RATE_HZ = 120.0
+
+
+def timer_run(seconds: float, record_dir: Path) -> dict[str, list[float]]:
+    """Run ``gcs fly``'s timer loop for ``seconds``; interval deviations and lateness, s."""
+    from gcs.config import load_config
+    from gcs.flight import ControlCore, Flight
+
+    cfg = load_config(None, {"loop.mode": "timer", "loop.rate_hz": RATE_HZ, "trajectory.name": "hover"})
+    flight = Flight(cfg, record_dir=record_dir)
+    core = ControlCore.build("hodfc", cfg.gains, cfg.limits, cfg.geofence)
+    period = 1.0 / RATE_HZ
+    n = max(2, round(seconds * RATE_HZ))
+    starts: list[float] = []
+    late: list[float] = []
+    flight._mono0 = time.monotonic()
+    flight._next_timer_mono = time.monotonic() + period
+    deadline = time.monotonic() + seconds + 5.0  # bounded even if ticks stop coming
+    k = 0
+    while len(starts) < n and time.monotonic() < deadline:
+        scheduled = flight._next_timer_mono
+        now = flight._wait_timer()
+        if now is None:
+            continue
+        start = flight._mono0 + now
+        starts.append(start)
+        late.append(start - scheduled)
+        k += 1
+        t = k * period
+        core.step((math.sin(0.4 * t), math.cos(0.4 * t), 1.0), 0.0, (math.sin(0.4 * t), math.cos(0.4 * t), 0.99),
+                  0.0, period)
+    intervals = np.diff(np.asarray(starts))
+    return {"deviation": np.abs(intervals - period).tolist(), "late": late, "overruns": [float(flight._overruns)]}
+
+
+def run(ctx: BenchContext) -> BenchResult:
+    res = BenchResult(NAME, TITLE)
+    seconds = 1.0 if ctx.quick else 10.0
+    cases: dict[str, list[dict[str, list[float]]]] = {"idle": [], "other core loaded": []}
+    for rep in range(ctx.repeats):
+        cases["idle"].append(timer_run(seconds, ctx.work_dir / f"idle{rep}"))
+        busy_cmd = [ctx.python, "-m", "benchmarks.peers", "busy", "--seconds", str(seconds + 30.0)]
+        with Helper(busy_cmd, "busy ready", ctx, name=f"busy{rep}"):
+            time.sleep(0.2)  # let the spinner reach its core
+            cases["other core loaded"].append(timer_run(seconds, ctx.work_dir / f"loaded{rep}"))
+    for case, runs in cases.items():
+        for key, label in (("deviation", "|interval - period|"), ("late", "start behind schedule")):
+            for q, name in ((50, "p50"), (99, "p99")):
+                res.add(case, f"{label} {name}", "ms", [percentile(r[key], q) * 1e3 for r in runs])
+            res.add(case, f"{label} max", "ms", [max(r[key]) * 1e3 for r in runs])
+        res.add(case, "overruns", "ticks", [r["overruns"][0] for r in runs])
+    p99 = res.find("idle", "|interval - period| p99")
+    res.targets.append(Target("timer jitter p99, idle", p99.best, 0.2, "ms"))
+    res.notes.append(f"{round(seconds * RATE_HZ)} ticks per run, {ctx.repeats} runs; Flight._wait_timer of "
+                     f"gcs/flight.py, Python {sys.version.split()[0]}; 'idle' shares the machine with whatever "
+                     "else runs (see the load average)")
+    return res

@@ -1,0 +1,145 @@
+"""Benchmark 5: Rerun logging cost per tick, and the ground station's CPU share of one core at 120 Hz.
+
+* :class:`gcs.rerun_log.RerunLog` writing a file (viewer "none"), called as the flight loop calls it,
+  paced at 120 Hz: ``log_tick`` every tick (the cost in the caller, per call), plus ``log_loop``
+  every tick and ``log_health`` every 12th (the dashboard's loop and health series), and the
+  background writer's time per tick (``RerunLog.write_s``: Arrow batches handed to Rerun);
+* CPU share: ``gcs fly --sim --traj hover`` in real time (1 vehicle, mocap mode, 120 Hz); the user +
+  system CPU time of the ground station process alone (all its threads; the plant is a separate
+  child process) over its tracking phase (from the ``-> track`` event to ``track ->``), divided
+  by the wall time of that phase.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import subprocess
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import BenchContext, BenchError, BenchResult, free_port, percentile, proc_cpu_s
+
+NAME = "logging"
+TITLE = "Rerun logging per tick and the station's CPU share at 120 Hz (1 vehicle)"
+RATE_HZ = 120.0
+
+
+@dataclass(frozen=True)
+class _Ref:
+    pos_enu_m: tuple[float, float, float]
+    yaw_rad: float
+
+
+def rerun_costs(ctx: BenchContext, ticks: int, tag: str) -> dict[str, Any]:
+    """Per-call costs of the RerunLog calls of a tick (s) and the writer's time per tick (s)."""
+    from gcs.config import load_config
+    from gcs.fusion import FusedPose, Fusion
+    from gcs.rerun_log import RerunLog
+
+    cfg = load_config(None, {})
+    health = Fusion(cfg.sources, cfg.fusion).health(0.0)
+    log = RerunLog(ctx.work_dir / f"bench-{tag}.rrd", mode="none", recording_id=f"bench-{tag}", controller="hodfc",
+                   sources=[s.label for s in cfg.sources], compact_on_close=False)
+    log.open()
+    period = 1.0 / RATE_HZ
+    tick_s, other_s = [], []
+    nxt = time.monotonic()
+    try:
+        for k in range(ticks):
+            t = k * period
+            pose = FusedPose(t, t, np.array([math.sin(0.4 * t), math.cos(0.4 * t), 1.0]),
+                             np.array([0.0, 0.0, math.sin(0.1 * t), math.cos(0.1 * t)]), 0.2 * t, 0.004, (0,), k)
+            ref = _Ref((math.sin(0.4 * t), math.cos(0.4 * t), 1.0), 0.2 * t)
+            u = {"x": 0.1, "y": -0.1, "z": 0.0, "yaw": 0.01}
+            t0 = time.perf_counter()
+            log.log_tick(t, pose, ref, u, scalars={"latency_ms": 1.0})
+            t1 = time.perf_counter()
+            log.log_loop(t, 1.0, 0)
+            if k % 12 == 0:
+                log.log_health(t, health)
+            t2 = time.perf_counter()
+            tick_s.append(t1 - t0)
+            other_s.append(t2 - t1)
+            nxt += period
+            delay = nxt - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+    finally:
+        log.close()
+    if log.dropped or log.failures:
+        raise BenchError(f"RerunLog dropped {log.dropped} items, {log.failures} write failures: {log.errors[-1:]}")
+    return {"log_tick": tick_s, "others": other_s, "writer_per_tick": log.write_s / max(1, log.ticks_logged)}
+
+
+def cpu_share(ctx: BenchContext, track_s: float, tag: str) -> dict[str, float]:
+    """CPU share of one core of ``gcs fly`` (its own process) over the tracking phase of a real-time hover."""
+    record = ctx.work_dir / f"fly-{tag}"
+    cmd = [ctx.python, "-m", "gcs", "fly", "--sim", "--controller", "hodfc", "--traj", "hover",
+           "--duration", f"{track_s:g}", "--mavlink", f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
+           "--zenoh-connect", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}", "--viewer", "none",
+           "--record", str(record)]
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, env=ctx.env())
+    marks: dict[str, tuple[float, float]] = {}
+
+    def watch() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            if "track" not in line:
+                continue
+            key = "start" if "-> track" in line else "end" if "track ->" in line else None
+            if key is not None and key not in marks:
+                try:
+                    marks[key] = (time.monotonic(), proc_cpu_s(proc.pid))
+                except OSError:  # the process is gone
+                    pass
+
+    reader = threading.Thread(target=watch, name="fly-stderr", daemon=True)
+    reader.start()
+    try:
+        proc.wait(timeout=track_s + 240.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+        raise BenchError("gcs fly --sim (real time) did not finish in time") from None
+    finally:
+        reader.join(5.0)
+        if proc.stderr is not None:
+            proc.stderr.close()
+    if proc.returncode != 0:
+        raise BenchError(f"gcs fly --sim exited {proc.returncode}")
+    if "start" not in marks or "end" not in marks:
+        raise BenchError("did not see the tracking phase start and end in gcs fly's event log")
+    (w0, c0), (w1, c1) = marks["start"], marks["end"]
+    return {"share": (c1 - c0) / (w1 - w0), "wall_s": w1 - w0, "cpu_s": c1 - c0}
+
+
+def run(ctx: BenchContext) -> BenchResult:
+    res = BenchResult(NAME, TITLE)
+    ticks = 240 if ctx.quick else 1200
+    track_s = 2.0 if ctx.quick else 20.0
+    costs = [rerun_costs(ctx, ticks, str(rep)) for rep in range(ctx.repeats)]
+    shares = [cpu_share(ctx, track_s, str(rep)) for rep in range(ctx.repeats)]
+    for label, q in (("p50", 50.0), ("p99", 99.0)):
+        res.add("RerunLog.log_tick (caller)", label, "µs", [percentile(c["log_tick"], q) * 1e6 for c in costs])
+    res.add("RerunLog.log_tick (caller)", "mean", "µs", [float(np.mean(c["log_tick"])) * 1e6 for c in costs])
+    res.add("RerunLog.log_loop + log_health/12 (caller)", "mean", "µs",
+            [float(np.mean(c["others"])) * 1e6 for c in costs])
+    res.add("RerunLog writer thread", "per tick", "µs", [c["writer_per_tick"] * 1e6 for c in costs])
+    total = [float(np.mean(c["log_tick"]) + np.mean(c["others"]) + c["writer_per_tick"]) for c in costs]
+    res.add("Rerun logging, all of it", "share of one core at 120 Hz", "%", [100 * v * RATE_HZ for v in total])
+    cpu = res.add("gcs fly --sim, hover, tracking phase", "CPU share of one core", "%",
+                  [100 * s["share"] for s in shares])
+    res.add("gcs fly --sim, hover, tracking phase", "CPU per tick", "µs",
+            [1e6 * s["share"] / RATE_HZ for s in shares])
+    res.notes.append(f"{ticks} ticks paced at 120 Hz per RerunLog run; the CPU share over {track_s:g} s of "
+                     f"tracking (the ground station process only; the plant is its child, not counted); "
+                     f"{ctx.repeats} repeats")
+    res.notes.append(f"gcs fly's CPU share, best run: {cpu.best:.1f} % of one core "
+                     "(issue 8 sets no target for it; 50 vehicles are out of this session's scope)")
+    return res

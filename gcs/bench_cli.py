@@ -1,0 +1,60 @@
+"""``gcs bench``: the performance benchmarks of issue 8 (benchmarks/ in the source checkout).
+
+``gcs bench [NAMES...] [--quick] [--out DIR]`` runs the named benchmarks (default: all five,
+in order: controllers, pipeline, jitter, lockstep, logging), prints a table per benchmark and
+writes ``DIR/<name>.json`` (default ``bench-results/``). ``--quick`` only proves that each runs
+(short, one repeat); figures worth comparing come from a full run on an otherwise idle machine.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from gcs.cli import app
+from gcs.errors import UserFacingError
+
+_ROOT = Path(__file__).resolve().parents[1]
+
+
+class BenchUsageError(UserFacingError, ValueError):
+    """Unknown benchmark names, or no benchmarks/ folder to run them from."""
+
+
+def _benchmarks_importable() -> None:
+    if not (_ROOT / "benchmarks" / "common.py").is_file():
+        raise BenchUsageError(f"gcs bench runs the benchmarks/ folder of a source checkout; there is none at "
+                              f"{_ROOT / 'benchmarks'} (install with pip install -e from the repository)")
+    if str(_ROOT) not in sys.path:
+        sys.path.insert(0, str(_ROOT))
+
+
+@app.command()
+def bench(
+    names: Annotated[list[str] | None, typer.Argument(help="Benchmarks to run: controllers, pipeline, jitter, lockstep, logging. (default: all)")] = None,
+    quick: Annotated[bool, typer.Option("--quick", help="Short runs, one repeat: proves each benchmark runs; the figures are not worth comparing.")] = False,
+    out: Annotated[Path, typer.Option("--out", help="Folder for the JSON results (one <name>.json per benchmark).")] = Path("bench-results"),
+    repeats: Annotated[int | None, typer.Option("--repeats", min=1, max=20, help="Runs of each measurement. (default: 3, 1 with --quick)")] = None,
+    wait_idle: Annotated[float, typer.Option("--wait-idle", min=0.0, max=3600.0, help="Before each benchmark, wait up to this many seconds for the machine to be under 25 % busy.")] = 0.0,
+) -> int:
+    """Run the performance benchmarks: print a table per benchmark and write JSON.
+
+    Exit 0 when every benchmark ran (targets missed are reported, not failures); 1 if one failed.
+    """
+    _benchmarks_importable()
+    from benchmarks import NAMES
+    from benchmarks.common import run_benchmarks
+
+    chosen = list(names or NAMES)
+    unknown = [n for n in chosen if n not in NAMES]
+    if unknown:
+        raise BenchUsageError(f"unknown benchmark(s) {', '.join(unknown)}; choose from {', '.join(NAMES)}")
+    records = run_benchmarks(chosen, quick=quick, out_dir=out, repeats=repeats, wait_idle_s=wait_idle)
+    failed = [r["benchmark"] for r in records if r.get("error")]
+    if failed:
+        typer.echo(f"failed: {', '.join(failed)} (see the JSON in {out})", err=True)
+        return 1
+    return 0

@@ -130,3 +130,98 @@ def test_a_signed_flight_ignores_unsigned_and_wrongly_signed_commands(tmp_path: 
     assert float(np.max(np.hypot(truth["x"][w], truth["y"][w]))) < 0.03
     assert float(np.max(np.abs(truth["z"][w] - 1.0))) < 0.03
     assert truth["landed"][-1] == 1.0 and truth["armed"][-1] == 0.0  # landed by us, at the end
+
+
+def _forged_signed(sysid: int, compid: int, timestamp: int) -> list[bytes]:
+    """Signed HEARTBEATs from ``sysid``/``compid`` with a far-future signing timestamp, signed with a
+    key nobody has, one per signing link id (0..255): what an attacker who can reach the port but
+    has not the key can send without knowing anything else."""
+    out = []
+    for link_id in range(256):
+        forger: Any = mavutil.mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        forger.signing.secret_key = os.urandom(32)
+        forger.signing.sign_outgoing = True
+        forger.signing.timestamp = timestamp
+        forger.signing.link_id = link_id
+        out.append(bytes(forger.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(forger)))
+    return out
+
+
+FAR_FUTURE = 2**47  # 10 us units since 2015: thousands of years ahead
+
+
+def test_a_forged_signature_cannot_lock_the_ground_station_out_of_the_plant() -> None:
+    # pymavlink records a stream's signing timestamp *before* it checks the signature, so one
+    # forged message claiming to be the ground station with a far-future timestamp made the plant
+    # reject every real message of the ground station afterwards as a replay.
+    import socket
+
+    from plant_sim.airframes import get_airframe
+    from plant_sim.autopilot import make_autopilot
+    from plant_sim.config import make_config
+    from plant_sim.mavlink_endpoint import IncomingSetpoint, MavlinkEndpoint
+    from plant_sim.vehicle import SimVehicle
+    from tests.helpers import free_udp_port, wait_for
+
+    key = os.urandom(32)
+    cfg = make_config({})
+    gcs_port = free_udp_port()
+    ep = MavlinkEndpoint(f"udpout:127.0.0.1:{gcs_port}", make_autopilot("px4", SimVehicle(get_airframe("indoor")),
+                                                                        cfg.px4, cfg.ardupilot), signing_key=key)
+    ep.open()
+    gcs: Any = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=245, source_component=190)
+    gcs.setup_signing(key, sign_outgoing=True)
+    try:
+        ep.send_heartbeat()
+        assert gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=5.0) is not None
+        plant_port = int(ep._conn.port.getsockname()[1])
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            for forged in _forged_signed(245, 190, FAR_FUTURE):
+                raw.sendto(forged, ("127.0.0.1", plant_port))
+        wait_for(lambda: ep.poll(0.0) is not None and ep.counters.get("rejected_bad_signature", 0) == 256, 5.0,
+                 "the forged messages rejected", poll_s=0.0)
+        got: list[int] = []
+        for k in range(5):
+            gcs.mav.set_position_target_local_ned_send(k, 1, 1, mav.MAV_FRAME_LOCAL_NED, 1479,
+                                                       0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+        def polled() -> bool:
+            r = ep.poll(0.0)
+            if isinstance(r, IncomingSetpoint):
+                got.append(r.time_boot_ms)
+            return len(got) == 5
+
+        wait_for(polled, 5.0, "the ground station's signed setpoints after the forgery", poll_s=0.0)
+        assert got == [0, 1, 2, 3, 4]
+    finally:
+        gcs.close()
+        ep.close()
+
+
+def test_a_forged_signature_cannot_lock_the_vehicle_out_of_the_ground_station() -> None:
+    import socket
+
+    from gcs.mavlink_link import MavlinkLink
+    from gcs.sequencer import VehicleHeartbeat
+    from tests.helpers import free_udp_port, wait_for
+
+    key = os.urandom(32)
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", signing_key=key).open()
+    veh: Any = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+    veh.setup_signing(key, sign_outgoing=True)
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            for forged in _forged_signed(1, 1, FAR_FUTURE):
+                raw.sendto(forged, ("127.0.0.1", port))
+        heard: list[Any] = []
+
+        def vehicle_heard() -> bool:
+            veh.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, mav.MAV_STATE_STANDBY)
+            heard.extend(e for e in link.poll() if isinstance(e, VehicleHeartbeat))
+            return len(heard) >= 3
+
+        wait_for(vehicle_heard, 5.0, "the vehicle's signed heartbeats after the forgery", poll_s=0.05)
+    finally:
+        veh.close()
+        link.close()

@@ -178,6 +178,11 @@ class PlantConfig(_Model):
     mavlink: str = Field(DEFAULT_MAVLINK, description="pymavlink connection string of the autopilot link.")
     zenoh_listen: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT], description="Zenoh listen endpoints.")
     zenoh_connect: list[str] = Field(default_factory=list, description="Zenoh connect endpoints.")
+    zenoh_extra: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Further Zenoh config keys by JSON5 path, e.g. transport/auth/usrpwd/dictionary_file or "
+        "transport/link/tls/listen_certificate (docs/SECURITY.md); the same as the ground station's zenoh.extra.",
+    )
     sources: list[SourceConfig] = Field(
         default_factory=lambda: [SourceConfig.model_validate({})], description="Mocap sources (empty: no mocap)."
     )
@@ -315,7 +320,7 @@ def to_toml(cfg: PlantConfig) -> str:
     for k, v in data.items():
         if isinstance(v, dict):
             tables.append(f"\n[{k}]")
-            tables.extend(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
+            tables.extend(f"{_toml_key(kk)} = {_toml_value(vv)}" for kk, vv in v.items())
         elif k == "sources":
             for src in v:
                 tables.append("\n[[sources]]")
@@ -325,6 +330,13 @@ def to_toml(cfg: PlantConfig) -> str:
     if not data["sources"]:
         lines.append("sources = []")
     return "\n".join(lines + tables) + "\n"
+
+
+def _toml_key(k: str) -> str:
+    """A bare TOML key, or a quoted one (zenoh_extra's keys are JSON5 paths with '/')."""
+    import json
+
+    return k if re.fullmatch(r"[A-Za-z0-9_\-]+", k) else json.dumps(k)
 
 
 def _toml_value(v: Any) -> str:

@@ -141,7 +141,8 @@ class Plant:
         """Open the Zenoh session, declare publishers and the disturbance queryable, open MAVLink."""
         cfg = self.cfg
         try:
-            self._session = open_session(as_options(connect=cfg.zenoh_connect, listen=cfg.zenoh_listen))
+            self._session = open_session(as_options(connect=cfg.zenoh_connect, listen=cfg.zenoh_listen,
+                                                    extra=cfg.zenoh_extra))
             import zenoh
 
             # Same reliability, priority and (no) batching for every publisher, so that poses put

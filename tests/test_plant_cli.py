@@ -108,7 +108,7 @@ def test_config_round_trip_and_examples() -> None:
         make_config({"rate_hz": 1000, "physics_rate_hz": 600})
     # The field names the ground station writes are the documented ones.
     assert {"vehicle", "autopilot", "airframe", "seed", "rate_hz", "physics_rate_hz", "lockstep",
-            "lockstep_timeout_s", "mavlink", "zenoh_listen", "zenoh_connect", "sources", "initial_pos_enu_m",
+            "lockstep_timeout_s", "mavlink", "zenoh_listen", "zenoh_connect", "zenoh_extra", "sources", "initial_pos_enu_m",
             "initial_yaw_rad", "duration_s", "truth_log", "signing_key", "px4", "ardupilot"} == set(
         PlantConfig.model_fields)
 

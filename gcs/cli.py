@@ -32,6 +32,7 @@ def _register() -> None:
     # Subcommands register themselves on import; kept in one list so `gcs --help` shows them all.
     from gcs import bench_cli as _bench_cli  # noqa: F401
     from gcs import disturb_cli as _disturb_cli  # noqa: F401  (gcs disturb)
+    from gcs import experiment_cli as _experiment_cli  # noqa: F401
     from gcs import fly_cli as _fly_cli  # noqa: F401
     from gcs import keygen_cli as _keygen_cli  # noqa: F401
     from gcs import report as _report  # noqa: F401  (gcs report, gcs runs)

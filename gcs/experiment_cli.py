@@ -1,0 +1,126 @@
+"""``gcs experiment``: the paper's Tables 3-5 and Figs. 8-18 (``gcs experiment paper``), or a user's own
+scenario file (``gcs experiment my_scenarios.toml``), flown in lockstep SITL for several controllers
+and seeds, with a report. The work is in :mod:`gcs.experiment`; this module is the command line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from gcs.cli import app
+
+
+@app.command()
+def experiment(
+    suite: Annotated[str, typer.Argument(help="'paper' (the built-in suite: the paper's Section 4) or a scenario file "
+                                              "(.toml, see gcs/data/scenarios/paper.toml for the format).")],
+    controllers: Annotated[str, typer.Option("--controllers", help="Comma-separated controllers to compare.")]
+    = "hodfc,pid,adrc",
+    seeds: Annotated[int, typer.Option("--seeds", min=1, help="Fly every scenario with seeds 0..N-1 (the same "
+                                                              "seeds for every controller).")] = 1,
+    out: Annotated[Path | None, typer.Option("--out", help="Output folder for report.md, results.json, figures/ "
+                                                           "and runs/. (default: experiments/<UTC time>_<suite>)")]
+    = None,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Flights in parallel (each is a ground station and "
+                                                            "a plant process).")] = 1,
+    short: Annotated[bool, typer.Option("--short", help="The scenario file's short selection (paper: two scenarios, "
+                                                        "10 s each), for CI and a quick look.")] = False,
+    scenario: Annotated[list[str] | None, typer.Option("--scenario", help="Fly only this scenario id "
+                                                                          "(repeatable).")] = None,
+    report_only: Annotated[bool, typer.Option("--report-only", help="Fly nothing: rebuild report.md, results.json "
+                                                                    "and figures/ from the recordings in --out.")]
+    = False,
+    flight_timeout: Annotated[float | None, typer.Option("--flight-timeout", min=1.0,
+                                                         help="Wall seconds one flight may take. (default: "
+                                                              "120 + 4 x its planned sim time)")] = None,
+) -> None:
+    """Fly every scenario for every controller and seed headless in lockstep SITL; write report.md
+    (the paper's tables side by side with the simulation's), results.json and PNG figures.
+
+    Exits non-zero if any flight failed (the report lists it with its error)."""
+    from gcs import experiment as ex
+
+    loaded = ex.load_suite(ex.resolve_suite(suite))
+    ctls = ex.parse_controllers(controllers)
+    if report_only and out is None:
+        raise ex.ScenarioError("--report-only needs --out DIR (the folder of an earlier experiment)")
+    out_dir = out if out is not None else ex.default_out_dir(loaded.name, short)
+    specs = ex.plan_runs(loaded, controllers=ctls, seeds=seeds, out_dir=out_dir, short=short, only=scenario)
+    err = Console(stderr=True)
+    n_scen = len({s.scenario.id for s in specs})
+    def n(k: int, word: str) -> str:
+        return f"{k} {word}{'' if k == 1 else 's'}"
+
+    doing = "report from the recordings in" if report_only else f"{jobs} at a time, into"
+    err.print(f"experiment {escape(loaded.name)}: {n(len(specs), 'flight')} ({n(n_scen, 'scenario')} x "
+              f"{n(len(ctls), 'controller')} x {n(seeds, 'seed')}), {doing} {escape(str(out_dir))}", soft_wrap=True)
+    running: list[str] = []
+    progress = Progress(TextColumn("[bold]flights"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                        TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.description}"),
+                        console=err, transient=False)
+    task = progress.add_task("", total=len(specs))
+
+    def on_event(kind: str, spec: Any, outcome: Any) -> None:
+        if kind == "start":
+            running.append(spec.label)
+        else:
+            if spec.label in running:
+                running.remove(spec.label)
+            if outcome.ok:
+                speed = outcome.loop.get("speedup")
+                extra = f", {speed:.1f}x real time" if isinstance(speed, int | float) else ""
+                progress.console.print(f"[green]ok[/]     {escape(spec.label)}  {outcome.wall_s:.0f} s wall{extra}",
+                                       soft_wrap=True)
+            else:
+                progress.console.print(f"[bold red]{escape(outcome.status)}[/] {escape(spec.label)}: "
+                                       f"{escape(outcome.error or '')}", soft_wrap=True)
+            progress.advance(task)
+        progress.update(task, description=("flying " + ", ".join(running)) if running else "")
+
+    runner = ex.FlightRunner(timeout_s=flight_timeout)
+    if report_only:
+        result = ex.run_experiment(loaded, specs, out_dir=out_dir, controllers=ctls, seeds=seeds, short=short,
+                                   jobs=jobs, report_only=True)
+    else:
+        with progress:
+            result = ex.run_experiment(loaded, specs, out_dir=out_dir, controllers=ctls, seeds=seeds, short=short,
+                                       jobs=jobs, runner=runner, on_event=on_event)
+    _print_headline(Console(), result.results)
+    Console().print(f"report: {result.report_path}", soft_wrap=True, markup=False, highlight=False)
+    if result.interrupted:
+        raise ex.ExperimentInterrupted(f"interrupted: {len(result.failed)} of {len(specs)} flights did not complete; "
+                                       f"the report of what ran is {result.report_path}")
+    if result.failed:
+        first = result.failed[0]
+        raise ex.ExperimentFailed(f"{len(result.failed)} of {len(specs)} flights failed (first: {first.spec.label}: "
+                                  f"{first.error}); the report lists them: {result.report_path}")
+
+
+def _print_headline(console: Console, results: dict[str, Any]) -> None:
+    from gcs import experiment as ex
+
+    table = Table(title="Headline (paper gains): MAE / IAE / ITAE of each scenario's headline channel",
+                  title_justify="left")
+    table.add_column("scenario")
+    table.add_column("metric")
+    for c in results["controllers"]:
+        table.add_column(c.upper(), justify="right")
+    table.add_column("PID/HODFC", justify="right")
+    table.add_column("HODFC < PID?")
+    for row in ex.headline_rows(results):
+        table.add_row(*(escape(c) for c in row))
+    console.print(table)

@@ -241,3 +241,19 @@ def test_a_sim_flight_with_zenoh_access_control_on_both_ends(tmp_path: Path, pki
     assert proc.returncode == 0, proc.stderr
     truth = read_truth(rec / "truth.csv")
     assert truth["z"].max() > 0.9 and truth["landed"][-1] == 1.0
+
+
+@pytest.mark.parametrize("example", ["zenoh-tls.example.toml", "zenoh-usrpwd.example.toml"])
+def test_the_documented_example_configs_load_on_both_ends(example: str, pki: dict[str, Path]) -> None:
+    from plant_sim.config import make_config
+
+    path = Path(__file__).parents[1] / "gcs" / "data" / example
+    cfg = load_config(path)
+    plant = make_config({"zenoh_extra": cfg.sim["zenoh_extra"]})
+    # The keys the examples use are those the tests above prove.
+    if "tls" in example:
+        assert set(cfg.zenoh.extra) == set(tls_client(pki)) and set(plant.zenoh_extra) == set(tls_server(pki))
+        assert cfg.zenoh.connect[0].startswith("tls/")
+    else:
+        assert set(cfg.zenoh.extra) == set(usrpwd("u", "p"))
+        assert set(plant.zenoh_extra) == set(usrpwd("u", "p", pki["users.txt"]))

@@ -275,6 +275,38 @@ class RecordConfig(BaseModel):
     root: Path = Path("recordings")
 
 
+class DisturbanceConfig(BaseModel):
+    """One scheduled disturbance (``[[disturbances]]``; ``gcs fly --disturb "t=20 impulse z -0.4"`` adds
+    one). ``t_s`` is trajectory time (s since tracking started, >= 0); the other fields are those of a
+    ``gcs disturb`` request (ENU world, :class:`gcs.simproto.Disturbance`: impulse ``axis``/``value``
+    m/s or rad/s; force ``axis``/``value`` N or N m for ``duration_s``; wind ``speed_mps`` toward
+    ``direction_deg`` with ``turbulence`` for ``duration_s`` or until cleared; clear). ``target``:
+    ``"plant"`` (the SITL's physics) or ``"command"`` (added to the commands sent, see
+    :mod:`gcs.disturbances`)."""
+
+    model_config = _MODEL_CONFIG
+
+    t_s: float = Field(ge=0.0, allow_inf_nan=False)
+    kind: Literal["impulse", "force", "wind", "clear"]
+    axis: Channel | None = None
+    value: float | None = Field(default=None, allow_inf_nan=False)
+    duration_s: float | None = Field(default=None, ge=0.0, allow_inf_nan=False)
+    speed_mps: float | None = Field(default=None, ge=0.0, allow_inf_nan=False)
+    direction_deg: float | None = Field(default=None, allow_inf_nan=False)
+    turbulence: Literal["none", "light", "moderate", "severe"] = "none"
+    target: Literal["plant", "command"] = "plant"
+
+    @model_validator(mode="after")
+    def _check_request(self) -> DisturbanceConfig:
+        from gcs.disturbances import DisturbScheduleError, to_scheduled
+
+        try:
+            to_scheduled(self)
+        except DisturbScheduleError as exc:
+            raise _FieldProblems([("kind", self.kind, str(exc))]) from None
+        return self
+
+
 class FlightConfig(BaseModel):
     """Everything a flight needs. Build with :func:`load_config`."""
 
@@ -303,6 +335,8 @@ class FlightConfig(BaseModel):
     viewer_url: str | None = None
     #: Passed to the SITL plant with ``--sim`` (validated there against plant_sim's PlantConfig).
     sim: dict[str, Any] = Field(default_factory=dict)
+    #: Disturbances at fixed trajectory times, for repeatable rejection experiments.
+    disturbances: list[DisturbanceConfig] = Field(default_factory=list)
 
     @field_validator("viewer_url")
     @classmethod

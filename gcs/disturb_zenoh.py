@@ -1,5 +1,10 @@
 """The flight's Zenoh edge for disturbances (docs/PROTOCOL.md "Disturbances").
 
+* :func:`open_command_session` — the session that queryable lives on: the flight's own endpoints
+  (reachable through a router or bridge) plus a listening loopback endpoint,
+  :data:`DEFAULT_COMMAND_ENDPOINT` by default, because the SITL plant is a Zenoh peer that does not
+  forward between the ground station and the CLI (``gcs disturb --target command --zenoh-connect
+  tcp/127.0.0.1:7448``).
 * :class:`CommandDisturbServer` — the queryable on ``gcs/V/disturb`` that ``gcs disturb --target
   command`` asks. Always declared, so that a flight started without ``--allow-command-disturb``
   answers with a clear refusal instead of leaving the CLI to time out. Requests are validated on
@@ -26,8 +31,33 @@ from typing import Any
 from gcs import simproto
 from gcs.disturbances import check_command_side
 
+#: Where a flight listens for ``gcs disturb --target command`` by default (the plant has 7447).
+DEFAULT_COMMAND_ENDPOINT = "tcp/127.0.0.1:7448"
+
 REFUSED_WITHOUT_FLAG = ("this flight was started without --allow-command-disturb, so it does not add "
                         "disturbances to its commands (restart gcs fly with --allow-command-disturb)")
+
+
+def open_command_session(options: Any, listen: str | None) -> tuple[Any, str | None]:
+    """A Zenoh session for the command-disturbance queryable: ``options`` (the flight's
+    :class:`gcs.zenoh_conf.ZenohOptions`, whose endpoints it connects to and listens on) plus
+    ``listen``. Returns ``(session, problem)``: if ``listen`` cannot be opened (the port is taken by
+    another flight) the session is opened without it and ``problem`` says so in one sentence.
+    Raises :class:`gcs.zenoh_conf.ZenohConfigError` only if the flight's own endpoints fail."""
+    from dataclasses import replace
+
+    from gcs.zenoh_conf import ZenohConfigError, open_session
+
+    if listen is None:
+        return open_session(options), None
+    try:
+        return open_session(replace(options, listen=(*options.listen, listen))), None
+    except ZenohConfigError as exc:
+        why = ("the port is in use, by another flight? (give each its own --disturb-endpoint)"
+               if "in use" in str(exc) else str(exc).splitlines()[0][:160])
+        problem = (f"cannot listen on {listen} for gcs disturb --target command: {why}; reachable only "
+                   "through the flight's own Zenoh endpoints")
+    return open_session(options), problem
 
 
 class CommandDisturbServer:

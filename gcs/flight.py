@@ -28,6 +28,18 @@ reaches the wire (the link refuses it; the laws never return one). Each tick mea
 from the newest mocap sample's arrival (monotonic clock) to the setpoint leaving, and every tick is
 recorded (:class:`gcs.recorder.FlightRecorder`, :class:`gcs.rerun_log.RerunLog`).
 
+Disturbances (docs/PROTOCOL.md, :mod:`gcs.disturbances`): the flight hears every disturbance the plant
+applies (``sim/<vehicle>/events``, whoever sent it) and logs it as an event and in the samples'
+``disturbance`` column (the description, at the tick it was heard); it sends its scheduled ones
+(``[[disturbances]]``, ``--disturb``) at their trajectory time, to the plant from a background
+thread (in lockstep the plant answers only after the next setpoint) or into its own commands; and
+it answers ``gcs disturb --target command`` on ``gcs/<vehicle>/disturb`` — with a refusal unless
+started with ``allow_command_disturb``. A command-side disturbance is a velocity offset added to
+the laws' output before the limits and the geofence; the laws are told their own share only.
+
+The dashboard (:mod:`gcs.rerun_log`) gets every tick, the loop's latency and overruns, the fusion's
+health per source at about 10 Hz (:data:`HEALTH_PERIOD_S`), the geofence and every event.
+
 ``samples.parquet`` column ``t`` is seconds since the trajectory started. Before the tracking phase
 it is negative and counts towards the sequencer's planned start (exact from the approach on; during
 take-off an estimate that may move); ``time_s`` is the flight clock since the flight began.
@@ -36,6 +48,7 @@ take-off an estimate that may move); ``time_s`` is the flight clock since the fl
 from __future__ import annotations
 
 import gc
+import json
 import math
 import queue
 import time
@@ -72,6 +85,8 @@ MOCAP_FALLBACK_PERIODS = 1.5
 _POLL_S = 0.05
 _PROGRESS_PERIOD_S = 0.2
 _CHANNELS = ("z", "yaw", "x", "y")
+#: Fusion health goes to the dashboard this often (s of flight clock).
+HEALTH_PERIOD_S = 0.1
 
 
 class FlightInterrupted(FlightAborted):
@@ -131,14 +146,19 @@ class ControlCore:
             law.reset(refs[ch], meas[ch])
 
     def step(self, ref_pos_enu_m: Any, ref_yaw_rad: float, pos_enu_m: Any, yaw_rad: float,
-             dt_s: float) -> CommandEnu:
-        """One control tick: laws, then limits and geofence; the limited command is reported to the laws."""
+             dt_s: float, offset: Mapping[str, float] | None = None) -> CommandEnu:
+        """One control tick: laws, then limits and geofence; the limited command is reported to the laws.
+
+        ``offset``: a command-side disturbance by channel (m/s, rad/s), added to the laws' output
+        before the limits; each law is told the limited command minus the offset (its own share),
+        so the disturbance acts on the loop like an outside push, not like the law's own output."""
         refs, meas = _channels(ref_pos_enu_m, ref_yaw_rad), _channels(pos_enu_m, yaw_rad)
         u = {ch: float(self.laws[ch].update(refs[ch], meas[ch], dt_s)) for ch in _CHANNELS}
         self.raw = dict(u)
-        cmd = self.limit(u, pos_enu_m)
+        off = {ch: float(offset.get(ch, 0.0)) for ch in _CHANNELS} if offset else None
+        cmd = self.limit({ch: u[ch] + off[ch] for ch in _CHANNELS} if off else u, pos_enu_m)
         for ch, value in cmd.by_channel().items():
-            self.laws[ch].applied(value)
+            self.laws[ch].applied(value - off[ch] if off else value)
         return cmd
 
     def limit(self, u: Mapping[str, float], pos_enu_m: Any) -> CommandEnu:
@@ -259,7 +279,10 @@ class Flight:
     def __init__(self, cfg: FlightConfig, *, record_dir: Path, expected_flavour: Flavour | None = None,
                  log: Callable[[str, str], None] | None = None, progress: Callable[[str], None] | None = None,
                  plant_alive: Callable[[], bool] | None = None, plant_stderr: Callable[[], str] | None = None,
-                 meta: Mapping[str, Any] | None = None, wall_watchdog_s: float = WALL_WATCHDOG_S) -> None:
+                 meta: Mapping[str, Any] | None = None, wall_watchdog_s: float = WALL_WATCHDOG_S,
+                 allow_command_disturb: bool = False, command_disturb_endpoint: str | None = None) -> None:
+        from gcs.disturbances import CommandDisturber, to_scheduled
+
         self.cfg = cfg
         self.record_dir = Path(record_dir)
         self.mode = cfg.loop.mode
@@ -289,6 +312,12 @@ class Flight:
         self.plant_stderr = plant_stderr
         self.meta = dict(meta or {})
         self.wall_watchdog_s = wall_watchdog_s
+        #: Whether ``gcs disturb --target command`` from another process may add to the commands.
+        self.allow_command_disturb = allow_command_disturb
+        #: Where the command-disturbance queryable also listens (None: only the flight's endpoints).
+        self.command_disturb_endpoint = command_disturb_endpoint
+        self.schedule = sorted((to_scheduled(d, i) for i, d in enumerate(cfg.disturbances)), key=lambda s: s.t_s)
+        self.disturber = CommandDisturber()
         self.seq: Sequencer | None = None
         self.counters: dict[str, int] = {}
         self._q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
@@ -329,6 +358,14 @@ class Flight:
         self._rerun: Any = None
         self._law_errors = 0
         self._tick_info: simproto.ClockTick | None = None
+        # disturbances and the dashboard
+        self._side_q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self._next_scheduled = 0
+        self._marks: list[str] = []
+        self._command_disturbed = False
+        self._cmd_server: Any = None
+        self._plant_sender: Any = None
+        self._next_health_s = -math.inf
 
     # --- inputs from other threads (Zenoh callbacks, signal handlers) ------------------------------
 
@@ -339,6 +376,14 @@ class Flight:
     def on_clock(self, tick: simproto.ClockTick) -> None:
         """Zenoh thread: a lockstep clock tick."""
         self._q.put(("clock", tick, time.monotonic()))
+
+    def on_plant_event(self, obj: dict[str, Any]) -> None:
+        """Zenoh thread: an event of the plant (the acknowledgement of an applied disturbance)."""
+        self._side_q.put(("plant_event", obj))
+
+    def on_scheduled_result(self, dist: simproto.Disturbance, ack: dict[str, Any] | None, error: str | None) -> None:
+        """Sender thread: the plant's answer to a scheduled disturbance."""
+        self._side_q.put(("scheduled_result", dist, ack, error))
 
     def interrupt(self) -> None:
         """Ctrl-C (signal-safe): the first lands under control, the second holds position and exits."""
@@ -353,8 +398,9 @@ class Flight:
         if self._ran:
             raise RuntimeError("a Flight runs once")
         self._ran = True
+        from gcs.disturb_zenoh import CommandDisturbServer, PlantDisturbSender, open_command_session
         from gcs.mavlink_link import MavlinkLink, load_signing_key
-        from gcs.mocap_zenoh import ClockSubscriber, MocapSubscriber
+        from gcs.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapSubscriber
         from gcs.recorder import FlightRecorder
         from gcs.rerun_log import RerunLog
         from gcs.zenoh_conf import open_session
@@ -365,7 +411,7 @@ class Flight:
                            source_component=cfg.mavlink.source_component, target_system=cfg.mavlink.target_system,
                            signing_key=key)
         wall0 = time.monotonic()
-        session = mocap = clock = recorder = None
+        session = mocap = clock = events = recorder = disturb_session = None
         try:
             link.open()
             self._link = link
@@ -373,25 +419,56 @@ class Flight:
                 start_plant()
             session = open_session(cfg.zenoh.options())
             self._rerun = RerunLog(self.record_dir / "flight.rrd", mode=cfg.viewer, url=cfg.viewer_url,
-                                   recording_id=self.record_dir.name)
+                                   recording_id=self.record_dir.name, controller=cfg.controller,
+                                   sources=[s.label for s in cfg.sources],
+                                   recording_name=f"{cfg.controller} {cfg.trajectory.name} ({self.record_dir.name})")
             meta = {"controller": cfg.controller, "trajectory": cfg.trajectory.name, "duration_s": self.duration_s,
                     "rate_hz": cfg.loop.rate_hz, "vehicle": cfg.vehicle, "loop_mode": self.mode, **self.meta}
             recorder = FlightRecorder(self.record_dir, meta=meta, config=cfg.resolved_dict(), rerun=self._rerun)
             recorder.open()
             self._recorder = recorder
             self._rerun.log_reference_path(self.traj.path(self.duration_s))
-            if self._rerun.viewer_url:
+            lo, hi = cfg.geofence.min_enu_m, cfg.geofence.max_enu_m
+            self._rerun.log_geofence(lo, hi)
+            self._say_raw("geofence", "geofence " + ", ".join(f"{a} {lo[i]:g}..{hi[i]:g} m"
+                                                               for i, a in enumerate("xyz")))
+            if self._rerun.web_url:
+                self._say_raw("viewer", f"Rerun web viewer at {self._rerun.web_url}")
+            elif self._rerun.viewer_url:
                 self._say_raw("viewer", f"Rerun viewer at {self._rerun.viewer_url}")
             ordered = _InOrderSession(session)
             mocap = MocapSubscriber(ordered, [s.key for s in cfg.sources], self.on_sample)
             if self.mode == "lockstep":
                 clock = ClockSubscriber(ordered, cfg.vehicle, self.on_clock)
+            events = EventSubscriber(session, cfg.vehicle, self.on_plant_event)
+            disturb_session, problem = open_command_session(cfg.zenoh.options(), self.command_disturb_endpoint)
+            if problem is not None:
+                self._say_raw("warning", problem)
+            self._cmd_server = CommandDisturbServer(disturb_session, cfg.vehicle, allowed=self.allow_command_disturb)
+            self._cmd_server.open()
+            if self.command_disturb_endpoint is not None and problem is None:
+                verdict = "allowed" if self.allow_command_disturb else "refused (no --allow-command-disturb)"
+                self._say_raw("config", f"gcs disturb --target command: {verdict}, on {self.command_disturb_endpoint}")
+            if any(s.target == "plant" for s in self.schedule):
+                self._plant_sender = PlantDisturbSender(session, cfg.vehicle, self.on_scheduled_result)
+                self._plant_sender.open()
+            for s in self.schedule:
+                self._say_raw("config", f"scheduled disturbance: {s.describe()}")
             self._mono0 = time.monotonic()
             self._loop()
         finally:
-            for sub in (clock, mocap):
+            if self._cmd_server is not None:
+                self._cmd_server.close()
+            if self._plant_sender is not None:
+                self._plant_sender.close()
+            for sub in (events, clock, mocap):
                 if sub is not None:
                     sub.close()
+            if disturb_session is not None:
+                try:
+                    disturb_session.close()
+                except Exception:  # as for the main session
+                    pass
             if session is not None:
                 try:
                     session.close()
@@ -433,6 +510,9 @@ class Flight:
             "counters": {"flight": dict(self.counters), "sequencer": dict(seq.counters) if seq else {},
                          "limits": dict(self.core.counters), "mavlink": dict(link.counters)},
             "sources": health,
+            "disturbances": {"command_requests": dict(self._cmd_server.counters) if self._cmd_server else {},
+                             "command_applied": self.disturber.applied,
+                             "scheduled": len(self.schedule), "scheduled_sent": self._next_scheduled},
         }
 
     def _loop(self) -> None:
@@ -640,6 +720,7 @@ class Flight:
             ready, detail = self._mocap_ready(now)
         acts += seq.tick(now, view, pose_age, ready, detail)
         self._carry_out(now, acts)
+        self._disturbances(now)
 
         ref = self._reference(now, view)
         cmd = self._command(now, seq.output, ref, fused, new_pose)
@@ -729,7 +810,10 @@ class Flight:
             dt = now - self._last_law_t
             if dt <= 0.0:
                 return self._last_cmd
-            cmd = self.core.step(ref.pos_enu_m, ref.yaw_rad, pos, yaw, dt)
+            if self.disturber.any_active:
+                cmd = self.core.step(ref.pos_enu_m, ref.yaw_rad, pos, yaw, dt, self.disturber.offset(now))
+            else:
+                cmd = self.core.step(ref.pos_enu_m, ref.yaw_rad, pos, yaw, dt)
             self._last_law_t = now
         except ValueError as exc:  # controllers.ControllerInputError: refuse the tick, never send garbage
             self._law_errors += 1
@@ -740,6 +824,80 @@ class Flight:
             cmd = ZERO_COMMAND
         self._last_cmd = cmd
         return cmd
+
+    # --- disturbances ---------------------------------------------------------------------------------
+
+    def _disturbances(self, now: float) -> None:
+        """What arrived since the last tick (plant events, answers, command requests) and what is due."""
+        from gcs.disturbances import describe
+
+        while True:
+            try:
+                item = self._side_q.get_nowait()
+            except queue.Empty:
+                break
+            if item[0] == "plant_event":
+                self._plant_event(now, item[1])
+            else:
+                _, dist, ack, error = item
+                if error is not None:
+                    self._event(now, "warning", f"scheduled {describe(dist)}: {error}")
+        seq = self.seq
+        assert seq is not None
+        controlling = seq.output is Output.CONTROL
+        if self._cmd_server is not None:
+            for dist, query in self._cmd_server.take():
+                if not controlling:
+                    self._cmd_server.nack(query, f"the flight is not controlling the vehicle now (phase "
+                                                 f"{seq.phase.value}): there is no command to add it to")
+                    continue
+                self._apply_command_disturbance(now, dist)
+                step = self._tick_info.step if self.mode == "lockstep" and self._tick_info is not None else self._ticks
+                self._cmd_server.ack(query, dist, sim_time_s=now, step=step)
+        while (self._next_scheduled < len(self.schedule) and seq.phase is Phase.TRACK
+               and self._t_traj(now) >= self.schedule[self._next_scheduled].t_s):
+            due = self.schedule[self._next_scheduled]
+            self._next_scheduled += 1
+            if due.target == "command":
+                self._apply_command_disturbance(now, due.dist)
+            elif self._plant_sender is not None:
+                self._plant_sender.send(due.dist)
+                self._event(now, "disturbance", f"sent to the plant: {due.describe()}")
+
+    def _apply_command_disturbance(self, now: float, dist: simproto.Disturbance) -> None:
+        from gcs.disturbances import describe
+
+        try:
+            self.disturber.apply(dist, now)
+        except simproto.DisturbanceError as exc:  # validated before; kept so a bad one never stops the loop
+            self._event(now, "warning", f"command-side {describe(dist)} refused: {exc}")
+            return
+        self._command_disturbed = True
+        text = f"{describe(dist)} added to the commands [{dist.source or 'unknown'}]"
+        self._marks.append(f"{describe(dist)} [command, {dist.source or 'unknown'}]")
+        self._event(now, "disturbance", text)
+
+    def _plant_event(self, now: float, ack: dict[str, Any]) -> None:
+        from gcs.disturbances import describe
+
+        if not ack.get("ok"):
+            self._event(now, "warning", f"the plant refused a disturbance: {ack.get('error', 'no reason given')}")
+            return
+        try:
+            dist = simproto.Disturbance.from_json(json.dumps({k: v for k, v in ack.items()
+                                                              if k in simproto.Disturbance.__dataclass_fields__}))
+        except simproto.DisturbanceError as exc:
+            self._count("plant_events_bad")
+            self._event(now, "warning", f"a plant event that is not a disturbance: {exc}")
+            return
+        raw_t = ack.get("sim_time_s")
+        sim_ok = isinstance(raw_t, int | float) and not isinstance(raw_t, bool) and math.isfinite(raw_t)
+        sim_t = float(raw_t) if sim_ok and raw_t is not None else math.nan
+        where = f" at sim time {sim_t:.3f} s (step {ack.get('step', '?')})" if sim_ok else ""
+        self._marks.append(f"{describe(dist)} [plant, {dist.source or 'unknown'}]")
+        # In lockstep the flight clock is the sim clock: the event is logged when it took effect.
+        when = sim_t if sim_ok and self.mode == "lockstep" else now
+        self._event(when, "disturbance", f"{describe(dist)} applied by the plant{where} [{dist.source or 'unknown'}]")
 
     def _time_boot_ms(self, now: float) -> int:
         if self.mode == "lockstep":
@@ -838,9 +996,20 @@ class Flight:
         if seq.output is Output.CONTROL and self.core.raw:
             for ch in _CHANNELS:
                 row[f"u_raw_{ch}"] = self.core.raw[ch]
+        if self._command_disturbed:
+            # Columns appear with the first command-side disturbance (earlier rows read NaN).
+            off = self.disturber.offset(now) if seq.output is Output.CONTROL else dict.fromkeys(_CHANNELS, 0.0)
+            for ch in _CHANNELS:
+                row[f"u_dist_{ch}"] = off[ch]
+        if self._marks:
+            row["disturbance"] = "; ".join(self._marks)
+            self._marks.clear()
         self._recorder.log_tick(row)
-        scalars = {"latency_ms": latency_ms} if math.isfinite(latency_ms) else None
-        self._rerun.log_tick(t, fused, ref, u, scalars=scalars)
+        self._rerun.log_tick(t, fused, ref, u)
+        self._rerun.log_loop(t, latency_ms, self._overruns)
+        if now >= self._next_health_s:
+            self._next_health_s = now + HEALTH_PERIOD_S
+            self._rerun.log_health(t, self.fusion.health(now))
 
     def _maybe_progress(self, now: float, fused: FusedPose | None, ref: _RefPose) -> None:
         if self.progress is None:

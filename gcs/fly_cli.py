@@ -24,8 +24,10 @@ from rich.text import Text
 
 from gcs.cli import app
 from gcs.config import FlightConfig, load_config
+from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
 from gcs.errors import UserFacingError
 from gcs.sequencer import Flavour
+from gcs.zenoh_conf import check_endpoint
 
 #: Without --duration or trajectory.duration_s: periodic trajectories fly two laps.
 _TWO_LAPS = {"circle"}
@@ -93,8 +95,9 @@ def build_config(*, config: Path | None, controller: str | None, traj: str | Non
                  traj_param: list[str] | None, mavlink: str | None, mocap_key: list[str] | None,
                  zenoh_connect: list[str] | None, zenoh_listen: list[str] | None, viewer: str | None,
                  viewer_url: str | None, record: Path | None, vehicle: str | None, loop_mode: str | None,
-                 sim: bool, lockstep: bool) -> FlightConfig:
-    """The flight's configuration: the TOML file, then the command-line options on top."""
+                 sim: bool, lockstep: bool, disturb: list[str] | None = None) -> FlightConfig:
+    """The flight's configuration: the TOML file, then the command-line options on top (``disturb``:
+    ``--disturb`` items, added after the file's ``[[disturbances]]``)."""
     if lockstep and not sim:
         raise FlyUsageError("--lockstep needs --sim (for an external lockstep plant use --loop-mode lockstep)")
     if lockstep and loop_mode not in (None, "lockstep"):
@@ -119,6 +122,12 @@ def build_config(*, config: Path | None, controller: str | None, traj: str | Non
     for name, value in _traj_params(traj_param).items():
         overrides[f"trajectory.params.{name}"] = value
     cfg = load_config(config, overrides)
+    if disturb:
+        from gcs.disturbances import parse_schedule_item
+
+        parsed = [parse_schedule_item(spec) for spec in disturb]
+        overrides["disturbances"] = [d.model_dump(mode="json", exclude_none=True) for d in cfg.disturbances] + parsed
+        cfg = load_config(config, overrides)
     if mocap_key:
         # Keep each source's frame and trust from the file; replace its key.
         sources = []
@@ -208,6 +217,9 @@ def fly(
     vehicle: Annotated[str | None, typer.Option("--vehicle", help="Vehicle name (default mocap key vrpn_mocap/NAME/pose). (default: drone1)")] = None,
     loop_mode: Annotated[LoopMode | None, typer.Option("--loop-mode", help="Tick on each mocap frame, on a fixed-rate timer, or on the plant's lockstep clock. (default: mocap; lockstep with --sim --lockstep)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No live progress line and no event log; the summary still prints.")] = False,
+    disturb: Annotated[list[str] | None, typer.Option("--disturb", help="Scheduled disturbance at trajectory time t (repeatable): \"t=20 impulse z -0.4\", \"t=5 force yaw 0.02 10\", \"t=30 wind 2 90 20 moderate\", \"t=40 clear\"; add target=command to add it to the commands sent.")] = None,
+    allow_command_disturb: Annotated[bool, typer.Option("--allow-command-disturb", help="Let `gcs disturb --target command` add disturbances to the commands this flight sends (refused otherwise).")] = False,
+    disturb_endpoint: Annotated[str, typer.Option("--disturb-endpoint", help="Zenoh endpoint this flight listens on for `gcs disturb --target command` (none: only its --zenoh endpoints).")] = DEFAULT_COMMAND_ENDPOINT,
 ) -> None:
     """Fly a trajectory: connect, pre-flight checks, arm, take off, approach the start, track, land, record.
 
@@ -229,7 +241,8 @@ def fly(
         _fly(holder, controller=controller, traj=traj, duration=duration, traj_param=traj_param, sim=sim,
              lockstep=lockstep, autopilot=autopilot, airframe=airframe, seed=seed, mavlink=mavlink,
              mocap_key=mocap_key, zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer,
-             viewer_url=viewer_url, record=record, config=config, vehicle=vehicle, loop_mode=loop_mode, quiet=quiet)
+             viewer_url=viewer_url, record=record, config=config, vehicle=vehicle, loop_mode=loop_mode, quiet=quiet,
+             disturb=disturb, allow_command_disturb=allow_command_disturb, disturb_endpoint=disturb_endpoint)
     except KeyboardInterrupt:
         raise FlightInterrupted("Ctrl-C before the flight started: stopped; nothing was commanded") from None
     finally:
@@ -240,7 +253,9 @@ def _fly(holder: dict[str, Any], *, controller: Controller | None, traj: str | N
          traj_param: list[str] | None, sim: bool, lockstep: bool, autopilot: Autopilot | None, airframe: str | None,
          seed: int | None, mavlink: str | None, mocap_key: list[str] | None, zenoh_connect: list[str] | None,
          zenoh_listen: list[str] | None, viewer: str | None, viewer_url: str | None, record: Path | None,
-         config: Path | None, vehicle: str | None, loop_mode: LoopMode | None, quiet: bool) -> None:
+         config: Path | None, vehicle: str | None, loop_mode: LoopMode | None, quiet: bool,
+         disturb: list[str] | None = None, allow_command_disturb: bool = False,
+         disturb_endpoint: str = "none") -> None:
     from gcs.flight import Flight
     from gcs.recorder import default_run_dir
 
@@ -250,7 +265,7 @@ def _fly(holder: dict[str, Any], *, controller: Controller | None, traj: str | N
                        duration=duration, traj_param=traj_param, mavlink=mavlink, mocap_key=mocap_key,
                        zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer, viewer_url=viewer_url,
                        record=record, vehicle=vehicle, loop_mode=loop_mode.value if loop_mode else None,
-                       sim=sim, lockstep=lockstep)
+                       sim=sim, lockstep=lockstep, disturb=disturb)
     record_dir = cfg.record.dir if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, cfg.trajectory.name)
 
@@ -275,7 +290,8 @@ def _fly(holder: dict[str, Any], *, controller: Controller | None, traj: str | N
     def log(kind: str, line: str) -> None:
         if quiet:
             return
-        style = {"error": "bold red", "abort": "bold red", "warning": "yellow", "failsafe": "yellow"}.get(kind, "")
+        style = {"error": "bold red", "abort": "bold red", "warning": "yellow", "failsafe": "yellow",
+                 "disturbance": "magenta"}.get(kind, "")
         (live.console if live is not None else err).print(Text(line, style=style))
 
     def progress(line: str) -> None:
@@ -285,7 +301,9 @@ def _fly(holder: dict[str, Any], *, controller: Controller | None, traj: str | N
     flight = Flight(cfg, record_dir=Path(record_dir), expected_flavour=expected, log=log,
                     progress=progress if show_progress else None,
                     plant_alive=(lambda: child.alive) if child is not None else None,
-                    plant_stderr=child.stderr_tail if child is not None else None, meta=meta)
+                    plant_stderr=child.stderr_tail if child is not None else None, meta=meta,
+                    allow_command_disturb=allow_command_disturb,
+                    command_disturb_endpoint=None if disturb_endpoint == "none" else check_endpoint(disturb_endpoint))
     if not quiet:
         where = f"SITL plant ({expected.value if expected else 'px4'}{', lockstep' if lockstep else ''})" if sim \
             else cfg.mavlink.connection

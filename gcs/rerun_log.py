@@ -79,7 +79,7 @@ MAX_FAILURES = 5
 #: Items each queue may hold before new ones are dropped (about 80 s of ticks at 120 Hz).
 MAX_QUEUED = 10_000
 #: Event kinds shown as warnings / errors in the viewer's event log.
-WARN_KINDS = frozenset({"failsafe", "warning", "disturbance", "geofence"})
+WARN_KINDS = frozenset({"failsafe", "warning", "disturbance"})
 ERROR_KINDS = frozenset({"error", "abort"})
 #: The airframe drawn at world/vehicle: half sizes of its body box (m) and the heading arrow length (m).
 BODY_HALF_SIZE_M = (0.12, 0.12, 0.03)

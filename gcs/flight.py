@@ -38,7 +38,8 @@ started with ``allow_command_disturb``. A command-side disturbance is a velocity
 the laws' output before the limits and the geofence; the laws are told their own share only.
 
 The dashboard (:mod:`gcs.rerun_log`) gets every tick, the loop's latency and overruns, the fusion's
-health per source at about 10 Hz (:data:`HEALTH_PERIOD_S`), the geofence and every event.
+health per source at about 10 Hz (:data:`HEALTH_PERIOD_S`), the geofence and every event; what that
+costs is measured and written to metrics.json (``rerun``: µs per tick in the loop and in the writer).
 
 ``samples.parquet`` column ``t`` is seconds since the trajectory started. Before the tracking phase
 it is negative and counts towards the sequencer's planned start (exact from the approach on; during
@@ -366,6 +367,7 @@ class Flight:
         self._cmd_server: Any = None
         self._plant_sender: Any = None
         self._next_health_s = -math.inf
+        self._rerun_s = 0.0  # time the loop spent handing data to the Rerun log (s)
 
     # --- inputs from other threads (Zenoh callbacks, signal handlers) ------------------------------
 
@@ -510,10 +512,20 @@ class Flight:
             "counters": {"flight": dict(self.counters), "sequencer": dict(seq.counters) if seq else {},
                          "limits": dict(self.core.counters), "mavlink": dict(link.counters)},
             "sources": health,
+            "rerun": self._rerun_cost(),
             "disturbances": {"command_requests": dict(self._cmd_server.counters) if self._cmd_server else {},
                              "command_applied": self.disturber.applied,
                              "scheduled": len(self.schedule), "scheduled_sent": self._next_scheduled},
         }
+
+    def _rerun_cost(self) -> dict[str, Any]:
+        """What the dashboard cost: µs per tick in the loop (queuing) and in the writer thread."""
+        rr = self._rerun
+        ticks = max(1, self._ticks)
+        if rr is None:
+            return {}
+        return {"loop_us_per_tick": self._rerun_s / ticks * 1e6, "writer_us_per_tick": rr.write_s / ticks * 1e6,
+                "dropped": rr.dropped, "failures": rr.failures}
 
     def _loop(self) -> None:
         # Everything built so far (modules, sessions, laws) lives for the whole flight: move it out
@@ -1005,11 +1017,13 @@ class Flight:
             row["disturbance"] = "; ".join(self._marks)
             self._marks.clear()
         self._recorder.log_tick(row)
+        started = time.perf_counter()
         self._rerun.log_tick(t, fused, ref, u)
         self._rerun.log_loop(t, latency_ms, self._overruns)
         if now >= self._next_health_s:
             self._next_health_s = now + HEALTH_PERIOD_S
             self._rerun.log_health(t, self.fusion.health(now))
+        self._rerun_s += time.perf_counter() - started
 
     def _maybe_progress(self, now: float, fused: FusedPose | None, ref: _RefPose) -> None:
         if self.progress is None:

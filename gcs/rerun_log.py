@@ -39,10 +39,12 @@ the file sink working; the problem is in ``errors``.
 rewrites flight.rrd with its chunks merged (about 4x smaller; through a
 temporary file, so the streamed file survives if that fails), blueprint included.
 
-Cost, measured on the 2-core CI machine at 120 Hz with ticks paced like the loop's: ~30 us per tick
-in the caller (log_tick ~25 us, log_loop ~4 us, log_health every 12th tick ~1.5 us per tick); ~0.15 ms
-per tick amortised in the writer thread (under 2 % of one core). tests/test_dashboard.py prints the
-figures of an unpaced burst (higher: the caller then competes with the writer for the GIL).
+Cost, measured on the 2-core CI machine at 120 Hz: in a lockstep circle flight (``gcs fly`` writes
+the figures to metrics.json, ``rerun``) ~20 us per tick in the loop and ~0.09 ms per tick amortised
+in the writer thread (about 1 % of one core); fed synthetically with ticks paced like the loop's,
+~30 us in the caller (log_tick ~25 us, log_loop ~4 us, log_health every 12th tick ~1.5 us per tick)
+and ~0.15 ms in the writer. tests/test_dashboard.py prints the figures of an unpaced burst (higher:
+the caller then competes with the writer for the GIL).
 """
 
 from __future__ import annotations

@@ -397,6 +397,10 @@ def test_report_and_replay_on_the_poked_flight(poked: dict[str, Any], tmp_path: 
                            "--print-command"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split()[1:] == [str(rec / "flight.rrd"), str(tmp_path / "replay" / "dashboard.rbl")]
+    # The dashboard's cost was measured and nothing was lost.
+    cost = json.loads((rec / "metrics.json").read_text())["rerun"]
+    assert cost["dropped"] == 0 and cost["failures"] == 0
+    assert 0.0 < cost["loop_us_per_tick"] and 0.0 < cost["writer_us_per_tick"]
     # The live flight logged the documented dashboard entities.
     entities = {str(p) for p in RrdReader(rec / "flight.rrd").store().schema().entity_paths()}
     expected = {f"/channels/{ch}/{s}" for ch in ("z", "yaw", "x", "y") for s in ("ref", "actual", "error", "cmd")}

@@ -122,7 +122,7 @@ class ADRC(ChannelLaw):
         u_held = self._u_applied
         z = ad @ self._z + bd0 @ np.array([u_held, self._prev_meas]) + bd1 @ np.array([u_held, y])
         ref = self._hod_ref.propose(y_ref, dt_s)
-        rate = float(ref.estimates[1])
+        rate = ref.values[1]
         e = self._error(y_ref, float(z[0]))
         u = (self._omega_c * e + self._kff * rate - float(z[1])) / self._b0
 

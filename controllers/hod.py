@@ -35,6 +35,8 @@ spanning ten orders of magnitude (l_5 = 3e8 for a = 30).
 from __future__ import annotations
 
 import math
+import operator
+from collections import OrderedDict
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -57,6 +59,41 @@ def hod_gains(a: float, order: int = 5) -> NDArray[np.float64]:
 def restraint(t_s: float, beta: float, i: int) -> float:
     """sigma_i(t) of eq. (15): (1 - e^{-beta t^{2i}}) / (1 + e^{-beta t^{2i}}) = tanh(beta t^{2i} / 2)."""
     return math.tanh(0.5 * beta * t_s ** (2 * i))
+
+
+# tanh(x) is exactly 1.0 in double precision from x = 19.1 on: past this the restraint is skipped.
+_TANH_ONE = 20.0
+_FloatStep = tuple[tuple[tuple[float, ...], ...], tuple[float, ...], tuple[float, ...]]
+
+
+class _FloatSteps:
+    """The discretiser's step matrices as Python floats, per step length (LRU like the discretiser).
+
+    One HOD step is five dot products of five numbers: in plain floats that costs a fraction of
+    numpy's per-call overhead on arrays this small. Shared by twin HODs like the discretiser.
+    """
+
+    def __init__(self, disc: FohDiscretiser, hold: Hold, cache_size: int = 64) -> None:
+        self.disc = disc
+        self._hold = hold
+        self._size = cache_size
+        self._cache: OrderedDict[float, _FloatStep] = OrderedDict()
+
+    def get(self, dt_s: float) -> _FloatStep:
+        key = round(dt_s, 12)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        ad, bd0, bd1 = self.disc.matrices(dt_s)
+        rows = tuple(tuple(r) for r in ad.tolist())
+        if self._hold == "foh":
+            step: _FloatStep = (rows, tuple(bd0[:, 0].tolist()), tuple(bd1[:, 0].tolist()))
+        else:
+            step = (rows, tuple((bd0[:, 0] + bd1[:, 0]).tolist()), (0.0,) * len(rows))  # see propose
+        self._cache[key] = step
+        if len(self._cache) > self._size:
+            self._cache.popitem(last=False)
+        return step
 
 
 class HOD:
@@ -87,7 +124,8 @@ class HOD:
         a_mat = np.diag(np.ones(n - 1), 1)
         a_mat[:, 0] = -coeff
         self._disc = FohDiscretiser(self._a * a_mat, self._a * coeff[:, None])
-        self._x = np.zeros(n)
+        self._steps = _FloatSteps(self._disc, hold)
+        self._x: list[float] = [0.0] * n
         self._z_prev = 0.0
         self._t_s = 0.0
         self._ready = False
@@ -100,6 +138,7 @@ class HOD:
         """
         other = HOD(self._a, self._order, self._beta, hold=self._hold)
         other._disc = self._disc
+        other._steps = self._steps
         return other
 
     @property
@@ -122,7 +161,7 @@ class HOD:
     @property
     def state(self) -> NDArray[np.float64]:
         """x_1..x_n0 of eq. (6), in the input's units times s^-(i-1) (a copy)."""
-        out: NDArray[np.float64] = self._x * self._scale
+        out: NDArray[np.float64] = np.array(self._x) * self._scale
         return out
 
     @property
@@ -172,18 +211,24 @@ class HOD:
             x0, z_prev, t0 = self._x, self._z_prev, self._t_s
         else:
             x0, z_prev, t0 = self._at_rest(zk), zk, 0.0
-        ad, bd0, bd1 = self._disc.matrices(dt)
-        x = ad @ x0
-        if self._hold == "foh":
-            x += bd0[:, 0] * z_prev
-            x += bd1[:, 0] * zk
+        rows, b0, b1 = self._steps.get(dt)
+        # x = Ad x0 + Bd0 z_prev + Bd1 z in plain floats, each dot product summed left to right
+        # (zoh: b0 holds Bd0 + Bd1 and b1 is zero, so its term adds exactly nothing).
+        if len(x0) == 5:  # the paper's order, written out
+            c0, c1, c2, c3, c4 = x0
+            x = [r[0] * c0 + r[1] * c1 + r[2] * c2 + r[3] * c3 + r[4] * c4 + p * z_prev + q * zk
+                 for r, p, q in zip(rows, b0, b1, strict=True)]
         else:
-            x += (bd0[:, 0] + bd1[:, 0]) * z_prev
+            mul = operator.mul
+            x = [sum(map(mul, r, x0)) + p * z_prev + q * zk for r, p, q in zip(rows, b0, b1, strict=True)]
         t = t0 + dt
-        out = self._observe(x, zk, t)
-        if not np.isfinite(x).all():
+        values = self._observe(x, zk, t)
+        # A finite sum means every state is finite; only a non-finite one needs the exact test.
+        if not math.isfinite(sum(x)) and not all(map(math.isfinite, x)):
             raise NonFiniteInput(f"hod z = {z}: too large, the estimates overflow")
-        return HodStep(self, x, zk, t, out)
+        out = np.array(values)
+        out.setflags(write=False)
+        return HodStep(self, x, zk, t, out, values)
 
     def accept(self, step: HodStep) -> None:
         """Take a step proposed by this HOD from its current state."""
@@ -191,26 +236,32 @@ class HOD:
             raise ValueError("HOD.accept: the step was proposed by another HOD")
         self._x, self._z_prev, self._t_s, self._ready = step.x, step.z, step.t_s, True
 
-    def _at_rest(self, z: float) -> NDArray[np.float64]:
-        x = np.zeros(self._order)
-        x[0] = z  # x~_1 = x_1 = z; the derivative states are zero
-        return x
+    def _at_rest(self, z: float) -> list[float]:
+        # x~_1 = x_1 = z; the derivative states are zero
+        return [z] + [0.0] * (self._order - 1)
 
-    def _observe(self, x: NDArray[np.float64], z: float, t_s: float) -> NDArray[np.float64]:
-        x1, x2, x3 = float(x[0]), float(x[1]), float(x[2])
+    def _observe(self, x: list[float], z: float, t_s: float) -> tuple[float, float, float]:
+        x1, x2, x3 = x[0], x[1], x[2]
         innov = z - x1
-        zdot = (self._a * x2 + self._l1 * innov) * restraint(t_s, self._beta, 1)
-        zddot = (self._a2 * x3 + self._l2 * innov) * restraint(t_s, self._beta, 2)
-        out = np.array([x1, zdot, zddot])
-        out.setflags(write=False)
-        return out
+        zdot = self._a * x2 + self._l1 * innov
+        zddot = self._a2 * x3 + self._l2 * innov
+        # restraint(t_s, beta, i), skipped where it is exactly 1 (after the start-up).
+        s1 = 0.5 * self._beta * t_s ** 2
+        if s1 < _TANH_ONE:
+            zdot *= math.tanh(s1)
+        s2 = 0.5 * self._beta * t_s ** 4
+        if s2 < _TANH_ONE:
+            zddot *= math.tanh(s2)
+        return (x1, zdot, zddot)
 
 
 class HodStep(NamedTuple):
-    """One proposed HOD step: the new (scaled) state, sample, time and estimates."""
+    """One proposed HOD step: the new (scaled) state, sample, time and estimates (as a read-only
+    array and as floats)."""
 
     hod: HOD
-    x: NDArray[np.float64]
+    x: list[float]
     z: float
     t_s: float
     estimates: NDArray[np.float64]
+    values: tuple[float, float, float]

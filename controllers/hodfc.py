@@ -184,12 +184,8 @@ class HODFC(ChannelLaw):
         u_hat = decay * self._u_hat + (1.0 - decay) * self._u_applied
         ref = self._hod_ref.propose(y_ref, dt_s)
         meas = self._hod_meas.propose(y, dt_s)
-        r_est, y_est = ref.estimates, meas.estimates
-        e_hat = (
-            self._error(float(r_est[0]), float(y_est[0])),
-            float(r_est[1] - y_est[1]),
-            float(r_est[2] - y_est[2]),
-        )
+        r_est, y_est = ref.values, meas.values
+        e_hat = (self._error(r_est[0], y_est[0]), r_est[1] - y_est[1], r_est[2] - y_est[2])
         k2, k1, k3 = self._k
         u = k2 * e_hat[0] + k1 * e_hat[1] + k3 * e_hat[2] + u_hat
 

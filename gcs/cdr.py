@@ -77,6 +77,10 @@ def stamp_from_seconds(t_s: float) -> tuple[int, int]:
     return int(sec), int(nsec)
 
 
+# Compiled once: the decoder runs for every pose of every source.
+_STRUCTS = {e: (struct.Struct(e + "iII"), struct.Struct(e + "7d")) for e in ("<", ">")}
+
+
 def _pad8(n: int) -> int:
     return (n + 7) & ~7
 
@@ -115,7 +119,8 @@ def decode_pose_stamped(payload: bytes | bytearray | memoryview) -> PoseStamped:
     else:
         raise PoseDecodeError(DecodeReason.BAD_ENCAPSULATION, f"encapsulation {encap.hex()} is not plain CDR")
     body = memoryview(buf)[4:]
-    sec, nsec, slen = struct.unpack_from(end + "iII", body, 0)
+    head, data = _STRUCTS[end]
+    sec, nsec, slen = head.unpack_from(body, 0)
     if slen == 0 or slen > MAX_FRAME_ID_BYTES:
         raise PoseDecodeError(DecodeReason.BAD_STRING, f"frame_id length {slen} out of range 1..{MAX_FRAME_ID_BYTES}")
     if nsec >= 1_000_000_000:
@@ -140,5 +145,5 @@ def decode_pose_stamped(payload: bytes | bytearray | memoryview) -> PoseStamped:
         frame_id = raw[:-1].decode("utf-8")
     except UnicodeDecodeError as exc:
         raise PoseDecodeError(DecodeReason.BAD_STRING, "frame_id is not UTF-8") from exc
-    px, py, pz, qx, qy, qz, qw = struct.unpack_from(end + "7d", body, data_at)
+    px, py, pz, qx, qy, qz, qw = data.unpack_from(body, data_at)
     return PoseStamped(sec, nsec, frame_id, (px, py, pz), (qx, qy, qz, qw))

@@ -79,49 +79,66 @@ def yaw_rate_ned_to_enu(yaw_rate_ned_radps: float) -> float:
 
 # --- quaternions (x, y, z, w) and rotation matrices --------------------------
 
+def _quat4(q_xyzw: ArrayLike) -> tuple[float, float, float, float]:
+    """(x, y, z, w) as Python floats (a ValueError unless exactly four numbers)."""
+    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64).tolist()
+    return x, y, z, w
+
+
+def _rot(x: float, y: float, z: float, w: float) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """The rotation matrix of a unit quaternion, row by row, in plain floats (numpy's per-call cost
+    dominates at this size)."""
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+
+
 def quat_to_matrix(q_xyzw: ArrayLike) -> Vec:
     """Unit quaternion (x, y, z, w) -> 3x3 rotation matrix (body -> world)."""
-    x, y, z, w = (float(c) for c in np.asarray(q_xyzw, dtype=np.float64))
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    m = _rot(*_quat4(q_xyzw))
+    return np.array([m[0:3], m[3:6], m[6:9]])
+
+
+def _shepperd(m00: float, m01: float, m02: float, m10: float, m11: float, m12: float, m20: float, m21: float,
+              m22: float) -> tuple[float, float, float, float]:
+    """Rotation matrix entries -> unit quaternion (x, y, z, w) with w >= 0 (Shepperd's method), floats."""
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = math.sqrt(tr + 1.0) * 2.0
+        w = 0.25 * s
+        x = (m21 - m12) / s
+        y = (m02 - m20) / s
+        z = (m10 - m01) / s
+    elif m00 > m11 and m00 > m22:
+        s = math.sqrt(1.0 + m00 - m11 - m22) * 2.0
+        w = (m21 - m12) / s
+        x = 0.25 * s
+        y = (m01 + m10) / s
+        z = (m02 + m20) / s
+    elif m11 > m22:
+        s = math.sqrt(1.0 + m11 - m00 - m22) * 2.0
+        w = (m02 - m20) / s
+        x = (m01 + m10) / s
+        y = 0.25 * s
+        z = (m12 + m21) / s
+    else:
+        s = math.sqrt(1.0 + m22 - m00 - m11) * 2.0
+        w = (m10 - m01) / s
+        x = (m02 + m20) / s
+        y = (m12 + m21) / s
+        z = 0.25 * s
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return (-x, -y, -z, -w) if w < 0.0 else (x, y, z, w)
 
 
 def matrix_to_quat(r: ArrayLike) -> Vec:
     """3x3 rotation matrix -> unit quaternion (x, y, z, w) with w >= 0 (Shepperd's method)."""
     m = np.asarray(r, dtype=np.float64)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0.0:
-        s = math.sqrt(tr + 1.0) * 2.0
-        w = 0.25 * s
-        x = (m[2, 1] - m[1, 2]) / s
-        y = (m[0, 2] - m[2, 0]) / s
-        z = (m[1, 0] - m[0, 1]) / s
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2.0
-        w = (m[2, 1] - m[1, 2]) / s
-        x = 0.25 * s
-        y = (m[0, 1] + m[1, 0]) / s
-        z = (m[0, 2] + m[2, 0]) / s
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2.0
-        w = (m[0, 2] - m[2, 0]) / s
-        x = (m[0, 1] + m[1, 0]) / s
-        y = 0.25 * s
-        z = (m[1, 2] + m[2, 1]) / s
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2.0
-        w = (m[1, 0] - m[0, 1]) / s
-        x = (m[0, 2] + m[2, 0]) / s
-        y = (m[1, 2] + m[2, 1]) / s
-        z = 0.25 * s
-    q = np.array([x, y, z, w])
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0.0 else q
+    if m.shape != (3, 3):
+        raise ValueError(f"matrix_to_quat needs a 3x3 matrix, got shape {m.shape}")
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    return np.array(_shepperd(a, b, c, d, e, f, g, h, i))
 
 
 def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Vec:
@@ -141,7 +158,7 @@ def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Vec:
 
 def quat_to_euler(q_xyzw: ArrayLike) -> tuple[float, float, float]:
     """Quaternion (x, y, z, w) -> (roll, pitch, yaw) rad, Z-Y-X convention."""
-    x, y, z, w = (float(c) for c in np.asarray(q_xyzw, dtype=np.float64))
+    x, y, z, w = _quat4(q_xyzw)
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     sinp = max(-1.0, min(1.0, 2 * (w * y - z * x)))
     pitch = math.asin(sinp)
@@ -151,20 +168,22 @@ def quat_to_euler(q_xyzw: ArrayLike) -> tuple[float, float, float]:
 
 def yaw_from_quat(q_xyzw: ArrayLike) -> float:
     """Heading about the world +z axis of a quaternion (x, y, z, w), rad in (-pi, pi]."""
-    x, y, z, w = (float(c) for c in np.asarray(q_xyzw, dtype=np.float64))
+    x, y, z, w = _quat4(q_xyzw)
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def quat_ned_frd_to_enu_flu(q_ned_frd: ArrayLike) -> Vec:
     """Attitude as NED world / FRD body (PX4) -> ENU world / FLU body (ROS)."""
-    r = _R_ENU_FROM_NED @ quat_to_matrix(q_ned_frd) @ _R_FLU_FROM_FRD
-    return matrix_to_quat(r)
+    # R_ENU<-NED R R_FLU<-FRD: swap the first two rows and negate the third, then negate columns 2, 3.
+    m = _rot(*_quat4(q_ned_frd))
+    return np.array(_shepperd(m[3], -m[4], -m[5], m[0], -m[1], -m[2], -m[6], m[7], m[8]))
 
 
 def quat_enu_flu_to_ned_frd(q_enu_flu: ArrayLike) -> Vec:
     """Attitude as ENU/FLU -> NED/FRD; inverse of :func:`quat_ned_frd_to_enu_flu`."""
-    r = _R_ENU_FROM_NED.T @ quat_to_matrix(q_enu_flu) @ _R_FLU_FROM_FRD.T
-    return matrix_to_quat(r)
+    # The same permutation: both axis maps are their own inverses (and transposes).
+    m = _rot(*_quat4(q_enu_flu))
+    return np.array(_shepperd(m[3], -m[4], -m[5], m[0], -m[1], -m[2], -m[6], m[7], m[8]))
 
 
 # --- mocap source frames -> ENU ----------------------------------------------

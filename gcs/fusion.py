@@ -286,22 +286,27 @@ class Fusion:
         norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         if abs(norm - 1.0) > self.cfg.quat_norm_tol:
             return RejectReason.BAD_QUATERNION
+        ux, uy, uz, uw = qx / norm, qy / norm, qz / norm, qw / norm
         raw_p = np.array(msg.position, dtype=np.float64)
-        raw_q = np.array((qx / norm, qy / norm, qz / norm, qw / norm))
+        raw_q = np.array((ux, uy, uz, uw))
         if src.cfg.frame == "enu":
             p_enu, q_enu = raw_p, raw_q
         else:
             p_enu, q_enu = frames.source_to_enu(raw_p, raw_q, src.cfg.frame)
         if src.aligned:
             pos, quat = p_enu, q_enu
+            if src.cfg.frame == "enu":  # the common case: the yaw of the floats at hand
+                yaw = math.atan2(2 * (uw * uz + ux * uy), 1 - 2 * (uy * uy + uz * uz))
+            else:
+                yaw = frames.yaw_from_quat(quat)
         else:
             pos = src.rot @ p_enu + src.offset
             if max(abs(float(c)) for c in pos) > MAX_ABS_POS_M:
                 return RejectReason.NONFINITE
             quat = quat_multiply(src.q_off, q_enu)
             quat /= math.sqrt(float(quat @ quat))
-        sample = _Sample(arrival_s, msg.stamp_sec * 1_000_000_000 + msg.stamp_nanosec, pos, quat,
-                         frames.yaw_from_quat(quat))
+            yaw = frames.yaw_from_quat(quat)
+        sample = _Sample(arrival_s, msg.stamp_sec * 1_000_000_000 + msg.stamp_nanosec, pos, quat, yaw)
 
         last = src.last
         if last is None:
@@ -495,7 +500,7 @@ def _velocity(history: deque[_Sample]) -> tuple[Vec, float]:
     if not 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
         return np.zeros(3), 0.0
     vel = (last.pos - before.pos) / dt
-    speed = float(np.linalg.norm(vel))
+    speed = math.sqrt(float(vel @ vel))  # np.linalg.norm's own arithmetic, without its call overhead
     if speed > MAX_SPEED_MPS:
         vel *= MAX_SPEED_MPS / speed
     yaw_rate = frames.wrap_pi(last.yaw - before.yaw) / dt

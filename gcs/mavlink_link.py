@@ -26,6 +26,7 @@ No socket is opened before :meth:`MavlinkLink.open`.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -391,8 +392,14 @@ def _guard_signing_timestamps(mav_obj: Any) -> None:
 
 def _upper_triangle_diag(diag: Sequence[float]) -> list[float]:
     """A 6x6 covariance with ``diag`` on its diagonal as MAVLink's 21-element row-major upper triangle."""
+    return list(_upper_triangle_cached(tuple(float(v) for v in diag)))
+
+
+@functools.lru_cache(maxsize=32)
+def _upper_triangle_cached(diag: tuple[float, ...]) -> tuple[float, ...]:
+    # The odometry covariances are the same every message (fixed sigmas): built once.
     out: list[float] = []
     for i in range(6):
         for j in range(i, 6):
-            out.append(float(diag[i]) if i == j else 0.0)
-    return out
+            out.append(diag[i] if i == j else 0.0)
+    return tuple(out)

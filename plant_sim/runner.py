@@ -230,10 +230,13 @@ class Plant:
                 self.step_index, self.sim_time_s = k, t
                 payloads = self._outputs(k, t)
                 if last_k is not None and k >= last_k:
+                    self._truth_row(t)
                     break
                 lockstep = cfg.lockstep and not self.freerunning
                 if cfg.lockstep:
                     self._publish_tick(k, t)
+                # After the tick: in lockstep the ground station computes its answer meanwhile.
+                self._truth_row(t)
                 if lockstep:
                     if k == 0 and not self._answered_once:
                         self._step0_payloads = payloads
@@ -287,16 +290,19 @@ class Plant:
     # --- pieces of a step -----------------------------------------------------------------
 
     def _outputs(self, k: int, t: float) -> list[tuple[str, bytes]]:
-        """Everything the plant emits for the state at ``t_k``: telemetry, mocap, truth row."""
+        """What the plant sends for the state at ``t_k`` before its tick: telemetry and mocap."""
         st = self.vehicle.state
         self.endpoint.send_telemetry(st, t, st.omega_body_radps)
         self.mocap.record(t, st.pos_enu_m, st.quat_enu_xyzw)
         payloads = self.mocap.deliveries(t)
         for key, payload in payloads:
             self._pubs[key].put(payload)
+        return payloads
+
+    def _truth_row(self, t: float) -> None:
+        """The truth-log row of the state at ``t`` (nothing changes it between the outputs and here)."""
         if self.truth is not None:
             self.truth.row(t, self.vehicle, self.autopilot)
-        return payloads
 
     def _publish_tick(self, k: int, t: float) -> None:
         self._clock_pub.put(simproto.encode_clock(simproto.ClockTick(k, t, self.endpoint.tx_count)))

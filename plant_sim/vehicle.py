@@ -149,6 +149,7 @@ class SimVehicle:
         s[8], s[9] = math.sin(0.5 * yaw), math.cos(0.5 * yaw)
         s[13] = s[14] = s[15] = s[16] = w
         self._s = s
+        self._state: VehicleState | None = None
         self._t_s = 0.0
         self._armed = hovering
         self._on_ground = z <= 0.0
@@ -223,6 +224,7 @@ class SimVehicle:
             s = stepper(s, u, h)
             self._on_ground = ground_contact(af, s, u)
         self._s = s
+        self._state = None
         self._t_s = t0 + dt
 
     def _external(self, t: float) -> tuple[float, float, float, float]:
@@ -266,6 +268,7 @@ class SimVehicle:
         ax = _axis(axis)
         v = _finite("value", value)
         s = self._s
+        self._state = None
         if ax == "yaw":
             qx, qy, qz, qw = s[6], s[7], s[8], s[9]
             # World +z expressed in the body: the third row of R.
@@ -355,15 +358,15 @@ class SimVehicle:
 
     @property
     def state(self) -> VehicleState:
-        s = self._s
-        return VehicleState(
-            t_s=self._t_s,
-            pos_enu_m=np.array(s[0:3]),
-            vel_enu_mps=np.array(s[3:6]),
-            quat_enu_xyzw=np.array(s[6:10]),
-            omega_body_radps=np.array(s[10:13]),
-            rotor_radps=np.array(s[13:17]),
-        )
+        """The true state now. Built once per step and shared by every reader (the runner reads it
+        for telemetry, mocap, the truth log and the autopilot), so its arrays are read-only."""
+        if self._state is None:
+            s = self._s
+            arrays = [np.array(s[0:3]), np.array(s[3:6]), np.array(s[6:10]), np.array(s[10:13]), np.array(s[13:17])]
+            for a in arrays:
+                a.setflags(write=False)
+            self._state = VehicleState(self._t_s, *arrays)
+        return self._state
 
     @property
     def euler_rad(self) -> tuple[float, float, float]:

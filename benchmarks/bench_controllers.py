@@ -8,7 +8,7 @@
   target "controller + fusion for 50 vehicles under 10 % of the 8.33 ms period" can be read as
   batched control of 50 + 50 x one vehicle's fusion.
 
-Inputs are sinusoidal references and noisy measurements precomputed for every tick; the step
+Figures are CPU time of the calling thread (``time.thread_time``) per call. Inputs are sinusoidal references and noisy measurements precomputed for every tick; the step
 length is the fixed 1/120 s of a steady loop (the laws' discretisation caches hit, as in flight).
 """
 
@@ -40,13 +40,15 @@ def _signals(ticks: int, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]
 
 
 def _time_per_call(step: Callable[[int], None], ticks: int, warmup: int) -> float:
-    """Seconds per call of ``step(k)`` over ``ticks`` calls, after ``warmup`` untimed ones."""
+    """CPU seconds of this thread per call of ``step(k)`` over ``ticks`` calls, after ``warmup``
+    untimed ones. CPU time rather than wall time: the calls are pure computation, and other
+    processes on the machine then inflate the figure much less (they still share caches)."""
     for k in range(warmup):
         step(k)
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     for k in range(warmup, warmup + ticks):
         step(k)
-    return (time.perf_counter() - t0) / ticks
+    return (time.thread_time() - t0) / ticks
 
 
 def scalar_tick_us(law: str, ticks: int, warmup: int = 200) -> float:
@@ -140,5 +142,6 @@ def run(ctx: BenchContext) -> BenchResult:
     scalar50 = 50 * res.find("hodfc scalar, 4 laws", "per tick").best + 50 * fusion.best
     res.notes.append(f"50 vehicles with the scalar laws instead: {scalar50:,.0f} µs per tick "
                      f"({100 * scalar50 / (PERIOD_S * 1e6):.0f} % of the period)")
-    res.notes.append(f"{ticks} ticks per run at dt = 1/120 s, {ctx.repeats} runs; best = lowest")
+    res.notes.append(f"{ticks} ticks per run at dt = 1/120 s, {ctx.repeats} runs; CPU time per tick of the "
+                     "calling thread; best = lowest")
     return res

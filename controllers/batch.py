@@ -62,7 +62,7 @@ _CACHE_SIZE = 64
 def wrap_pi(angle_rad: F64) -> F64:
     """Element-wise wrap to (-pi, pi], rad: the arithmetic of ``controllers.angles.wrap_pi``."""
     y = angle_rad + _PI
-    if bool(((y > 0.0) & (y < _TWO_PI)).all()):
+    if y.size and float(y.min()) > 0.0 and float(y.max()) < _TWO_PI:
         # fmod(y, 2 pi) is y itself here (fmod is exact); skipping it is the common, cheap case.
         inside: F64 = y - _PI
         return inside
@@ -237,13 +237,15 @@ class BatchLaw(abc.ABC):
         ext = [law for r in rows for law in r]  # vehicle-major, as the (N, C) arrays flatten
         self._m = len(ext)
         # Internal order: sorted by parameter group, so each group is a contiguous slice.
-        keys = [self._group_key(law) for law in ext]
+        # Within a group the yaw loops come together, so the angle wrapping works on slices.
+        keys = [(self._group_key(law), law.wrap_error) for law in ext]
         order = sorted(range(self._m), key=lambda i: (keys[i], i))
         self._perm = np.array(order, dtype=np.intp)
         self._inv = np.argsort(self._perm)
         flat = [ext[i] for i in order]
         self._wrap = np.array([law.wrap_error for law in flat])
         self._any_wrap = bool(self._wrap.any())
+        self._wrap_runs = [sl for sl, w in _runs([int(law.wrap_error) for law in flat]) if w]
         lo = [law.u_limits[0] for law in flat]
         hi = [law.u_limits[1] for law in flat]
         self._u_min = np.array([-np.inf if v is None else v for v in lo])
@@ -297,9 +299,11 @@ class BatchLaw(abc.ABC):
             if fresh.any():
                 self._reset_loops(fresh, r, m, self._clip(np.zeros(self._m)))
             self._all_ready = bool(self._ready.all())
-        if self._any_wrap:
-            r = np.where(self._wrap, self._ref_last + wrap_pi(r - self._ref_last), r)
-            m = np.where(self._wrap, self._meas_last + wrap_pi(m - self._meas_last), m)
+        # Yaw: each sample placed within pi of the last (r and m are this call's own arrays).
+        for sl in self._wrap_runs:
+            last_r, last_m = self._ref_last[sl], self._meas_last[sl]
+            r[sl] = last_r + wrap_pi(r[sl] - last_r)
+            m[sl] = last_m + wrap_pi(m[sl] - last_m)
         u_raw, commit = self._step(r, m, dt, loops)
         u = self._clip(u_raw) if self._limited else u_raw
         if not _all_within(u if loops is None else u[loops], math.inf):
@@ -368,11 +372,10 @@ class BatchLaw(abc.ABC):
 
     def _error(self, r: F64, m: F64) -> F64:
         """Reference minus measured, wrapped to (-pi, pi] on the yaw loops."""
-        e = r - m
-        if not self._any_wrap:
-            return e
-        out: F64 = np.where(self._wrap, wrap_pi(e), e)
-        return out
+        e: F64 = r - m
+        for sl in self._wrap_runs:
+            e[sl] = wrap_pi(e[sl])
+        return e
 
     def _clip(self, u: F64) -> F64:
         out: F64 = np.minimum(np.maximum(u, self._u_min), self._u_max)

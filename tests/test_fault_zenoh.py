@@ -1,0 +1,137 @@
+"""A Zenoh router between the plant and the ground station restarts mid-flight (as a lab's zenohd or
+bridge would after a crash or an update): both sessions lose their transport, reconnect, and the
+flight holds on the mocap loss and resumes, or lands by the failsafe if it lasts longer than
+``failsafe.land_after_s``. Real time (the plant's own process, not lockstep: its clock ticks would
+stop with the router too), asserted from the plant's truth.csv.
+
+The router is a Python Zenoh session in router mode in its own process; ``restart`` on its stdin
+closes the session and opens a new one on the same endpoint, so the outage is what the sessions
+need to notice the loss and reconnect (``connect/retry``)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.helpers import free_tcp_port, wait_for
+from tests.test_fault_tools import PlantProc, plants  # noqa: F401  (fixture)
+from tests.test_fly_e2e import events, read_samples, read_truth
+
+_ROUTER = textwrap.dedent("""
+    import sys, time
+    from gcs.zenoh_conf import as_options, open_session
+    endpoint = sys.argv[1]
+    session = open_session(as_options(listen=[endpoint], mode="router"))
+    print("router ready", flush=True)
+    for line in sys.stdin:
+        if line.strip() == "restart":
+            session.close()
+            session = open_session(as_options(listen=[endpoint], mode="router"))
+            print("router restarted", flush=True)
+    session.close()
+""")
+
+# Reconnect quickly (zenoh's default first retry is after 1 s); the whole object, as zenoh has no
+# default one to insert single fields into.
+RECONNECT = {"connect/retry": {"period_init_ms": 100, "period_max_ms": 200, "period_increase_factor": 1}}
+# Both ends are clients of the router: a router does not forward between peers that, with gossip
+# scouting off, never learn of each other.
+CLIENT = {"mode": "client", **RECONNECT}
+
+
+class Router:
+    def __init__(self, endpoint: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", _ROUTER, endpoint], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True)
+        self._expect("router ready")
+
+    def _expect(self, text: str) -> None:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        assert text in line, f"router said {line!r}"
+
+    def restart(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write("restart\n")
+        self.proc.stdin.flush()
+        self._expect("router restarted")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            assert self.proc.stdin is not None
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+
+@pytest.fixture
+def routers() -> Iterator[list[Router]]:
+    started: list[Router] = []
+    try:
+        yield started
+    finally:
+        for r in started:
+            r.stop()
+
+
+def _toml_table(d: dict[str, Any]) -> str:
+    def value(v: Any) -> str:
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+        return json.dumps(v)
+
+    return "\n".join(f"{json.dumps(k)} = {value(v)}" for k, v in d.items())
+
+
+@pytest.mark.e2e
+def test_router_restart_mid_flight_holds_then_resumes(tmp_path: Path, plants: list[PlantProc],  # noqa: F811
+                                                      routers: list[Router]) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = Router(endpoint)
+    routers.append(router)
+    plant = PlantProc(tmp_path, {"zenoh_listen": [], "zenoh_connect": [endpoint], "zenoh_extra": CLIENT})
+    plants.append(plant)
+    cfg = tmp_path / "flight.toml"
+    cfg.write_text(f"[failsafe]\nland_after_s = 4.0\n\n[zenoh.extra]\n{_toml_table(CLIENT)}\n")
+    rec = tmp_path / "rec"
+    cmd = [sys.executable, "-m", "gcs", "fly", "--mavlink", plant.gcs_mavlink, "--zenoh-connect", endpoint,
+           "--config", str(cfg), "--viewer", "none", "--record", str(rec), "--quiet", "--traj", "hover",
+           "--duration", "12"]
+    gcs = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: gcs.poll() is None and any("approach -> track" in e["text"] for e in events(rec)), 120.0,
+                 "the tracking phase", poll_s=0.1)
+        router.restart()
+        _, err = gcs.communicate(timeout=120)
+    finally:
+        if gcs.poll() is None:
+            gcs.kill()
+            gcs.communicate(timeout=30)
+    plant.stop()
+    err = " ".join(err.split())
+    assert gcs.returncode == 0, err
+    s, truth = read_samples(rec / "samples.parquet"), read_truth(plant.truth)
+    runs = [p for i, p in enumerate(s["phase"]) if i == 0 or p != s["phase"][i - 1]]
+    # The outage was seen (the mocap stopped), held through, and tracking resumed.
+    i = runs.index("track")
+    assert runs[i:i + 3] == ["track", "hold", "track"] and runs[-3:] == ["land", "landed", "done"], runs
+    assert any("mocap back after" in e["text"] for e in events(rec))
+    hold = s["phase"] == "hold"
+    assert np.all(s["u_x"][hold] == 0.0) and np.all(s["u_z"][hold] == 0.0)
+    # Held in place through the outage (true position), landed at the end.
+    flying = (truth["z"] > 0.9) & (truth["armed"] == 1.0)
+    assert float(np.max(np.hypot(truth["x"][flying], truth["y"][flying]))) < 0.1
+    assert truth["landed"][-1] == 1.0 and truth["armed"][-1] == 0.0

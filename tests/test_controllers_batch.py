@@ -9,7 +9,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controllers import CHANNELS, ControllerInputError, ControllerParamError, InvalidTimeStep, NonFiniteInput, make_law
+from controllers import (
+    CHANNELS,
+    ControllerInputError,
+    ControllerParamError,
+    InvalidTimeStep,
+    NonFiniteInput,
+    make_law,
+)
 from controllers.batch import BatchLaw, batch_from_laws, make_batch, wrap_pi
 from controllers.law import ChannelLaw
 

@@ -12,10 +12,11 @@
   next tick, applies them and replies (:meth:`CommandDisturbServer.ack` / :meth:`nack`) — the reply
   carries the flight-clock time it took effect, as the plant's carries its sim time. Nothing here
   blocks Zenoh's thread or the loop.
-* :class:`PlantDisturbSender` — sends the flight's scheduled plant disturbances to ``sim/V/disturb``
-  from a background thread: in lockstep the plant answers only after it steps, which needs the
-  loop's next setpoint, so the loop must not wait for the answer. Results come back through a
-  callback (on the sender's thread).
+* :class:`PlantDisturbSender` — sends the flight's scheduled plant disturbances to ``sim/V/disturb``.
+  The query leaves from the caller's thread (``session.get`` only sends; 0.1 ms), so in lockstep it
+  is on its way before the tick's setpoint and the plant applies it at the start of its next step;
+  the answer is awaited on a background thread, because the plant answers only after it steps,
+  which needs the loop's next setpoint. Results come back through a callback (on that thread).
 
 Both use a Zenoh session the caller owns and must outlive them.
 """
@@ -148,7 +149,7 @@ class PlantDisturbSender:
         self.key = simproto.disturb_key(vehicle)
         self._on_result = on_result
         self.timeout_s = timeout_s
-        self._q: queue.SimpleQueue[simproto.Disturbance | None] = queue.SimpleQueue()
+        self._q: queue.SimpleQueue[tuple[simproto.Disturbance, Any, str | None] | None] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
 
     def open(self) -> None:
@@ -156,8 +157,13 @@ class PlantDisturbSender:
         self._thread.start()
 
     def send(self, dist: simproto.Disturbance) -> None:
-        """Queue one request (returns at once)."""
-        self._q.put(dist)
+        """Send one request now (returns at once); its answer is awaited on the sender's thread."""
+        try:
+            replies = self._session.get(self.key, payload=dist.to_json(), timeout=self.timeout_s)
+        except Exception as exc:
+            self._q.put((dist, None, f"sending to {self.key} failed: {exc}"))
+            return
+        self._q.put((dist, replies, None))
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Stop after the request in flight (waiting at most ``timeout_s``); queued ones are dropped."""
@@ -168,20 +174,23 @@ class PlantDisturbSender:
 
     def _run(self) -> None:
         while True:
-            dist = self._q.get()
-            if dist is None:
+            item = self._q.get()
+            if item is None:
                 return
-            ack, error = self._ask(dist)
+            dist, replies, error = item
+            ack = None
+            if error is None:
+                ack, error = self._answer(replies)
             try:
                 self._on_result(dist, ack, error)
             except Exception:  # the flight's callback only queues; never let it kill this thread
                 pass
 
-    def _ask(self, dist: simproto.Disturbance) -> tuple[dict[str, Any] | None, str | None]:
+    def _answer(self, handler: Any) -> tuple[dict[str, Any] | None, str | None]:
         try:
-            replies = list(self._session.get(self.key, payload=dist.to_json(), timeout=self.timeout_s))
+            replies = list(handler)
         except Exception as exc:
-            return None, f"sending to {self.key} failed: {exc}"
+            return None, f"waiting for {self.key} failed: {exc}"
         for reply in replies:
             if reply.ok is None:
                 continue

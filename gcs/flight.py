@@ -43,7 +43,8 @@ costs is measured and written to metrics.json (``rerun``: µs per tick in the lo
 
 ``samples.parquet`` column ``t`` is seconds since the trajectory started. Before the tracking phase
 it is negative and counts towards the sequencer's planned start (exact from the approach on; during
-take-off an estimate that may move); ``time_s`` is the flight clock since the flight began.
+take-off an estimate that may move); ``time_s`` is the flight clock since the flight began;
+``clock_s`` the flight clock itself (in lockstep the plant's sim time, as in its acknowledgements).
 """
 
 from __future__ import annotations
@@ -1000,7 +1001,7 @@ class Flight:
             "t": t, "stamp": stamp, "x": x, "y": y, "z": z, "yaw": yaw,
             "x_ref": ref.pos_enu_m[0], "y_ref": ref.pos_enu_m[1], "z_ref": ref.pos_enu_m[2], "yaw_ref": ref.yaw_rad,
             "u_x": u["x"], "u_y": u["y"], "u_z": u["z"], "u_yaw": u["yaw"], "phase": seq.phase.value,
-            "time_s": now - seq.t0_s, "latency_ms": latency_ms,
+            "time_s": now - seq.t0_s, "clock_s": now, "latency_ms": latency_ms,
             "pose_age_ms": pose_age_s * 1000.0 if math.isfinite(pose_age_s) else nan,
             "output": seq.output.value, "dt_ms": dt_tick * 1000.0,
             "sources_used": float(len(fused.sources_used)) if fused is not None else 0.0,

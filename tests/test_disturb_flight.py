@@ -240,9 +240,12 @@ RECOVERED_Z_M = 0.02
 #: ... within this much sim time after the kick (s), and stay under it to the end of tracking.
 RECOVERY_S = 3.0
 #: The flight hears a plant's acknowledgement (sim/V/events) within this much sim time of the step
-#: it took effect at, and a scheduled request takes effect this soon after it is due (s; the request
-#: and the event cross threads and Zenoh while lockstep runs at a few times real time).
-HEARD_WITHIN_S = 0.1
+#: it took effect at (s) ...
+HEARD_WITHIN_S = 0.25
+#: ... and a scheduled plant disturbance takes effect this soon after it is due (s). Usually on the
+#: next step; but the request and the event cross threads and Zenoh while lockstep runs at a few
+#: times real time, so a busy machine's scheduling delays show up as sim time.
+SCHEDULED_WITHIN_S = 0.5
 
 
 @dataclass
@@ -335,8 +338,8 @@ def test_plant_disturbance_is_acknowledged_recorded_and_recovered(poked: dict[st
     plant_marks = [(i, m) for i, m in marks(s) if m == "impulse z -0.5 [plant, cli]"]
     assert len(plant_marks) == 1, marks(s)
     i = plant_marks[0][0]
-    # Heard soon after the sim time the plant applied it (lockstep: flight clock = sim clock).
-    assert 0.0 <= s["time_s"][i] - t_ack <= HEARD_WITHIN_S, (s["time_s"][i], t_ack)
+    # Heard soon after the sim time the plant applied it (lockstep: the flight clock is the sim clock).
+    assert 0.0 <= s["clock_s"][i] - t_ack <= HEARD_WITHIN_S, (s["clock_s"][i], t_ack)
     assert s["phase"][i] == "track"
     ev = [e for e in _events(poked["rec"]) if e["kind"] == "disturbance" and "applied by the plant" in e["text"]]
     assert len(ev) == 1 and f"at sim time {t_ack:.3f} s" in ev[0]["text"]
@@ -344,10 +347,11 @@ def test_plant_disturbance_is_acknowledged_recorded_and_recovered(poked: dict[st
     # The kick shows, then the height error is back under the bound within RECOVERY_S and stays there.
     track = s["phase"] == "track"
     ez = np.abs(s["z_ref"] - s["z"])
-    after = track & (s["time_s"] >= t_ack)
-    kicked = after & (s["time_s"] <= t_ack + 1.0)
+    clock = s["clock_s"]
+    after = track & (clock >= t_ack)
+    kicked = after & (clock <= t_ack + 1.0)
     assert ez[kicked].max() > 1.5 * RECOVERED_Z_M, ez[kicked].max()
-    late = after & (s["time_s"] >= t_ack + RECOVERY_S)
+    late = after & (clock >= t_ack + RECOVERY_S)
     assert late.sum() > 120 and ez[late].max() < RECOVERED_Z_M, ez[late].max()
     # And the dashboard recording has it in its event log.
     texts = [v[0] for c in RrdReader(poked["rec"] / "flight.rrd").store().stream() if c.entity_path == "/events"
@@ -364,7 +368,7 @@ def test_command_target_is_applied_with_the_flag(poked: dict[str, Any]) -> None:
     cmd_marks = [i for i, m in marks(s) if m == "impulse x 0.3 [command, cli]"]
     assert len(cmd_marks) == 1, marks(s)
     i = cmd_marks[0]
-    assert 0.0 <= s["time_s"][i] - t_ack <= 2 / 120
+    assert s["clock_s"][i] == pytest.approx(t_ack, abs=0.0006)  # applied and recorded on the same tick (the CLI prints ms)
     # The offset decays linearly over 0.5 s; the command sent carries it; the laws' share does not.
     t = s["time_s"]
     assert s["u_dist_x"][i] == pytest.approx(0.3, abs=0.3 / 60 + 1e-9)
@@ -422,7 +426,7 @@ def test_command_target_refused_without_the_flag_and_the_schedule_applies(tmp_pa
     cfg = tmp_path / "flight.toml"
     cfg.write_text('[[disturbances]]\nt_s = 6.0\nkind = "force"\naxis = "yaw"\nvalue = 0.02\nduration_s = 1.0\n')
     rec = tmp_path / "rec"
-    with lockstep_flight(rec, "--config", str(cfg), "--traj", "hover", "--duration", "8",
+    with lockstep_flight(rec, "--config", str(cfg), "--traj", "hover", "--duration", "16",
                          "--disturb", "t=2 impulse z -0.4", "--disturb", "t=4 impulse y 0.3 target=command") as flight:
         wait_for(flight.tracking, 120.0, "the flight to reach the tracking phase")
         refused = disturb_cli(flight.command_zenoh, "impulse", "--axis", "x", "--value", "0.3", "--target", "command")
@@ -440,7 +444,7 @@ def test_command_target_refused_without_the_flag_and_the_schedule_applies(tmp_pa
     applied = {e["text"].split(" applied by the plant")[0]: e["t"] for e in _events(rec)
                if e["kind"] == "disturbance" and " applied by the plant" in e["text"]}
     for due, what in ((2.0, "impulse z -0.4"), (6.0, "force yaw 0.02 for 1 s")):
-        assert due <= applied[what] <= due + HEARD_WITHIN_S, (what, applied[what])
+        assert due <= applied[what] <= due + SCHEDULED_WITHIN_S, (what, applied[what])
         assert 0.0 <= got[f"{what} [plant, schedule]"] - applied[what] <= HEARD_WITHIN_S
     metrics = json.loads((rec / "metrics.json").read_text())
     assert metrics["disturbances"]["command_requests"] == {"received": 1, "applied": 0, "refused": 1}

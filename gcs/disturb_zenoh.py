@@ -40,25 +40,27 @@ REFUSED_WITHOUT_FLAG = ("this flight was started without --allow-command-disturb
 
 
 def open_command_session(options: Any, listen: str | None) -> tuple[Any, str | None]:
-    """A Zenoh session for the command-disturbance queryable: ``options`` (the flight's
-    :class:`gcs.zenoh_conf.ZenohOptions`, whose endpoints it connects to and listens on) plus
-    ``listen``. Returns ``(session, problem)``: if ``listen`` cannot be opened (the port is taken by
-    another flight) the session is opened without it and ``problem`` says so in one sentence.
-    Raises :class:`gcs.zenoh_conf.ZenohConfigError` only if the flight's own endpoints fail."""
+    """A Zenoh session for the command-disturbance queryable: it connects where the flight's
+    :class:`gcs.zenoh_conf.ZenohOptions` connect (its listen endpoints belong to the flight's main
+    session) and listens on ``listen``. Returns ``(session, problem)``: if ``listen`` cannot be
+    opened (the port is taken by another flight) the session is opened without it and ``problem``
+    says so in one sentence. Raises :class:`gcs.zenoh_conf.ZenohConfigError` only if the flight's
+    own endpoints fail."""
     from dataclasses import replace
 
     from gcs.zenoh_conf import ZenohConfigError, open_session
 
+    connect_only = replace(options, listen=())
     if listen is None:
-        return open_session(options), None
+        return open_session(connect_only), None
     try:
-        return open_session(replace(options, listen=(*options.listen, listen))), None
+        return open_session(replace(connect_only, listen=(listen,))), None
     except ZenohConfigError as exc:
         why = ("the port is in use, by another flight? (give each its own --disturb-endpoint)"
                if "in use" in str(exc) else str(exc).splitlines()[0][:160])
         problem = (f"cannot listen on {listen} for gcs disturb --target command: {why}; reachable only "
                    "through the flight's own Zenoh endpoints")
-    return open_session(options), problem
+    return open_session(connect_only), problem
 
 
 class CommandDisturbServer:

@@ -443,7 +443,9 @@ class Flight:
             mocap = MocapSubscriber(ordered, [s.key for s in cfg.sources], self.on_sample)
             if self.mode == "lockstep":
                 clock = ClockSubscriber(ordered, cfg.vehicle, self.on_clock)
-            events = EventSubscriber(session, cfg.vehicle, self.on_plant_event)
+            # On the in-order session too: the plant publishes an applied disturbance before the clock
+            # tick of its step, so the loop hears it on that tick (PROTOCOL, Lockstep 1).
+            events = EventSubscriber(ordered, cfg.vehicle, self.on_plant_event)
             disturb_session, problem = open_command_session(cfg.zenoh.options(), self.command_disturb_endpoint)
             if problem is not None:
                 self._say_raw("warning", problem)

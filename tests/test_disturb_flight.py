@@ -239,9 +239,10 @@ FLY_TIMEOUT_S = 240.0
 RECOVERED_Z_M = 0.02
 #: ... within this much sim time after the kick (s), and stay under it to the end of tracking.
 RECOVERY_S = 3.0
-#: The flight hears a plant's acknowledgement (sim/V/events) within this much sim time of the step
-#: it took effect at (s) ...
-HEARD_WITHIN_S = 0.25
+#: The flight hears a plant's acknowledgement (sim/V/events) on the tick after the step it took
+#: effect at: the plant publishes it before that step's clock tick, and the flight subscribes in
+#: order (s, one tick plus rounding) ...
+HEARD_WITHIN_S = 1.5 / 120
 #: ... and a scheduled plant disturbance takes effect this soon after it is due (s). Usually on the
 #: next step; but the request and the event cross threads and Zenoh while lockstep runs at a few
 #: times real time, so a busy machine's scheduling delays show up as sim time.

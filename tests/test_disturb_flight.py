@@ -482,3 +482,13 @@ def test_command_session_falls_back_when_its_port_is_taken(flight_session: tuple
         server.close()
     finally:
         session.close()
+
+
+def test_command_session_leaves_the_flights_own_listeners_alone(flight_session: tuple[str, Any]) -> None:
+    """``gcs fly --zenoh-listen X``: the main session holds X; the command session must not listen on it."""
+    from gcs.disturb_zenoh import open_command_session
+
+    held, _ = flight_session
+    session, problem = open_command_session(as_options(listen=[held]), f"tcp/127.0.0.1:{free_tcp_port()}")
+    session.close()
+    assert problem is None

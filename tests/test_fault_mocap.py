@@ -218,11 +218,9 @@ def _rogue_payloads(stamp_s: float) -> list[tuple[str, bytes]]:
 
 
 @pytest.mark.e2e
-@pytest.mark.xfail(strict=True, reason="since the flight's event/clock hearing changed (827ee92) only the "
-                   "first rogue payload of each kind is counted in flight; the fusion-level tests count "
-                   "every one. Open in issue 7.")
 def test_bad_payloads_published_into_a_live_flight_are_counted_and_change_nothing(
         tmp_path: Path, flying: list[Flying]) -> None:  # noqa: F811
+    from gcs import simproto
     from gcs.fusion import RejectReason
     from gcs.zenoh_conf import as_options, open_session
 
@@ -233,22 +231,30 @@ def test_bad_payloads_published_into_a_live_flight_are_counted_and_change_nothin
     f = Flying(rec, "--sim", "--lockstep", "--traj", "hover", "--duration", "8", "--zenoh-listen", endpoint)
     flying.append(f)
     f.wait_event("approach -> track", 120.0)
-    session = open_session(as_options(connect=[endpoint]))
+    args = [str(a) for a in f.proc.args]  # type: ignore[union-attr]
+    plant_endpoint = args[args.index("--zenoh-connect") + 1]
+    session = open_session(as_options(connect=[endpoint, plant_endpoint]))
+    ticks: list[int] = []
+    clock = session.declare_subscriber(simproto.clock_key("drone1"), lambda _s: ticks.append(1))
     try:
         pub = session.declare_publisher(KEY)
         # A put before the ground station's subscriber is routed to us reaches nobody.
         wait_for(lambda: bool(pub.matching_status.matching), 30.0, "the ground station's mocap subscriber")
         sent: dict[str, int] = {}
-        # A rogue publisher on the vehicle's own key, a few rounds of every bad kind.
+        # A rogue publisher on the vehicle's own key: five rounds of every bad kind, one payload per
+        # lockstep step (all at once they would land in one step and mostly be dropped, counted as
+        # 'rate', before they are decoded: the source's burst budget is 8 samples).
         t_stamp = 12.0
         for _ in range(5):
             for name, data in _rogue_payloads(t_stamp):
+                seen = len(ticks)
+                wait_for(lambda seen=seen: len(ticks) > seen, 10.0, "the next lockstep tick")  # type: ignore[misc]
                 pub.put(data)
                 sent[name] = sent.get(name, 0) + 1
             t_stamp += 0.01
-            wait_for(lambda: f.proc.poll() is None, 1.0, "gcs fly still flying")
         pub.undeclare()
     finally:
+        clock.undeclare()
         session.close()
     code = f.finish(120.0)
     assert code == 0, f.stderr

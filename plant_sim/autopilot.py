@@ -393,9 +393,9 @@ class Autopilot:
         return n > min_rate_hz * _STREAM_WINDOW_S
 
     def _resolve(self, sp: Setpoint) -> _Target:
-        pos, yaw = self._pos_yaw()
         if sp.frame == "local":
             return _Target(sp.pos_m, sp.vel_mps, sp.yaw_rad, sp.yaw_rate_radps)
+        pos, yaw = self._pos_yaw()
         c, s = math.cos(yaw), math.sin(yaw)
 
         def rot(v: Vec3) -> Vec3:
@@ -429,59 +429,70 @@ class Autopilot:
             if limit > 0.0 and t_s - self._armed_t >= limit:
                 self._do_disarm("no takeoff")
 
-    def _clip(self, v: np.ndarray, rate: float) -> tuple[np.ndarray, float]:
-        lim = self._lim
-        out = v.copy()
-        h = math.hypot(out[0], out[1])
-        if h > lim.vel_xy_mps:
-            out[:2] *= lim.vel_xy_mps / h
-        out[2] = min(max(out[2], -lim.vel_down_mps), lim.vel_up_mps)
-        return out, min(max(rate, -lim.yaw_rate_radps), lim.yaw_rate_radps)
+    # The per-step path below is plain floats: numpy's per-call overhead on 3-vectors cost more
+    # than the arithmetic (the results are the same operations on the same numbers).
 
-    def _hold_cmd(self, pos: np.ndarray, yaw: float, target: Vec3, yaw_t: float) -> tuple[np.ndarray, float]:
+    def _pos_yaw_floats(self) -> tuple[Vec3, float]:
+        s = self.vehicle.state
+        x, y, z = np.asarray(s.pos_enu_m, dtype=np.float64).tolist()
+        return (x, y, z), yaw_from_quat(s.quat_enu_xyzw)
+
+    def _clip(self, v: Vec3, rate: float) -> tuple[Vec3, float]:
         lim = self._lim
-        err = np.asarray(target, dtype=np.float64) - pos
-        v = np.array([lim.pos_xy_p * err[0], lim.pos_xy_p * err[1], lim.pos_z_p * err[2]])
+        vx, vy, vz = v
+        h = math.hypot(vx, vy)
+        if h > lim.vel_xy_mps:
+            k = lim.vel_xy_mps / h
+            vx, vy = vx * k, vy * k
+        vz = min(max(vz, -lim.vel_down_mps), lim.vel_up_mps)
+        return (vx, vy, vz), min(max(rate, -lim.yaw_rate_radps), lim.yaw_rate_radps)
+
+    def _hold_cmd(self, pos: Vec3, yaw: float, target: Vec3, yaw_t: float) -> tuple[Vec3, float]:
+        lim = self._lim
+        v = (lim.pos_xy_p * (target[0] - pos[0]), lim.pos_xy_p * (target[1] - pos[1]),
+             lim.pos_z_p * (target[2] - pos[2]))
         return v, lim.yaw_p * wrap_pi(yaw_t - yaw)
 
-    def _command(self, t_s: float) -> tuple[np.ndarray, float]:
+    def _command(self, t_s: float) -> tuple[Vec3, float]:
         """The velocity (ENU m/s) and yaw-rate (rad/s) setpoint for the current behaviour."""
-        zero = np.zeros(3)
+        zero = (0.0, 0.0, 0.0)
         if not self.armed:
             return zero, 0.0
-        pos, yaw = self._pos_yaw()
         b = self._behaviour
         if b is _Behaviour.IDLE:
             return zero, 0.0
+        pos, yaw = self._pos_yaw_floats()
         if b is _Behaviour.HOLD:
             v, r = self._hold_cmd(pos, yaw, self._hold_pos, self._hold_yaw)
         elif b is _Behaviour.TAKEOFF:
             target = (self._hold_pos[0], self._hold_pos[1], self._takeoff_alt_m)
             v, r = self._hold_cmd(pos, yaw, target, self._hold_yaw)
-            v[2] = min(v[2], self._takeoff_speed_mps())
-            if abs(self._takeoff_alt_m - float(pos[2])) < _TAKEOFF_ACCEPT_M:
+            v = (v[0], v[1], min(v[2], self._takeoff_speed_mps()))
+            if abs(self._takeoff_alt_m - pos[2]) < _TAKEOFF_ACCEPT_M:
                 self._takeoff_done(t_s)
         elif b is _Behaviour.LAND:
             v, r = self._hold_cmd(pos, yaw, self._hold_pos, self._hold_yaw)
-            v[2] = -self._land_speed_mps()
+            v = (v[0], v[1], -self._land_speed_mps())
         else:
             v, r = self._external_cmd(pos, yaw)
         return self._clip(v, r)
 
-    def _external_cmd(self, pos: np.ndarray, yaw: float) -> tuple[np.ndarray, float]:
+    def _external_cmd(self, pos: Vec3, yaw: float) -> tuple[Vec3, float]:
         tgt = self._target
         if tgt is None:
             return self._hold_cmd(pos, yaw, self._hold_pos, self._hold_yaw)
         lim = self._lim
         if tgt.pos_enu_m is not None:
-            err = np.asarray(tgt.pos_enu_m) - pos
-            v = np.array([lim.pos_xy_p * err[0], lim.pos_xy_p * err[1], lim.pos_z_p * err[2]])
+            tp = tgt.pos_enu_m
+            v = (lim.pos_xy_p * (tp[0] - pos[0]), lim.pos_xy_p * (tp[1] - pos[1]), lim.pos_z_p * (tp[2] - pos[2]))
             if tgt.vel_enu_mps is not None:
-                v += np.asarray(tgt.vel_enu_mps)
+                tv = tgt.vel_enu_mps
+                v = (v[0] + tv[0], v[1] + tv[1], v[2] + tv[2])
         elif tgt.vel_enu_mps is not None:
-            v = np.asarray(tgt.vel_enu_mps, dtype=np.float64).copy()
+            tv = tgt.vel_enu_mps
+            v = (float(tv[0]), float(tv[1]), float(tv[2]))
         else:
-            v = np.zeros(3)
+            v = (0.0, 0.0, 0.0)
         if tgt.yaw_rad is not None:
             r = lim.yaw_p * wrap_pi(tgt.yaw_rad - yaw)
         elif tgt.yaw_rate_radps is not None:

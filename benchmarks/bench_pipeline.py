@@ -159,7 +159,6 @@ def run(ctx: BenchContext) -> BenchResult:
     for label in ("p50", "p99", "max"):
         res.add("station's own view (metrics.json arrival -> sent)", label, "ms",
                 [float(s["inside_ms"].get(label) or float("nan")) for s in stations])
-    over: dict[str, list[float]] = {}
     for label, q in (*qs, ("max", 100.0)):
         diffs, ratios = [], []
         for f, s in zip(floors, stations, strict=True):
@@ -167,11 +166,17 @@ def run(ctx: BenchContext) -> BenchResult:
             fl = percentile(f, q) * 1e3
             diffs.append(st - fl)
             ratios.append(st / fl if fl > 0 else float("nan"))
-        over[label] = diffs
         res.add("station overhead (station - floor)", label, "ms", diffs)
         res.add("station / floor", label, "ratio", ratios)
-    res.targets.append(Target("station overhead p99, 1 vehicle", min(over["p99"]), 0.5, "ms",
-                              note="p99 of the station minus p99 of the floor, same repeat"))
+    # Best against best: a repeat whose floor caught a hiccup would otherwise show a negative overhead.
+    st99 = res.find("station: gcs fly (mocap mode, HODFC)", "p99").best
+    fl99 = res.find("floor: Zenoh -> echo process -> UDP", "p99").best
+    res.targets.append(Target("station overhead p99, 1 vehicle", st99 - fl99, 0.5, "ms",
+                              note="best station p99 minus best floor p99 over the repeats"))
+    st50 = res.find("station: gcs fly (mocap mode, HODFC)", "p50").best
+    fl50 = res.find("floor: Zenoh -> echo process -> UDP", "p50").best
+    res.notes.append(f"best against best: p50 {st50:.2f} ms vs floor {fl50:.2f} ms (+{st50 - fl50:.2f} ms, "
+                     f"x{st50 / fl50:.1f}); p99 {st99:.2f} vs {fl99:.2f} ms (+{st99 - fl99:.2f} ms)")
     res.notes.append(f"floor: {floor_n} poses at 120 Hz per repeat; station: a hover tracked for {track_s:g} s "
                      "(plus take-off and landing), setpoints of the first second left out; "
                      f"{ctx.repeats} repeats")

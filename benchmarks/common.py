@@ -177,21 +177,27 @@ def machine() -> dict[str, Any]:
     return info
 
 
-def cpu_busy_share(window_s: float = 1.0) -> float:
-    """The share of all cores busy over ``window_s`` (from /proc/stat; NaN where unavailable)."""
-    def sample() -> tuple[int, int]:
+def cpu_times() -> tuple[int, int]:
+    """(total, idle) jiffies of all cores since boot, from /proc/stat ((0, 0) where unavailable)."""
+    try:
         with open("/proc/stat", encoding="ascii") as fh:
             vals = [int(v) for v in fh.readline().split()[1:]]
-        idle = vals[3] + (vals[4] if len(vals) > 4 else 0)
-        return sum(vals), idle
-
-    try:
-        t0, i0 = sample()
-        time.sleep(window_s)
-        t1, i1 = sample()
+        return sum(vals), vals[3] + (vals[4] if len(vals) > 4 else 0)
     except (OSError, ValueError, IndexError):
-        return math.nan
-    return 1.0 - (i1 - i0) / (t1 - t0) if t1 > t0 else math.nan
+        return 0, 0
+
+
+def busy_between(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """The share of all cores busy between two :func:`cpu_times` samples (NaN if unknown)."""
+    total, idle = after[0] - before[0], after[1] - before[1]
+    return 1.0 - idle / total if total > 0 else math.nan
+
+
+def cpu_busy_share(window_s: float = 1.0) -> float:
+    """The share of all cores busy over ``window_s`` (from /proc/stat; NaN where unavailable)."""
+    t0 = cpu_times()
+    time.sleep(window_s)
+    return busy_between(t0, cpu_times())
 
 
 def wait_until_quiet(max_wait_s: float, busy_limit: float = 0.25, log: Callable[[str], None] | None = None) -> float:

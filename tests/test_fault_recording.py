@@ -65,5 +65,7 @@ def test_a_full_disk_does_not_stop_the_flight(tmp_path: Path, plants: list[Plant
                    "(which cannot be written either); it does not show them (dashboard-owned until .dash_done)")
 def test_a_full_disk_is_shown_to_the_operator(tmp_path: Path, plants: list[PlantProc]) -> None:  # noqa: F811
     proc, _, _ = _fly_on_a_full_disk(tmp_path, plants)
-    assert "recording" in proc.stderr.lower() and ("error" in proc.stderr.lower() or "cannot" in proc.stderr.lower())
-    assert "samples.parquet" in proc.stderr
+    # Even with --quiet (no event log): the summary says the recording is incomplete and why.
+    said = (proc.stdout + " " + proc.stderr).lower()
+    assert "recording" in said and "error" in said, said
+    assert "samples.parquet" in said and ("file too large" in said or "no space" in said), said

@@ -62,7 +62,7 @@ from typing import Any
 from gcs import frames, simproto
 from gcs.config import FlightConfig, GeofenceConfig, LimitsConfig
 from gcs.errors import FlightAborted
-from gcs.fusion import FusedPose, Fusion
+from gcs.fusion import REJECTION_TEXT, FusedPose, Fusion
 from gcs.sequencer import (
     Flavour,
     HoldRef,
@@ -89,6 +89,12 @@ _PROGRESS_PERIOD_S = 0.2
 _CHANNELS = ("z", "yaw", "x", "y")
 #: Fusion health goes to the dashboard this often (s of flight clock).
 HEALTH_PERIOD_S = 0.1
+#: A kind of mocap rejection (source, reason) is shown at once, then summed at most this often, s
+#: (monotonic): a source sending garbage at 120 Hz must not drown the event log.
+REJECTION_EVENT_PERIOD_S = 1.0
+#: Recording write errors are shown at most this often, s (monotonic): showing one writes
+#: events.jsonl, which fails too on a full disk.
+RECORDING_ERROR_EVENT_PERIOD_S = 5.0
 
 
 class FlightInterrupted(FlightAborted):
@@ -369,6 +375,11 @@ class Flight:
         self._plant_sender: Any = None
         self._next_health_s = -math.inf
         self._rerun_s = 0.0  # time the loop spent handing data to the Rerun log (s)
+        # bad input and recording problems shown to the operator (rate-limited)
+        self._rejections_unshown: dict[tuple[int, str], int] = {}
+        self._rejection_shown_mono: dict[tuple[int, str], float] = {}
+        self._recording_errors_seen = 0
+        self._recording_error_shown_mono = -math.inf
 
     # --- inputs from other threads (Zenoh callbacks, signal handlers) ------------------------------
 
@@ -552,6 +563,8 @@ class Flight:
         except Exception as exc:
             self._emergency_land(exc)
             raise
+        finally:
+            self._flush_rejections()
 
     def _emergency_land(self, exc: Exception) -> None:
         """A bug in the loop: ask the autopilot to land (best effort) before the error propagates."""
@@ -598,11 +611,56 @@ class Flight:
         reason = self.fusion.add_sample(idx, arrival_s, payload)
         if reason is not None:
             self._count(f"mocap_rejected_{reason.value}")
+            self._show_rejection(idx, reason.value, mono)
             return False
         self._last_sample_mono = mono if self._last_sample_mono is None else max(self._last_sample_mono, mono)
         if idx == self.primary:
             self._last_primary_mono = mono
         return True
+
+    def _show_rejection(self, idx: int, reason: str, mono: float) -> None:
+        """An event for a rejected mocap sample: the first of its kind at once, then the count of
+        the rest at most every :data:`REJECTION_EVENT_PERIOD_S` (and at the end of the flight)."""
+        key = (idx, reason)
+        unshown = self._rejections_unshown.get(key, 0) + 1
+        last = self._rejection_shown_mono.get(key)
+        if last is not None and mono - last < REJECTION_EVENT_PERIOD_S:
+            self._rejections_unshown[key] = unshown
+            return
+        self._rejections_unshown[key] = 0
+        self._rejection_shown_mono[key] = mono
+        self._say_raw("warning", self._rejection_text(idx, reason, unshown, first=last is None))
+
+    def _rejection_text(self, idx: int, reason: str, n: int, *, first: bool) -> str:
+        src = self.cfg.sources[idx]
+        total = self.counters.get(f"mocap_rejected_{reason}", 0)
+        what = REJECTION_TEXT.get(reason, reason)
+        head = f"mocap: rejected a sample of {src.label!r} ({src.key}): {reason} ({what})"
+        if first:
+            return head
+        return f"{head}; {n} since the last report, {total} of this kind in all"
+
+    def _flush_rejections(self) -> None:
+        """Show the rejections counted since their last event (the flight is ending)."""
+        for (idx, reason), n in sorted(self._rejections_unshown.items()):
+            if n:
+                self._say_raw("warning", self._rejection_text(idx, reason, n, first=False))
+        self._rejections_unshown.clear()
+
+    def _check_recording(self) -> None:
+        """Show new recording write errors (full disk, unwritable folder): the flight goes on, the
+        operator must know the recording is incomplete. Rate-limited; events.jsonl may fail too."""
+        rec = self._recorder
+        if rec is None or rec.write_errors == self._recording_errors_seen:
+            return
+        mono = time.monotonic()
+        if mono - self._recording_error_shown_mono < RECORDING_ERROR_EVENT_PERIOD_S:
+            return
+        self._recording_error_shown_mono = mono
+        self._recording_errors_seen = rec.write_errors
+        latest = rec.errors[-1] if rec.errors else "unknown"
+        self._say_raw("error", f"recording error ({rec.write_errors} so far; the flight goes on, the recording "
+                               f"is incomplete): {latest}")
 
     def _wait_lockstep(self) -> float | None:
         item = self._get(_POLL_S)
@@ -1020,6 +1078,7 @@ class Flight:
             row["disturbance"] = "; ".join(self._marks)
             self._marks.clear()
         self._recorder.log_tick(row)
+        self._check_recording()
         started = time.perf_counter()
         self._rerun.log_tick(t, fused, ref, u)
         self._rerun.log_loop(t, latency_ms, self._overruns)
@@ -1058,6 +1117,19 @@ class Flight:
 
     def _count(self, name: str) -> None:
         self.counters[name] = self.counters.get(name, 0) + 1
+
+
+def recording_problems(metrics: Mapping[str, Any]) -> list[str]:
+    """Lines for the flight summary when the recording is incomplete (write errors: full disk,
+    unwritable folder); empty when it is whole. Printed even with ``--quiet``."""
+    errors = list(metrics.get("recorder_errors") or [])
+    if not errors:
+        return []
+    lines = [f"recording incomplete: {len(errors)}{'+' if len(errors) >= 20 else ''} write error(s); "
+             f"the flight itself was not affected. First: {errors[0]}"]
+    if len(errors) > 1:
+        lines.append(f"last recording error: {errors[-1]}")
+    return lines
 
 
 def summary_rows(metrics: Mapping[str, Any]) -> list[tuple[str, str, str, str]]:

@@ -193,6 +193,10 @@ def print_summary(console: Console, result: Any, cfg: FlightConfig) -> None:
                       f"({loop['speedup']:.1f}x real time), sync misses {loop.get('lockstep_sync_miss', 0)}",
                       soft_wrap=True)
     console.print(f"recording: {result.record_dir}", soft_wrap=True)
+    from gcs.flight import recording_problems
+
+    for line in recording_problems(m):
+        console.print(Text(line, style="bold red"), soft_wrap=True)
 
 
 @app.command()

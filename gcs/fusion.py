@@ -114,6 +114,23 @@ class RejectReason(enum.StrEnum):
     RATE = "rate"
 
 
+#: What each rejection means, for the operator's event log (keyed by :class:`RejectReason` value).
+REJECTION_TEXT: dict[str, str] = {
+    RejectReason.TRUNCATED: "the payload ends before the PoseStamped does",
+    RejectReason.OVERSIZED: "the payload is larger than any PoseStamped",
+    RejectReason.BAD_ENCAPSULATION: "not CDR-encapsulated (wrong type or encoding)",
+    RejectReason.BAD_STRING: "header.frame_id is not a valid string",
+    RejectReason.FRAME_CHANGED: "header.frame_id differs from the source's first samples",
+    RejectReason.NONFINITE: "NaN, inf or an absurd position",
+    RejectReason.LATE: "its delay grew too far beyond the source's usual",
+    RejectReason.BAD_QUATERNION: "zero or non-unit quaternion",
+    RejectReason.OUT_OF_ORDER: "the stamp goes backwards",
+    RejectReason.DUPLICATE: "the same stamp again",
+    RejectReason.JUMP: "the pose jumped further than physically possible",
+    RejectReason.RATE: "more samples per second than the source's rate limit",
+}
+
+
 _FROM_DECODE = {
     cdr.DecodeReason.TRUNCATED: RejectReason.TRUNCATED,
     cdr.DecodeReason.OVERSIZED: RejectReason.OVERSIZED,

@@ -274,8 +274,6 @@ def test_bad_payloads_published_into_a_live_flight_are_counted_and_change_nothin
 
 
 @pytest.mark.e2e
-@pytest.mark.xfail(strict=True, reason="gcs/flight.py counts mocap rejections but shows no event for them "
-                   "(dashboard-owned until .dash_done)")
 def test_mocap_rejections_are_shown_as_events(tmp_path: Path, flying: list[Flying]) -> None:  # noqa: F811
     from gcs.zenoh_conf import as_options, open_session
 

@@ -61,8 +61,6 @@ def test_a_full_disk_does_not_stop_the_flight(tmp_path: Path, plants: list[Plant
 
 
 @pytest.mark.e2e
-@pytest.mark.xfail(strict=True, reason="gcs/flight.py keeps the recorder's write errors in metrics.json only "
-                   "(which cannot be written either); it does not show them (dashboard-owned until .dash_done)")
 def test_a_full_disk_is_shown_to_the_operator(tmp_path: Path, plants: list[PlantProc]) -> None:  # noqa: F811
     proc, _, _ = _fly_on_a_full_disk(tmp_path, plants)
     # Even with --quiet (no event log): the summary says the recording is incomplete and why.

@@ -35,7 +35,7 @@ class FohDiscretiser:
     time steps jitter cannot grow memory without bound.
     """
 
-    def __init__(self, a_mat: NDArray[np.float64], b_mat: NDArray[np.float64], cache_size: int = 64) -> None:
+    def __init__(self, a_mat: NDArray[np.float64], b_mat: NDArray[np.float64], cache_size: int = 256) -> None:
         a = np.array(a_mat, dtype=np.float64)
         b = np.array(b_mat, dtype=np.float64)
         if b.ndim == 1:

@@ -73,7 +73,7 @@ class _FloatSteps:
     numpy's per-call overhead on arrays this small. Shared by twin HODs like the discretiser.
     """
 
-    def __init__(self, disc: FohDiscretiser, hold: Hold, cache_size: int = 64) -> None:
+    def __init__(self, disc: FohDiscretiser, hold: Hold, cache_size: int = 256) -> None:
         self.disc = disc
         self._hold = hold
         self._size = cache_size

@@ -89,6 +89,12 @@ _PROGRESS_PERIOD_S = 0.2
 _CHANNELS = ("z", "yaw", "x", "y")
 #: Fusion health goes to the dashboard this often (s of flight clock).
 HEALTH_PERIOD_S = 0.1
+#: Real-time modes: the laws' step length is rounded to this grid, s (2^-17 s, about 7.6 us; a
+#: 0.09 % change of an 8.33 ms step at most). A wall-clock dt is a new value every tick, and each
+#: new value costs every channel's discretisation a matrix exponential (HODFC 0.69 ms of CPU a
+#: tick instead of 0.12 ms); on the grid a jittering loop reuses a few hundred cached step lengths.
+#: The law's clock advances by the rounded steps, so the rounding never accumulates.
+LAW_DT_GRID_S = 2.0**-17
 #: A kind of mocap rejection (source, reason) is shown at once, then summed at most this often, s
 #: (monotonic): a source sending garbage at 120 Hz must not drown the event log.
 REJECTION_EVENT_PERIOD_S = 1.0
@@ -197,6 +203,16 @@ class ControlCore:
         self.counters[name] = self.counters.get(name, 0) + 1
 
 
+def law_step_s(last_s: float, now_s: float, *, grid_s: float | None) -> float:
+    """The control laws' step from their clock ``last_s`` to ``now_s``, s: exact without a grid,
+    else rounded to a multiple of ``grid_s`` (see :data:`LAW_DT_GRID_S`). Advancing the laws'
+    clock by the returned step keeps it within ``grid_s / 2`` of ``now_s`` for ever."""
+    dt = now_s - last_s
+    if grid_s is None:
+        return dt
+    return round(dt / grid_s) * grid_s
+
+
 def _clamp(v: float, m: float) -> float:
     return max(-m, min(m, v))
 
@@ -288,14 +304,29 @@ class Flight:
                  log: Callable[[str, str], None] | None = None, progress: Callable[[str], None] | None = None,
                  plant_alive: Callable[[], bool] | None = None, plant_stderr: Callable[[], str] | None = None,
                  meta: Mapping[str, Any] | None = None, wall_watchdog_s: float = WALL_WATCHDOG_S,
-                 allow_command_disturb: bool = False, command_disturb_endpoint: str | None = None) -> None:
+                 allow_command_disturb: bool = False, command_disturb_endpoint: str | None = None,
+                 entity_prefix: str = "", recording_id: str | None = None, blueprint: Any = None,
+                 claim_owner: bool = True) -> None:
         from gcs.disturbances import CommandDisturber, to_scheduled
 
         self.cfg = cfg
         self.record_dir = Path(record_dir)
         self.mode = cfg.loop.mode
         self.period_s = 1.0 / cfg.loop.rate_hz
-        self.traj = make_trajectory(cfg.trajectory.name, cfg.trajectory.params)
+        from gcs.trajectories import in_formation
+
+        # With the vehicle's formation offset and time shift (a fleet's place; zero for one vehicle).
+        tc = cfg.trajectory
+        self.traj = in_formation(make_trajectory(tc.name, tc.params), tc.offset_enu_m, tc.time_shift_s)
+        #: Fleet dashboard: entity paths under ``/<entity_prefix>/...``, one shared recording id, the
+        #: fleet's blueprint (gcs.rerun_log.RerunLog; "" / None / None: one vehicle, as before).
+        self.entity_prefix = entity_prefix
+        self.recording_id = recording_id
+        self.blueprint = blueprint
+        #: Declare the Zenoh ownership token gcs/<vehicle>/owner/<station> and refuse a vehicle that
+        #: another station's token already claims (docs/PROTOCOL.md, Ownership).
+        self.claim_owner = claim_owner
+        self._owner: Any = None
         self.duration_s = float(cfg.trajectory.duration_s or self.traj.default_duration_s)
         check_plan(self.traj, self.duration_s, cfg)
         start_pos, start_yaw = self.traj.start_pose()
@@ -432,10 +463,21 @@ class Flight:
             if start_plant is not None:
                 start_plant()
             session = open_session(cfg.zenoh.options())
+            if self.claim_owner:
+                from gcs.fleet import claim_vehicle
+
+                # Before anything is recorded or sent: two stations must never command one vehicle.
+                self._owner = claim_vehicle(session, cfg.vehicle)
+            fleet_kw: dict[str, Any] = {}
+            if self.entity_prefix:
+                fleet_kw["entity_prefix"] = self.entity_prefix
+            if self.blueprint is not None:
+                fleet_kw["blueprint"] = self.blueprint
             self._rerun = RerunLog(self.record_dir / "flight.rrd", mode=cfg.viewer, url=cfg.viewer_url,
-                                   recording_id=self.record_dir.name, controller=cfg.controller,
-                                   sources=[s.label for s in cfg.sources],
-                                   recording_name=f"{cfg.controller} {cfg.trajectory.name} ({self.record_dir.name})")
+                                   recording_id=self.recording_id or self.record_dir.name,
+                                   controller=cfg.controller, sources=[s.label for s in cfg.sources],
+                                   recording_name=f"{cfg.controller} {cfg.trajectory.name} ({self.record_dir.name})",
+                                   **fleet_kw)
             meta = {"controller": cfg.controller, "trajectory": cfg.trajectory.name, "duration_s": self.duration_s,
                     "rate_hz": cfg.loop.rate_hz, "vehicle": cfg.vehicle, "loop_mode": self.mode, **self.meta}
             recorder = FlightRecorder(self.record_dir, meta=meta, config=cfg.resolved_dict(), rerun=self._rerun)
@@ -480,6 +522,8 @@ class Flight:
             for sub in (events, clock, mocap):
                 if sub is not None:
                     sub.close()
+            if self._owner is not None:
+                self._owner.close()
             if disturb_session is not None:
                 try:
                     disturb_session.close()
@@ -880,14 +924,16 @@ class Flight:
                 new_pose = True
             if not new_pose:
                 return self._last_cmd
-            dt = now - self._last_law_t
+            # Lockstep steps are exact already; in real time the step goes on the grid.
+            dt = law_step_s(self._last_law_t, now, grid_s=None if self.mode == "lockstep" else LAW_DT_GRID_S)
             if dt <= 0.0:
                 return self._last_cmd
             if self.disturber.any_active:
                 cmd = self.core.step(ref.pos_enu_m, ref.yaw_rad, pos, yaw, dt, self.disturber.offset(now))
             else:
                 cmd = self.core.step(ref.pos_enu_m, ref.yaw_rad, pos, yaw, dt)
-            self._last_law_t = now
+            # In real time the laws' clock moves by the rounded steps: within half a grid step of now.
+            self._last_law_t = now if self.mode == "lockstep" else self._last_law_t + dt
         except ValueError as exc:  # controllers.ControllerInputError: refuse the tick, never send garbage
             self._law_errors += 1
             self._count("law_errors")

@@ -162,7 +162,7 @@ def test_jittery_step_lengths_keep_accuracy_and_bound_the_cache() -> None:
     keep = t[1:] >= T_SETTLED
     err = np.abs(est[keep, 1] - 0.12 * np.cos(0.4 * t[1:][keep]))
     assert err.max() < 4e-5  # measured 2.7e-5 (fixed dt: 1.7e-5; the worst dt is 1.3 H)
-    assert hod.cached_steps == 64  # 4800 distinct step lengths, LRU-bounded cache
+    assert hod.cached_steps == 256  # 4800 distinct step lengths, LRU-bounded cache
 
 
 # --- restraint (eq. 15): no peaking at start ---------------------------------------------

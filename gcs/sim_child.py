@@ -5,9 +5,11 @@ fields) from the flight's: the plant listens on the Zenoh endpoints the ground s
 sends MAVLink to the ground station's ``udpin`` port (or listens where it sends), publishes one
 mocap source per flight source (same key and frame) unless ``[sim]`` in the flight config says
 otherwise, and writes its ground truth into the flight's folder as ``truth.csv``.
+:func:`plant_config_for_fleet` does the same for a fleet's per-vehicle flight configs and gives
+one fleet plant configuration (``[[vehicle]]`` entries, one process, one Zenoh session).
 
-:class:`SimChild` runs ``python -m plant_sim --config PLANT.toml``, waits (with a deadline) for
-the line ``plant ready`` on its stdout, and always stops it — SIGTERM, then SIGKILL — also when
+:class:`SimChild` runs ``python -m plant_sim --config PLANT.toml`` (one vehicle or a fleet), waits
+(with a deadline) for the line ``plant ready`` on its stdout (a fleet prints it once every vehicle is open), and always stops it — SIGTERM, then SIGKILL — also when
 the flight raises. The child gets its own session so that the terminal's Ctrl-C reaches only the
 ground station (which then lands the vehicle while the plant keeps simulating); on Linux it is
 also told to terminate should the ground station die.
@@ -23,7 +25,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -79,6 +81,9 @@ def plant_config_for_flight(flight: Any, *, lockstep: bool, truth_log: Path | No
         data["sources"] = srcs
     if flight.mavlink.signing_key is not None:
         data["signing_key"] = str(flight.mavlink.signing_key)
+    if flight.mavlink.target_system is not None:
+        # The station commands only that system id: the plant must speak as it.
+        data["system_id"] = flight.mavlink.target_system
     if truth_log is not None:
         data["truth_log"] = str(truth_log)
     data.update(sim)
@@ -87,6 +92,54 @@ def plant_config_for_flight(flight: Any, *, lockstep: bool, truth_log: Path | No
             data[k] = v
     # Validate here, so that a bad [sim] table is one sentence before anything starts.
     return make_config(data).model_dump(mode="json", exclude_none=True)
+
+
+def plant_config_for_fleet(flights: Sequence[Any], *, lockstep: bool, truth_logs: Sequence[Path | None],
+                           overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """One fleet plant configuration (``[[vehicle]]`` data) for per-vehicle ``gcs.config.FlightConfig`` s.
+
+    Each vehicle's entry is :func:`plant_config_for_flight` of its flight config (name, MAVLink peer
+    end, sources, ``[sim]`` table, ``truth_logs[i]``), with two fleet defaults: the MAVLink
+    ``system_id`` is index + 1 unless the flight's ``[sim]`` or ``mavlink.target_system`` fixes
+    it, and the seeds are spread — when every vehicle would get the same seed S (from ``[sim]``
+    or ``overrides["seed"]``), vehicle i gets S + i, so that their noise differs. The vehicles
+    must share the Zenoh endpoints (one session); names, MAVLink endpoints, mocap keys and truth
+    logs must be unique. Validated with ``plant_sim.config.make_fleet_config``; returns plain
+    TOML-able data that :class:`SimChild` accepts.
+    """
+    from plant_sim.config import FLEET_SHARED_KEYS, PlantConfigError, fleet_to_data, make_fleet_config
+
+    if not flights:
+        raise SimConfigError("a fleet needs at least one vehicle")
+    if len(truth_logs) != len(flights):
+        raise SimConfigError(f"{len(flights)} vehicles but {len(truth_logs)} truth-log paths; give one per vehicle")
+    ov = dict(overrides or {})
+    seed_override = ov.pop("seed", None)
+    entries: list[dict[str, Any]] = []
+    for i, (flight, truth) in enumerate(zip(flights, truth_logs, strict=True)):
+        entry = plant_config_for_flight(flight, lockstep=lockstep, truth_log=truth, overrides=ov)
+        if "system_id" not in flight.sim and flight.mavlink.target_system is None:
+            entry["system_id"] = i + 1
+        if seed_override is not None:
+            entry["seed"] = seed_override
+        entries.append(entry)
+    seeds = {e["seed"] for e in entries}
+    if len(seeds) == 1:
+        for i, e in enumerate(entries):
+            e["seed"] += i
+    shared = {k: entries[0].get(k, [] if k != "zenoh_extra" else {}) for k in FLEET_SHARED_KEYS}
+    for e in entries:
+        for k in FLEET_SHARED_KEYS:
+            mine = e.pop(k, [] if k != "zenoh_extra" else {})
+            if mine != shared[k]:
+                raise SimConfigError(
+                    f"vehicle {e['vehicle']} has plant {k} = {mine!r} but {entries[0]['vehicle']} has "
+                    f"{shared[k]!r}: a fleet's plant shares one Zenoh session, so every vehicle needs the same "
+                    "[zenoh] endpoints and extra settings")
+    try:
+        return fleet_to_data(make_fleet_config({**shared, "vehicle": entries}))
+    except PlantConfigError as exc:
+        raise SimConfigError(str(exc)) from None
 
 
 def _child_setup() -> None:  # pragma: no cover - runs in the child between fork and exec
@@ -105,8 +158,9 @@ def _child_setup() -> None:  # pragma: no cover - runs in the child between fork
 class SimChild:
     """The plant as a child process. Use as a context manager, or :meth:`start` / :meth:`stop`.
 
-    ``plant_config``: PlantConfig data (see :func:`plant_config_for_flight`); written as TOML to a
-    temporary file. ``ready_timeout_s``: wall seconds to wait for ``plant ready``.
+    ``plant_config``: PlantConfig data (see :func:`plant_config_for_flight`) or fleet data (see
+    :func:`plant_config_for_fleet`); written as TOML to a temporary file. ``ready_timeout_s``: wall
+    seconds to wait for ``plant ready`` (a fleet prints it once, when every vehicle is open).
     """
 
     def __init__(self, plant_config: Mapping[str, Any], *, ready_timeout_s: float = 60.0,
@@ -125,9 +179,12 @@ class SimChild:
         self.config_path: Path | None = None
 
     def start(self) -> SimChild:
-        from plant_sim.config import make_config, to_toml
+        from plant_sim.config import fleet_to_toml, is_fleet, make_config, make_fleet_config, to_toml
 
-        toml_text = to_toml(make_config(self.plant_config))
+        if is_fleet(self.plant_config):
+            toml_text = fleet_to_toml(make_fleet_config(self.plant_config))
+        else:
+            toml_text = to_toml(make_config(self.plant_config))
         self._tmpdir = tempfile.TemporaryDirectory(prefix="gcs-sim-")
         self.config_path = Path(self._tmpdir.name) / "plant.toml"
         self.config_path.write_text(toml_text, encoding="utf-8")

@@ -1,11 +1,15 @@
-"""``gcs sim`` / ``plant-sim``: start the SITL plant standalone.
+"""``gcs sim`` / ``plant-sim``: start the SITL plant standalone — one vehicle or a fleet.
 
 One command function, :func:`sim`, registered on the main ``gcs`` app and on a
 standalone app for the ``plant-sim`` console script (:func:`main`). Options build a
 :class:`~plant_sim.config.PlantConfig`: ``--config FILE.toml`` first, then every option
-given on the command line overrides it. It prints where it listens and what it
-publishes, then ``plant ready`` once Zenoh and MAVLink are open; SIGINT / SIGTERM stop
-it cleanly (truth log flushed, sessions closed, exit 0).
+given on the command line overrides it. A config with ``[[vehicle]]`` entries is a fleet
+(:class:`~plant_sim.config.FleetConfig`, run by :class:`~plant_sim.fleet.Fleet`): the
+options then override the top level and every vehicle (``--seed S`` gives vehicle i the
+seed S + i; ``--vehicle`` and ``--mavlink`` name one vehicle and are refused). It prints
+where it listens and what it publishes, then ``plant ready`` once Zenoh and MAVLink are
+open (for every vehicle); SIGINT / SIGTERM stop it cleanly (truth logs flushed, sessions
+closed, exit 0). A fleet vehicle whose loop raises stops the whole fleet (exit 1).
 """
 
 from __future__ import annotations
@@ -23,7 +27,14 @@ from rich.markup import escape
 
 from gcs.cli import app
 from gcs.errors import UserFacingError
-from plant_sim.config import PlantConfigError, SourceConfig, make_config, read_toml
+from plant_sim.config import (
+    PlantConfigError,
+    SourceConfig,
+    is_fleet,
+    make_config,
+    make_fleet_config,
+    read_toml,
+)
 
 _SOURCE_FIELDS = tuple(SourceConfig.model_fields)
 
@@ -59,15 +70,36 @@ def parse_source(spec: str) -> dict[str, Any]:
     return out
 
 
+_ONE_VEHICLE_OPTIONS = {"vehicle": "--vehicle", "mavlink": "--mavlink"}
+
+
 def build_config_dict(config: Path | None, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The config file's data with the command line's overrides applied (``None`` values skipped).
+
+    In a fleet (``[[vehicle]]`` entries) an override replaces the key at the top level and in
+    every entry, so that it holds for every vehicle; ``--vehicle``/``--mavlink`` are refused.
+    """
     data = read_toml(config) if config is not None else {}
+    fleet = is_fleet(data)
     for k, v in overrides.items():
         if v is None:
             continue
+        if fleet and k in _ONE_VEHICLE_OPTIONS:
+            raise PlantConfigError(
+                f"{_ONE_VEHICLE_OPTIONS[k]} names one vehicle, but {config} is a fleet: set {k} in each "
+                "[[vehicle]] entry instead")
         if k in ("px4", "ardupilot"):
             data[k] = {**data.get(k, {}), **v}
         else:
             data[k] = v
+        if fleet:
+            for entry in data["vehicle"]:
+                if not isinstance(entry, dict):
+                    continue  # make_fleet_config names it
+                if k in ("px4", "ardupilot") and isinstance(entry.get(k), dict):
+                    entry[k] = {**entry[k], **v}
+                else:
+                    entry.pop(k, None)
     return data
 
 
@@ -126,7 +158,12 @@ def sim(
         float | None, typer.Option("--duration", help="Stop after this many sim seconds. Default: until stopped.")
     ] = None,
     truth_log: Annotated[
-        Path | None, typer.Option("--truth-log", help="Write the true state to this CSV once per step.")
+        Path | None,
+        typer.Option(
+            "--truth-log",
+            help="Write the true state to this CSV once per step. In a fleet, {vehicle} in the path becomes "
+            "each vehicle's name (e.g. truth_{vehicle}.csv).",
+        ),
     ] = None,
     signing_key: Annotated[
         Path | None,
@@ -137,14 +174,22 @@ def sim(
         ),
     ] = None,
     config: Annotated[
-        Path | None, typer.Option("--config", help="A PlantConfig TOML file; the options above override it.")
+        Path | None,
+        typer.Option(
+            "--config",
+            help="A PlantConfig TOML file; the options above override it. A file with \\[\\[vehicle]] entries is a "
+            "fleet: N vehicles in this one process (one Zenoh session, a thread and a MAVLink link each; "
+            "top-level keys are every vehicle's defaults).",
+        ),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="Print only 'plant ready' and errors.")] = False,
 ) -> None:
     """Run the SITL plant: a quadrotor that speaks MAVLink like PX4/ArduPilot and publishes mocap over Zenoh.
 
-    It prints where it listens and what it publishes, then `plant ready` once Zenoh and MAVLink are open.
-    Ctrl-C (or SIGTERM) stops it cleanly.
+    One vehicle, or a fleet: a --config file with \\[\\[vehicle]] entries simulates every vehicle in this
+    process, each with its own MAVLink link, mocap keys and lockstep clock sim/NAME/clock.
+    It prints where it listens and what it publishes, then `plant ready` once Zenoh and MAVLink are open
+    (for every vehicle). Ctrl-C (or SIGTERM) stops it cleanly.
     """
     overrides: dict[str, Any] = {
         "autopilot": autopilot.value if autopilot is not None else None,
@@ -167,21 +212,48 @@ def sim(
     if zenoh_connect and "zenoh_listen" not in data:
         # Connecting to a router/bridge (often on the default port): do not also claim the default listen port.
         data["zenoh_listen"] = []
-    cfg = make_config(data)
+    if is_fleet(data):
+        _run_fleet(data, quiet)
+    else:
+        _run_one(data, quiet)
 
-    from plant_sim.runner import Plant
 
+def _printer(quiet: bool) -> Any:
     def out(line: str) -> None:
         if not quiet:
             print(line, flush=True)
 
-    plant = Plant(cfg)
-    stop = threading.Event()
+    return out
 
+
+def _signals_to(stop: threading.Event) -> dict[int, Any]:
     def _stop(signum: int, frame: Any) -> None:
         stop.set()
 
-    previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    return {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _restore(previous: dict[int, Any]) -> None:
+    for s, h in previous.items():
+        signal.signal(s, h)
+
+
+def _stats_line(stats: Any) -> str:
+    return (
+        f"{stats.steps} steps, {stats.sim_time_s:.3f} s sim in {stats.wall_time_s:.3f} s wall "
+        f"({stats.sim_per_wall:.2f}x), overruns {stats.overruns}, lockstep timeouts {stats.lockstep_timeouts}"
+    )
+
+
+def _run_one(data: dict[str, Any], quiet: bool) -> None:
+    cfg = make_config(data)
+
+    from plant_sim.runner import Plant
+
+    out = _printer(quiet)
+    plant = Plant(cfg)
+    stop = threading.Event()
+    previous = _signals_to(stop)
     try:
         plant.open()
         for line in plant.describe():
@@ -190,15 +262,36 @@ def sim(
         stats = plant.run(stop)
     finally:
         plant.close()
-        for s, h in previous.items():
-            signal.signal(s, h)
-    out(
-        f"plant stopped: {stats.steps} steps, {stats.sim_time_s:.3f} s sim in {stats.wall_time_s:.3f} s wall "
-        f"({stats.sim_per_wall:.2f}x), overruns {stats.overruns}, lockstep timeouts {stats.lockstep_timeouts}"
-    )
+        _restore(previous)
+    out("plant stopped: " + _stats_line(stats))
     if not quiet:
         nonzero = {k: v for k, v in sorted(stats.counters.items()) if v}
         out("counters: " + ", ".join(f"{k}={v}" for k, v in nonzero.items()))
+
+
+def _run_fleet(data: dict[str, Any], quiet: bool) -> None:
+    cfg = make_fleet_config(data)
+
+    from plant_sim.fleet import Fleet
+
+    out = _printer(quiet)
+    fleet = Fleet(cfg)
+    stop = threading.Event()
+    previous = _signals_to(stop)
+    try:
+        fleet.open()
+        for line in fleet.describe():
+            out(line)
+        print("plant ready", flush=True)
+        stats = fleet.run(stop)
+    finally:
+        fleet.close()
+        _restore(previous)
+    for name, st in stats.vehicles.items():
+        out(f"plant {name} stopped: " + _stats_line(st))
+        if not quiet:
+            nonzero = {k: v for k, v in sorted(st.counters.items()) if v}
+            out(f"{name} counters: " + ", ".join(f"{k}={v}" for k, v in nonzero.items()))
 
 
 app.command("sim")(sim)

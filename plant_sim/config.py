@@ -176,6 +176,10 @@ class PlantConfig(_Model):
         5.0, gt=0.0, le=3600.0, description="Wall seconds without an answer before free-running."
     )
     mavlink: str = Field(DEFAULT_MAVLINK, description="pymavlink connection string of the autopilot link.")
+    system_id: int = Field(
+        1, ge=1, le=255,
+        description="MAVLink system id the vehicle speaks as (component 1); in a fleet default index + 1.",
+    )
     zenoh_listen: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT], description="Zenoh listen endpoints.")
     zenoh_connect: list[str] = Field(default_factory=list, description="Zenoh connect endpoints.")
     zenoh_extra: dict[str, Any] = Field(
@@ -263,11 +267,11 @@ class PlantConfig(_Model):
         return 1.0 / self.rate_hz
 
 
-def _format_error(exc: ValidationError, model: type[BaseModel]) -> str:
-    """One sentence per problem: key, value, what is allowed."""
+def _format_error(exc: ValidationError, model: type[BaseModel], *, prefix: str = "") -> str:
+    """One sentence per problem: key, value, what is allowed. ``prefix`` (``vehicle[2]``) leads every key."""
     parts = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(config)"
+        loc = ".".join([prefix] * bool(prefix) + [str(p) for p in err["loc"]]) or "(config)"
         if err["type"] == "extra_forbidden":
             parent: Any = model
             for p in err["loc"][:-1]:
@@ -281,9 +285,11 @@ def _format_error(exc: ValidationError, model: type[BaseModel]) -> str:
             msg = str(err["msg"]).removeprefix("Value error, ")
             if err["loc"]:
                 parts.append(f"{loc} = {err['input']!r} is not allowed: {msg}")
+            elif prefix:
+                parts.append(f"{prefix}: {msg}")
             else:
                 parts.append(msg)
-    return "plant config: " + "; ".join(parts)
+    return "; ".join(parts) if prefix else "plant config: " + "; ".join(parts)
 
 
 def make_config(data: dict[str, Any]) -> PlantConfig:
@@ -370,3 +376,156 @@ def load_signing_key(path: Path) -> bytes:
     if re.fullmatch(r"[0-9A-Fa-f]{64}", text):
         return bytes.fromhex(text)
     return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+# --- a fleet: many vehicles in one plant process ---------------------------------------------
+
+#: Keys every vehicle of a fleet shares because the fleet has one Zenoh session.
+FLEET_SHARED_KEYS = ("zenoh_listen", "zenoh_connect", "zenoh_extra")
+#: Tables of a vehicle entry merged key by key into the top level's (the rest replace).
+_MERGED_TABLES = ("px4", "ardupilot")
+VEHICLE_PLACEHOLDER = "{vehicle}"
+
+
+class FleetConfig(_Model):
+    """N vehicles simulated in one process (``[[vehicle]]`` entries in the TOML).
+
+    ``vehicles`` are complete :class:`PlantConfig` objects, each with its own name, MAVLink
+    connection, mocap keys, truth log, seed and system id; ``zenoh_*`` are the one session's
+    endpoints (every vehicle carries the same values). Build it with :func:`make_fleet_config`.
+    """
+
+    vehicles: list[PlantConfig] = Field(min_length=1, description="The vehicles, in [[vehicle]] order.")
+    zenoh_listen: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    zenoh_connect: list[str] = Field(default_factory=list)
+    zenoh_extra: dict[str, Any] = Field(default_factory=dict)
+
+    @property
+    def names(self) -> list[str]:
+        return [v.vehicle for v in self.vehicles]
+
+
+def is_fleet(data: dict[str, Any]) -> bool:
+    """True when plain config data is a fleet (``vehicle`` is an array of tables, not a name)."""
+    return isinstance(data.get("vehicle"), list)
+
+
+def _endpoint_of(connection: str) -> tuple[str, str]:
+    """(host, port) of a MAVLink connection string; localhost and 127.0.0.1 are one host."""
+    _, _, rest = connection.partition(":")
+    host, _, port = rest.rpartition(":")
+    return ("127.0.0.1" if host in ("localhost", "127.0.0.1") else host), port
+
+
+def make_fleet_config(data: dict[str, Any]) -> FleetConfig:
+    """Validate fleet data: top-level keys are every vehicle's defaults, ``vehicle`` the entries.
+
+    Each ``[[vehicle]]`` entry is a partial :class:`PlantConfig` with a required ``vehicle``
+    name; ``px4``/``ardupilot`` tables merge key by key into the top level's, every other key
+    replaces it. Defaults per vehicle: ``seed`` = top-level seed + index, ``system_id`` =
+    index + 1, sources without a key publish on ``vrpn_mocap/<name>/pose``, and
+    ``{vehicle}`` in a ``truth_log`` path becomes the name. The Zenoh keys
+    (:data:`FLEET_SHARED_KEYS`) are top-level only (one session). Names, MAVLink endpoints
+    (host and port), mocap keys and truth logs must be unique across vehicles. Errors are one
+    :class:`PlantConfigError` naming e.g. ``vehicle[2].mavlink``, the value and what is allowed.
+    """
+    entries = data.get("vehicle")
+    if not isinstance(entries, list) or not entries:
+        raise PlantConfigError("plant config: 'vehicle' must be a non-empty array of tables ([[vehicle]]) in a fleet")
+    base = {k: v for k, v in data.items() if k != "vehicle"}
+    base_cfg = make_config(base)  # top-level problems are named as such, once
+    base_seed = base_cfg.seed
+    vehicles: list[PlantConfig] = []
+    problems: list[str] = []
+    for i, entry in enumerate(entries):
+        where = f"vehicle[{i}]"
+        if not isinstance(entry, dict):
+            problems.append(f"{where} = {entry!r} is not allowed: each [[vehicle]] must be a table")
+            continue
+        if "vehicle" not in entry:
+            problems.append(f"{where} has no 'vehicle' name: each [[vehicle]] needs vehicle = \"NAME\"")
+            continue
+        shared = [k for k in FLEET_SHARED_KEYS if k in entry]
+        if shared:
+            problems.append(
+                f"{where}.{shared[0]} is not allowed per vehicle: the fleet shares one Zenoh session, "
+                "set it at the top level")
+            continue
+        merged: dict[str, Any] = dict(base)
+        for k, v in entry.items():
+            if k in _MERGED_TABLES and isinstance(v, dict) and isinstance(base.get(k), dict):
+                merged[k] = {**base[k], **v}
+            else:
+                merged[k] = v
+        merged.setdefault("system_id", i + 1)
+        if "seed" not in entry:
+            merged["seed"] = base_seed + i
+        if isinstance(merged.get("truth_log"), str | Path):
+            merged["truth_log"] = str(merged["truth_log"]).replace(VEHICLE_PLACEHOLDER, str(entry["vehicle"]))
+        try:
+            vehicles.append(PlantConfig.model_validate(merged))
+        except ValidationError as exc:
+            problems.append(_format_error(exc, PlantConfig, prefix=where))
+    if problems:
+        raise PlantConfigError("plant config: " + "; ".join(problems))
+    _check_unique(vehicles)
+    return FleetConfig(vehicles=vehicles, zenoh_listen=base_cfg.zenoh_listen, zenoh_connect=base_cfg.zenoh_connect,
+                       zenoh_extra=base_cfg.zenoh_extra)
+
+
+def _check_unique(vehicles: list[PlantConfig]) -> None:
+    """Names, MAVLink endpoints, mocap keys and truth logs: one vehicle each."""
+    seen: dict[tuple[str, Any], int] = {}
+    problems: list[str] = []
+
+    def claim(kind: str, value: Any, i: int, field_name: str, shown: Any, allowed: str) -> None:
+        j = seen.setdefault((kind, value), i)
+        if j != i:
+            problems.append(f"vehicle[{i}].{field_name} = {shown!r} is not allowed: vehicle[{j}] "
+                            f"({vehicles[j].vehicle}) has it too; {allowed}")
+
+    for i, v in enumerate(vehicles):
+        claim("name", v.vehicle, i, "vehicle", v.vehicle, "each vehicle needs its own name")
+        claim("mavlink", _endpoint_of(v.mavlink), i, "mavlink", v.mavlink,
+              "each vehicle needs its own MAVLink host:port")
+        for n, src in enumerate(v.sources):
+            key = src.resolved_key(v.vehicle)
+            claim("mocap", key, i, f"sources[{n}].key", key, "each vehicle needs its own mocap keys")
+        if v.truth_log is not None:
+            claim("truth", v.truth_log.resolve(), i, "truth_log", str(v.truth_log),
+                  f"each vehicle needs its own file (put {VEHICLE_PLACEHOLDER} in a shared path)")
+    if problems:
+        raise PlantConfigError("plant config: " + "; ".join(problems))
+
+
+def load_fleet_config(path: Path) -> FleetConfig:
+    """Read and validate a fleet TOML file (``[[vehicle]]`` entries)."""
+    return make_fleet_config(read_toml(path))
+
+
+def fleet_to_data(fleet: FleetConfig) -> dict[str, Any]:
+    """Fleet config as plain TOML-able data, every vehicle complete (``make_fleet_config`` reads it back)."""
+    vehicles = []
+    for v in fleet.vehicles:
+        d = v.model_dump(mode="json", exclude_none=True)
+        for k in FLEET_SHARED_KEYS:
+            d.pop(k, None)
+        vehicles.append(d)
+    shared = fleet.model_dump(mode="json", include=set(FLEET_SHARED_KEYS))
+    return {**shared, "vehicle": vehicles}
+
+
+def fleet_to_toml(fleet: FleetConfig) -> str:
+    """Serialise a fleet as TOML: the shared Zenoh keys, then one ``[[vehicle]]`` per vehicle.
+
+    Tables inside a vehicle (``px4``, ``ardupilot``, ``sources``) are written inline.
+    """
+    data = fleet_to_data(fleet)
+    lines = [f"{k} = {_toml_value(data[k])}" for k in FLEET_SHARED_KEYS if k != "zenoh_extra"]
+    if data["zenoh_extra"]:
+        lines.append("\n[zenoh_extra]")
+        lines.extend(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in data["zenoh_extra"].items())
+    for v in data["vehicle"]:
+        lines.append("\n[[vehicle]]")
+        lines.extend(f"{k} = {_toml_value(x)}" for k, x in v.items())
+    return "\n".join(lines) + "\n"

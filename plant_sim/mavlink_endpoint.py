@@ -217,7 +217,7 @@ def _bind_loopback_udpout(conn: Any) -> None:
 
 
 class MavlinkEndpoint:
-    """One MAVLink link to the ground station, speaking for system 1, component 1.
+    """One MAVLink link to the ground station, speaking for ``system_id`` (default 1), component 1.
 
     ``open()`` creates the socket (never the constructor); ``close()`` releases it.
     ``tx_count`` is the number of MAVLink messages sent so far (the lockstep clock

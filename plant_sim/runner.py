@@ -120,7 +120,7 @@ class Plant:
         self.vehicle.reset(cfg.initial_pos_enu_m, cfg.initial_yaw_rad, hovering=cfg.initial_pos_enu_m[2] > 0.0)
         self.autopilot = make_autopilot(cfg.autopilot, self.vehicle, cfg.px4, cfg.ardupilot)
         key = load_signing_key(cfg.signing_key) if cfg.signing_key is not None else None
-        self.endpoint = MavlinkEndpoint(cfg.mavlink, self.autopilot, signing_key=key)
+        self.endpoint = MavlinkEndpoint(cfg.mavlink, self.autopilot, signing_key=key, system_id=cfg.system_id)
         self.mocap = MocapEmulator(list(cfg.sources), cfg.vehicle, cfg.seed, self.dt_s)
         self.truth = TruthLog(cfg.truth_log, cfg.rate_hz) if cfg.truth_log is not None else None
         self.stats = RunStats()
@@ -128,6 +128,7 @@ class Plant:
         self.sim_time_s = 0.0
         self.freerunning = False
         self._session: Any = None
+        self._own_session = True
         self._pubs: dict[str, Any] = {}
         self._clock_pub: Any = None
         self.disturb: DisturbServer | None = None
@@ -137,12 +138,21 @@ class Plant:
 
     # --- lifecycle ------------------------------------------------------------------
 
-    def open(self) -> None:
-        """Open the Zenoh session, declare publishers and the disturbance queryable, open MAVLink."""
+    def open(self, session: Any = None) -> None:
+        """Open the Zenoh session, declare publishers and the disturbance queryable, open MAVLink.
+
+        ``session``: a Zenoh session the caller owns (a fleet shares one among its vehicles); the
+        plant then declares its publishers on it and leaves it open on :meth:`close`. ``None``:
+        the plant opens its own from ``zenoh_listen``/``zenoh_connect``/``zenoh_extra``.
+        """
         cfg = self.cfg
         try:
-            self._session = open_session(as_options(connect=cfg.zenoh_connect, listen=cfg.zenoh_listen,
-                                                    extra=cfg.zenoh_extra))
+            if session is not None:
+                self._session, self._own_session = session, False
+            else:
+                self._session = open_session(as_options(connect=cfg.zenoh_connect, listen=cfg.zenoh_listen,
+                                                        extra=cfg.zenoh_extra))
+                self._own_session = True
             import zenoh
 
             # Same reliability, priority and (no) batching for every publisher, so that poses put
@@ -177,8 +187,9 @@ class Plant:
         self._pubs.clear()
         self._clock_pub = None
         if self._session is not None:
-            with contextlib.suppress(Exception):
-                self._session.close()
+            if self._own_session:
+                with contextlib.suppress(Exception):
+                    self._session.close()
             self._session = None
 
     def __enter__(self) -> Plant:
@@ -196,7 +207,7 @@ class Plant:
             f"{cfg.rate_hz:g} Hz I/O, {cfg.physics_rate_hz:g} Hz physics, "
             + ("lockstep" if cfg.lockstep else "real time"),
             f"zenoh: listen {', '.join(cfg.zenoh_listen) or '-'}; connect {', '.join(cfg.zenoh_connect) or '-'}",
-            f"mavlink: {cfg.mavlink} (system 1, component 1"
+            f"mavlink: {cfg.mavlink} (system {cfg.system_id}, component 1"
             + (", signed)" if cfg.signing_key is not None else ")"),
         ]
         for src in self.mocap.sources:

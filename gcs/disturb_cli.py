@@ -18,6 +18,7 @@ import typer
 
 from gcs import simproto
 from gcs.cli import app
+from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
 from gcs.errors import UserFacingError
 from gcs.zenoh_conf import DEFAULT_ENDPOINT, as_options, open_session
 
@@ -56,7 +57,8 @@ app.add_typer(disturb_app, name="disturb")
 VehicleOpt = Annotated[str, typer.Option("--vehicle", help="Vehicle name (the key prefix sim/NAME/...).")]
 ConnectOpt = Annotated[
     list[str] | None,
-    typer.Option("--zenoh-connect", help=f"Zenoh endpoint to connect to (repeatable). Default {DEFAULT_ENDPOINT}."),
+    typer.Option("--zenoh-connect", help=f"Zenoh endpoint to connect to (repeatable). Default {DEFAULT_ENDPOINT} (the plant), "
+                      f"or {DEFAULT_COMMAND_ENDPOINT} with --target command (the flight's own endpoint)."),
 ]
 ListenOpt = Annotated[list[str] | None, typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable).")]
 TargetOpt = Annotated[
@@ -68,6 +70,18 @@ TargetOpt = Annotated[
     ),
 ]
 TimeoutOpt = Annotated[float, typer.Option("--timeout", min=0.1, help="Seconds to wait for the acknowledgement.")]
+
+
+def connect_endpoints(target: Target, connect: list[str] | None, listen: list[str] | None) -> list[str]:
+    """Where the CLI connects: the given endpoints; none if it only listens; else the default of
+    the target. The flight's command queryable listens on its own loopback endpoint (the SITL plant,
+    a Zenoh peer, does not forward between the flight and this CLI), so --target command defaults
+    to :data:`DEFAULT_COMMAND_ENDPOINT`, the plant to :data:`DEFAULT_ENDPOINT`."""
+    if connect:
+        return list(connect)
+    if listen:
+        return []
+    return [DEFAULT_ENDPOINT if target is Target.plant else DEFAULT_COMMAND_ENDPOINT]
 
 
 def send_disturbance(
@@ -82,7 +96,7 @@ def send_disturbance(
     """Send one request and return the acknowledgement (raises :class:`DisturbError`)."""
     dist.validate()
     key = simproto.disturb_key(vehicle) if target is Target.plant else simproto.command_disturb_key(vehicle)
-    eps = list(connect or []) or ([] if listen else [DEFAULT_ENDPOINT])
+    eps = connect_endpoints(target, connect, listen)
     deadline = time.monotonic() + timeout_s
     session = open_session(as_options(connect=eps, listen=list(listen or [])))
     try:

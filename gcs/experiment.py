@@ -664,7 +664,10 @@ class FlightRunner:
                                     "zenoh": {"connect": [f"tcp/127.0.0.1:{_free_port('tcp')}"]}})
         cfg_path = spec.run_dir / FLIGHT_CONFIG_FILE
         cfg_path.write_text(f"# {spec.label}: written by gcs experiment\n" + toml_dumps(data), encoding="utf-8")
-        cmd = [self.python, "-m", "gcs", "fly", "--sim", "--lockstep", "--config", str(cfg_path), "--quiet"]
+        # No command-disturbance endpoint: scheduled disturbances need none, and parallel flights
+        # would otherwise all try to listen on the default one.
+        cmd = [self.python, "-m", "gcs", "fly", "--sim", "--lockstep", "--config", str(cfg_path), "--quiet",
+               "--disturb-endpoint", "none"]
         # Wide lines: the CLI's one-sentence errors then arrive on one line each.
         env = {**os.environ, "COLUMNS": "500", "PYTHONUNBUFFERED": "1"}
         out_path, err_path = spec.run_dir / "fly.out", spec.run_dir / "fly.err"

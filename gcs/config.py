@@ -28,13 +28,16 @@ import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from gcs import simproto
 from gcs.errors import UserFacingError
 from gcs.zenoh_conf import DEFAULT_ENDPOINT, ZenohOptions, check_endpoint
+
+if TYPE_CHECKING:
+    from gcs.trajectories import Trajectory
 
 ControllerName = Literal["hodfc", "pid", "adrc"]
 Channel = Literal["z", "yaw", "x", "y"]
@@ -73,14 +76,30 @@ class TrajectoryConfig(BaseModel):
     duration_s: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
     #: Trajectory parameters by name (radius_m, omega_radps, height_m, ...).
     params: dict[str, float] = Field(default_factory=dict)
+    #: Added to every reference position, ENU m (a fleet vehicle's place in the formation).
+    offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: The trajectory is flown this much ahead, s (spreads a fleet's vehicles along one closed path).
+    time_shift_s: float = Field(default=0.0, ge=0.0, le=1e6, allow_inf_nan=False)
+
+    @field_validator("offset_enu_m")
+    @classmethod
+    def _finite_offset(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(c) for c in v):
+            raise ValueError("must be three finite numbers (m)")
+        return v
 
     @model_validator(mode="after")
     def _check_trajectory(self) -> TrajectoryConfig:
         # Building it checks the name and every parameter; the error lists what is allowed.
-        from gcs.trajectories import make_trajectory
-
-        make_trajectory(self.name, self.params)
+        self.build()
         return self
+
+    def build(self) -> Trajectory:
+        """The trajectory to fly: ``name`` with ``params``, moved by ``offset_enu_m`` and shifted by
+        ``time_shift_s`` (:func:`gcs.trajectories.in_formation`)."""
+        from gcs.trajectories import in_formation, make_trajectory
+
+        return in_formation(make_trajectory(self.name, self.params), self.offset_enu_m, self.time_shift_s)
 
 
 class SourceConfig(BaseModel):
@@ -425,18 +444,7 @@ def load_config(path: Path | None, overrides: Mapping[str, Any] = _NO_OVERRIDES)
 
     Raises :class:`ConfigError` (one sentence per problem, naming the dotted key).
     """
-    data: dict[str, Any] = {}
-    if path is not None:
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ConfigError(f"config: file {str(path)!r} not found") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"config: cannot read {str(path)!r}: {exc}") from None
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config: {str(path)!r} is not valid TOML: {exc}") from None
+    data = read_toml(path)
     for dotted, value in overrides.items():
         if value is None:
             continue
@@ -446,10 +454,325 @@ def load_config(path: Path | None, overrides: Mapping[str, Any] = _NO_OVERRIDES)
 
 def config_from_dict(data: Mapping[str, Any]) -> FlightConfig:
     """Validate a plain dict (as TOML gives it) into a :class:`FlightConfig`."""
+    if isinstance(data.get("vehicle"), list):
+        raise ConfigError("config: [[vehicle]] tables make this a fleet configuration: load it with "
+                          "gcs.config.load_fleet (gcs fly does)")
     try:
         return FlightConfig.model_validate(dict(data))
     except ValidationError as exc:
         raise ConfigError(_sentences(exc)) from None
+
+
+# --- fleets: [[vehicle]] ------------------------------------------------------------------------
+
+#: ``gcs fly --vehicles N``: the clearance between neighbouring vehicles' paths, m.
+DEFAULT_SPACING_M = 1.0
+#: The most vehicles one ground station flies (one thread, one Zenoh session each).
+MAX_FLEET = 16
+_NAME_RE = r"^[A-Za-z0-9_\-]+$"
+
+
+class FleetVehicleConfig(BaseModel):
+    """One ``[[vehicle]]`` entry of a fleet configuration; everything else is shared from the top level.
+
+    ``offset_enu_m`` (ENU m) is added to the shared trajectory and ``time_shift_s`` (s, >= 0) flies
+    it that much ahead (into ``trajectory.offset_enu_m`` / ``time_shift_s`` of the vehicle's
+    :class:`FlightConfig`); ``mavlink`` overrides single keys of ``[mavlink]`` (the connection must
+    differ per vehicle); ``sources`` replaces the default source ``vrpn_mocap/<name>/pose``;
+    ``sim`` overrides keys of ``[sim]`` for this vehicle's plant (initial_pos_enu_m, seed, ...).
+    """
+
+    model_config = _MODEL_CONFIG
+
+    name: str = Field(min_length=1, pattern=_NAME_RE)
+    offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    time_shift_s: float = Field(default=0.0, ge=0.0, le=1e6, allow_inf_nan=False)
+    mavlink: dict[str, Any] = Field(default_factory=dict)
+    sources: list[dict[str, Any]] | None = None
+    sim: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("offset_enu_m")
+    @classmethod
+    def _finite_offset(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(c) for c in v):
+            raise ValueError("must be three finite numbers (m)")
+        return v
+
+
+def is_fleet_data(data: Mapping[str, Any]) -> bool:
+    """Whether TOML data describes a fleet (``[[vehicle]]`` tables instead of ``vehicle = "name"``)."""
+    return isinstance(data.get("vehicle"), list)
+
+
+def read_toml(path: Path | None) -> dict[str, Any]:
+    """A configuration file's data (``None``: empty), or :class:`ConfigError` saying why not."""
+    if path is None:
+        return {}
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config: file {str(path)!r} not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config: cannot read {str(path)!r}: {exc}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config: {str(path)!r} is not valid TOML: {exc}") from None
+
+
+def load_fleet(path: Path | None, overrides: Mapping[str, Any] = _NO_OVERRIDES) -> list[FlightConfig]:
+    """The per-vehicle configurations of a fleet file (``[[vehicle]]`` tables), ``overrides`` applied
+    to the shared top level first (as :func:`load_config`). A file without ``[[vehicle]]`` gives one
+    configuration, as :func:`load_config` does. Each :class:`FlightConfig`'s ``vehicle`` is the name.
+
+    Raises :class:`ConfigError`; a problem of one vehicle names it, e.g.
+    ``config: vehicle[1].mavlink.connection = 'udpin:127.0.0.1:14550': the connection of vehicle[0]
+    ('drone1') already; every vehicle needs its own``.
+    """
+    data = read_toml(path)
+    for dotted, value in overrides.items():
+        if value is not None:
+            _set_dotted(data, dotted, value)
+    if not is_fleet_data(data):
+        return [config_from_dict(data)]
+    return fleet_from_dict(data)
+
+
+def fleet_from_dict(data: Mapping[str, Any]) -> list[FlightConfig]:
+    """Validate fleet data (top-level shared keys plus a ``vehicle`` list of tables)."""
+    shared = {k: v for k, v in data.items() if k != "vehicle"}
+    entries = data.get("vehicle")
+    problems: list[str] = []
+    if not isinstance(entries, list) or not entries or not all(isinstance(e, Mapping) for e in entries):
+        raise ConfigError("config: vehicle must be a string (one vehicle) or [[vehicle]] tables (a fleet) with "
+                          "at least one entry")
+    if len(entries) > MAX_FLEET:
+        raise ConfigError(f"config: vehicle has {len(entries)} entries: at most {MAX_FLEET} vehicles per ground station")
+    if "sources" in shared:
+        problems.append("config: sources: in a fleet configuration the mocap sources are per vehicle "
+                        "([[vehicle]] sources = [...]; default vrpn_mocap/<name>/pose)")
+    # The shared part alone, so that its problems are said once rather than once per vehicle.
+    try:
+        FlightConfig.model_validate({**shared, "vehicle": "fleet"})
+    except ValidationError as exc:
+        problems.extend(_sentences(exc))
+    except ConfigError as exc:
+        problems.extend(exc.problems)
+    if problems:
+        raise ConfigError(problems)
+    flights: list[FlightConfig] = []
+    for i, raw in enumerate(entries):
+        where = f"vehicle[{i}]"
+        known = FleetVehicleConfig.model_fields
+        unknown = [k for k in raw if k not in known]
+        if unknown:
+            problems.extend(f"config: unknown key '{where}.{k}' (known: {', '.join(known)})" for k in unknown)
+            continue
+        try:
+            entry = FleetVehicleConfig.model_validate(dict(raw))
+        except ValidationError as exc:
+            problems.extend(s.replace("config: ", f"config: {where}.", 1) for s in _sentences(exc))
+            continue
+        merged = vehicle_data(shared, entry)
+        try:
+            flights.append(FlightConfig.model_validate(merged))
+        except ValidationError as exc:
+            problems.extend(_vehicle_sentence(s, where, entry) for s in _sentences(exc))
+        except ConfigError as exc:
+            problems.extend(exc.problems)
+    if problems:
+        raise ConfigError(problems)
+    problems = fleet_problems(flights)
+    if problems:
+        raise ConfigError(problems)
+    return [_on_the_floor_below_start(f) for f in flights]
+
+
+def _on_the_floor_below_start(cfg: FlightConfig) -> FlightConfig:
+    """A simulated fleet vehicle starts under its own start point unless its ``sim`` says where."""
+    if "initial_pos_enu_m" in cfg.sim:
+        return cfg
+    start = cfg.trajectory.build().start_pose()[0]
+    return cfg.model_copy(update={"sim": {**cfg.sim, "initial_pos_enu_m": [float(start[0]), float(start[1]), 0.0]}})
+
+
+def vehicle_data(shared: Mapping[str, Any], entry: FleetVehicleConfig) -> dict[str, Any]:
+    """The plain data of one vehicle's :class:`FlightConfig`: the shared keys with the entry's on top."""
+    out: dict[str, Any] = json.loads(json.dumps(dict(shared), default=str))
+    out["vehicle"] = entry.name
+    traj = dict(out.get("trajectory") or {})
+    base_off = traj.get("offset_enu_m", (0.0, 0.0, 0.0))
+    if isinstance(base_off, list | tuple) and len(base_off) == 3 and all(isinstance(c, int | float) for c in base_off):
+        traj["offset_enu_m"] = [float(b) + o for b, o in zip(base_off, entry.offset_enu_m, strict=True)]
+    else:
+        traj["offset_enu_m"] = base_off  # invalid: the shared check has said why
+    traj["time_shift_s"] = float(traj.get("time_shift_s", 0.0) or 0.0) + entry.time_shift_s
+    out["trajectory"] = traj
+    if entry.mavlink:
+        out["mavlink"] = {**dict(out.get("mavlink") or {}), **entry.mavlink}
+    if entry.sources is not None:
+        out["sources"] = list(entry.sources)
+    else:
+        out.pop("sources", None)
+    if entry.sim:
+        out["sim"] = _deep_merge(dict(out.get("sim") or {}), entry.sim)
+    return out
+
+
+def _deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _vehicle_sentence(sentence: str, where: str, entry: FleetVehicleConfig) -> str:
+    """Name the ``[[vehicle]]`` entry in a problem with a key the entry set."""
+    own = [f"mavlink.{k}" for k in entry.mavlink] + [f"sim.{k}" for k in entry.sim]
+    if entry.sources is not None:
+        own.append("sources")
+    renames = {"trajectory.offset_enu_m": "offset_enu_m", "trajectory.time_shift_s": "time_shift_s"}
+    for prefix in ("config: ", "config: unknown key '"):
+        if not sentence.startswith(prefix):
+            continue
+        key = sentence[len(prefix):]
+        for old, new in renames.items():
+            if key.startswith(old) and (entry.offset_enu_m != (0.0, 0.0, 0.0) or entry.time_shift_s):
+                return f"{prefix}{where}.{new}{key[len(old):]} (vehicle {entry.name!r})"
+        for k in own:
+            if key.startswith(k) and key[len(k):len(k) + 1] in ("", " ", ".", "[", "'"):
+                return f"{prefix}{where}.{key} (vehicle {entry.name!r})"
+    return f"{sentence} (vehicle {entry.name!r})"
+
+
+def _mavlink_endpoint(connection: str) -> str:
+    """The connection as compared between vehicles (``udp`` is ``udpin``; host names lower-cased)."""
+    scheme, _, rest = connection.partition(":")
+    scheme = {"udp": "udpin"}.get(scheme, scheme)
+    return f"{scheme}:{rest.lower()}"
+
+
+def fleet_problems(flights: list[FlightConfig]) -> list[str]:
+    """What keeps these vehicles from flying together: a name, MAVLink connection or mocap key used
+    twice, or a vehicle whose formation place takes it out of the geofence. One sentence each,
+    naming ``vehicle[i]`` and the vehicle."""
+    problems: list[str] = []
+    names: dict[str, int] = {}
+    links: dict[str, int] = {}
+    keys: dict[str, int] = {}
+    for i, f in enumerate(flights):
+        where = f"vehicle[{i}]"
+        if f.vehicle in names:
+            j = names[f.vehicle]
+            problems.append(f"config: {where}.name = {f.vehicle!r}: the name of vehicle[{j}] already; names must "
+                            "be unique")
+        names.setdefault(f.vehicle, i)
+        link = _mavlink_endpoint(f.mavlink.connection)
+        if link in links:
+            j = links[link]
+            problems.append(f"config: {where}.mavlink.connection = {f.mavlink.connection!r}: the connection of "
+                            f"vehicle[{j}] ({flights[j].vehicle!r}) already; every vehicle needs its own")
+        links.setdefault(link, i)
+        for s in f.sources:
+            other = next((j for k, j in keys.items() if j != i and _keys_meet(k, s.key)), None)
+            if other is not None:
+                problems.append(f"config: {where}.sources key = {s.key!r}: also a mocap source of vehicle[{other}] "
+                                f"({flights[other].vehicle!r}); one vehicle's poses must not steer another")
+            keys.setdefault(s.key, i)
+        problems.extend(geofence_problems(f, where))
+    return problems
+
+
+def _keys_meet(a: str, b: str) -> bool:
+    if a == b:
+        return True
+    if not any(c in a + b for c in "*$"):
+        return False
+    try:
+        import zenoh
+
+        return bool(zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b)))
+    except Exception:  # an invalid key expression is refused where the subscriber is declared
+        return False
+
+
+def geofence_problems(cfg: FlightConfig, where: str = "") -> list[str]:
+    """The vehicle's trajectory (with its formation offset and time shift) leaving the geofence."""
+    traj = cfg.trajectory.build()
+    duration = cfg.trajectory.duration_s or traj.default_duration_s
+    lo, hi = traj.extent(duration)
+    box_lo, box_hi = cfg.geofence.min_enu_m, cfg.geofence.max_enu_m
+    tr = cfg.trajectory
+    shifted = tr.offset_enu_m != (0.0, 0.0, 0.0) or tr.time_shift_s != 0.0
+    key = (f"{where}.offset_enu_m" if where else "trajectory.offset_enu_m") if shifted else "trajectory"
+    value = _fmt_value(list(tr.offset_enu_m)) if shifted else repr(tr.name)
+    out = []
+    for i, axis in enumerate("xyz"):
+        if lo[i] < box_lo[i] - 1e-9 or hi[i] > box_hi[i] + 1e-9:
+            out.append(f"config: {key} = {value}: vehicle {cfg.vehicle!r} would fly {tr.name} over {axis} = "
+                       f"{lo[i]:.2f}..{hi[i]:.2f} m, outside the geofence {box_lo[i]:g}..{box_hi[i]:g} m "
+                       "(geofence.min_enu_m / max_enu_m)")
+    return out
+
+
+def build_fleet(base: FlightConfig, n: int, *, spacing_m: float | None = None) -> list[FlightConfig]:
+    """``gcs fly --vehicles N``: ``n`` vehicles ``drone1..droneN`` flying ``base``'s trajectory.
+
+    Vehicle ``i`` (0-based) uses ``base``'s MAVLink connection with the port plus ``i``
+    (``udpin:127.0.0.1:14550..14550+n-1`` by default), mocap key ``vrpn_mocap/drone<i+1>/pose``
+    (or ``base``'s keys with its vehicle name replaced), and a place in a formation that fits the
+    geofence (:func:`gcs.trajectories.formation_slots`, ``spacing_m`` clear between paths, default
+    :data:`DEFAULT_SPACING_M`). With ``--sim`` each plant vehicle starts on the floor under its
+    own start point (``sim.initial_pos_enu_m``) with its own seed (``sim.seed`` + i).
+    """
+    from gcs.trajectories import FormationError, formation_slots
+
+    if not 1 <= n <= MAX_FLEET:
+        raise ConfigError(f"config: --vehicles {n}: must be 1..{MAX_FLEET}")
+    scheme, _, rest = base.mavlink.connection.partition(":")
+    host, _, port_text = rest.rpartition(":")
+    if not port_text.isdigit() or not host:
+        raise ConfigError(f"config: mavlink.connection = {base.mavlink.connection!r}: --vehicles needs a "
+                          "SCHEME:HOST:PORT connection (one port per vehicle), not a serial device")
+    port0 = int(port_text)
+    if port0 + n - 1 > 65535:
+        raise ConfigError(f"config: mavlink.connection = {base.mavlink.connection!r}: ports {port0}..{port0 + n - 1} "
+                          "run past 65535")
+    traj = base.trajectory.build()
+    duration = base.trajectory.duration_s or traj.default_duration_s
+    try:
+        slots = formation_slots(traj, duration, n, base.geofence.min_enu_m, base.geofence.max_enu_m,
+                                DEFAULT_SPACING_M if spacing_m is None else spacing_m)
+    except FormationError as exc:
+        raise ConfigError(f"config: --vehicles {n}: {exc}") from None
+    shared = base.resolved_dict()
+    shared.pop("sources", None)
+    default_keys = [simproto.default_mocap_key(base.vehicle)]
+    flights: list[FlightConfig] = []
+    for i, (offset, shift) in enumerate(slots):
+        name = f"drone{i + 1}"
+        if [s.key for s in base.sources] == default_keys:
+            sources = None
+        else:
+            sources = [{**s.model_dump(mode="json", exclude_none=True),
+                        "key": "/".join(name if part == base.vehicle else part for part in s.key.split("/"))}
+                       for s in base.sources]
+        entry = FleetVehicleConfig(name=name, offset_enu_m=offset, time_shift_s=shift,
+                                   mavlink={"connection": f"{scheme}:{host}:{port0 + i}"}, sources=sources)
+        data = vehicle_data(shared, entry)
+        start = FlightConfig.model_validate(data).trajectory.build().start_pose()[0]
+        sim = dict(data.get("sim") or {})
+        sim["initial_pos_enu_m"] = [float(start[0]), float(start[1]), 0.0]  # under its start point
+        sim["seed"] = int(base.sim.get("seed", 0)) + i
+        data["sim"] = sim
+        try:
+            flights.append(FlightConfig.model_validate(data))
+        except ValidationError as exc:
+            raise ConfigError(_sentences(exc)) from None
+    problems = fleet_problems(flights)
+    if problems:
+        raise ConfigError(problems)
+    return flights
 
 
 def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:

@@ -451,3 +451,137 @@ def make_trajectory(name: str, params: Mapping[str, float] = _NO_PARAMS) -> Traj
     if cls is None:
         raise _unknown(name)
     return cls(name, params)
+
+
+# --- formation: one shared trajectory, flown offset in space and shifted in time -----------------
+
+
+class Formation(Trajectory):
+    """``base`` flown ``time_shift_s`` ahead and moved by ``offset_enu_m`` (ENU, m): the reference
+    at ``t_s`` is ``base.sample(t_s + time_shift_s)`` with ``offset_enu_m`` added to the position
+    (velocity, acceleration and yaw unchanged). A fleet spreads its vehicles with it: offsets for
+    a formation, time shifts to space vehicles along one closed path. Same name, parameters and
+    default duration as ``base``."""
+
+    def __init__(self, base: Trajectory, offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 time_shift_s: float = 0.0) -> None:
+        if len(offset_enu_m) != 3 or not all(math.isfinite(c) for c in offset_enu_m):
+            raise TrajectoryError(f"offset_enu_m = {list(offset_enu_m)!r} must be three finite numbers (m)",
+                                  param="offset_enu_m", value=list(offset_enu_m),
+                                  reason="must be three finite numbers (m)")
+        if not (math.isfinite(time_shift_s) and time_shift_s >= 0.0):
+            raise TrajectoryError(f"time_shift_s = {time_shift_s!r} must be a finite number >= 0 (s)",
+                                  param="time_shift_s", value=time_shift_s,
+                                  reason="must be a finite number >= 0 (s)")
+        self.base = base
+        self.offset_enu_m = np.array(offset_enu_m, dtype=np.float64)
+        self.time_shift_s = float(time_shift_s)
+        self.name = base.name
+        self.default_duration_s = base.default_duration_s
+        self.params = base.params
+
+    def sample(self, t_s: float) -> RefSample:
+        s = self.base.sample(max(0.0, float(t_s)) + self.time_shift_s)
+        return RefSample(t_s=float(t_s), pos_enu_m=s.pos_enu_m + self.offset_enu_m, vel_enu_mps=s.vel_enu_mps,
+                         acc_enu_mps2=s.acc_enu_mps2, yaw_rad=s.yaw_rad, yaw_rate_radps=s.yaw_rate_radps,
+                         yaw_acc_radps2=s.yaw_acc_radps2)
+
+    def start_pose(self) -> tuple[Vec, float]:
+        if self.time_shift_s == 0.0:
+            # The base's own hover point (step trajectories start elsewhere than sample(0)).
+            pos, yaw = self.base.start_pose()
+            return pos + self.offset_enu_m, yaw
+        s = self.sample(0.0)
+        return s.pos_enu_m.copy(), s.yaw_rad
+
+
+def in_formation(base: Trajectory, offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 time_shift_s: float = 0.0) -> Trajectory:
+    """``base`` itself when there is no offset and no shift, else :class:`Formation` of it."""
+    if time_shift_s == 0.0 and all(c == 0.0 for c in offset_enu_m):
+        return base
+    return Formation(base, offset_enu_m, time_shift_s)
+
+
+def period_s(traj: Trajectory) -> float | None:
+    """The lap time of a closed path (circle, helix's circle, figure8): ``2 pi / omega_radps``;
+    ``None`` for a trajectory that is not periodic in the plane."""
+    if traj.name in ("circle", "helix", "figure8"):
+        omega = float(traj.params.get("omega_radps", 0.0))
+        if omega > 0.0:
+            return 2.0 * math.pi / omega
+    return None
+
+
+class FormationError(UserFacingError, ValueError):
+    """The vehicles do not fit in the box with the clearance asked for."""
+
+
+def formation_slots(traj: Trajectory, duration_s: float, n: int, box_min_enu_m: tuple[float, float, float],
+                    box_max_enu_m: tuple[float, float, float],
+                    clearance_m: float) -> list[tuple[tuple[float, float, float], float]]:
+    """Places for ``n`` vehicles flying ``traj``: ``(offset_enu_m, time_shift_s)`` per vehicle.
+
+    A closed path (circle, helix, figure-8) on which vehicles a lap / n apart in time never come
+    closer than ``clearance_m`` (checked over a lap) spreads them along the one path: it needs no
+    more room than one vehicle. Anything else (hover, steps, sines, a figure-8 flown by two, whose
+    halves cross in the middle, a CSV path) is flown side by side: a grid of copies
+    of the path, ``clearance_m`` apart from path edge to path edge, kept as near the original place
+    as the box (ENU m) allows; the most compact grid that fits wins. Raises :class:`FormationError`
+    naming the room needed and the room there is.
+    """
+    if n < 1:
+        raise FormationError(f"a formation needs at least one vehicle, not {n}")
+    if not (math.isfinite(clearance_m) and clearance_m > 0.0):
+        raise FormationError(f"the spacing {clearance_m!r} m must be a finite number > 0")
+    zero = (0.0, 0.0, 0.0)
+    if n == 1:
+        return [(zero, 0.0)]
+    lap = period_s(traj)
+    if lap is not None:
+        shifts = [i * lap / n for i in range(n)]
+        if min_separation_m(traj, shifts, lap) >= clearance_m:
+            return [(zero, sh) for sh in shifts]
+    lo, hi = traj.extent(duration_s)
+    size = [float(hi[i] - lo[i]) for i in range(2)]
+    pitch = [size[i] + clearance_m for i in range(2)]
+    # Offsets keeping the path inside the box, per axis: [box_min - lo, box_max - hi].
+    room = [(box_min_enu_m[i] - float(lo[i]), box_max_enu_m[i] - float(hi[i])) for i in range(2)]
+    best: tuple[int, float, int] | None = None
+    for cols in range(1, n + 1):
+        rows = -(-n // cols)
+        spans = ((cols - 1) * pitch[0], (rows - 1) * pitch[1])
+        if all(spans[i] <= room[i][1] - room[i][0] + 1e-9 for i in range(2)):
+            score = (rows, max(spans), cols)  # a row is easiest to watch; then the smallest block
+            if best is None or score < best:
+                best = score
+    if best is None:
+        raise FormationError(
+            f"{n} vehicles flying {traj.name} {clearance_m:g} m apart do not fit in the geofence: one path "
+            f"takes {size[0]:.2f} x {size[1]:.2f} m (x, y) of the box's {box_max_enu_m[0] - box_min_enu_m[0]:g} x "
+            f"{box_max_enu_m[1] - box_min_enu_m[1]:g} m (give a smaller spacing, fewer vehicles or a larger geofence)")
+    rows, _, cols = best
+    centre = []
+    for i, count in enumerate((cols, rows)):
+        half = (count - 1) * pitch[i] / 2.0
+        # Centred on the original place, moved the least that keeps every copy in the box.
+        centre.append(min(max(0.0, room[i][0] + half), room[i][1] - half))
+    out: list[tuple[tuple[float, float, float], float]] = []
+    for k in range(n):
+        r, c = divmod(k, cols)
+        x = centre[0] + (c - (cols - 1) / 2.0) * pitch[0]
+        y = centre[1] - (r - (rows - 1) / 2.0) * pitch[1]
+        out.append(((round(x, 6) + 0.0, round(y, 6) + 0.0, 0.0), 0.0))
+    return out
+
+
+def min_separation_m(traj: Trajectory, time_shifts_s: list[float], lap_s: float, dt_s: float = 0.02) -> float:
+    """The closest any two vehicles come (3-D, m) over one lap when each flies ``traj`` shifted by its
+    time shift (sampled every ``dt_s``)."""
+    ts = np.arange(0.0, lap_s, dt_s)
+    paths = [np.array([traj.sample(float(t) + sh).pos_enu_m for t in ts]) for sh in time_shifts_s]
+    best = math.inf
+    for i in range(len(paths)):
+        for j in range(i + 1, len(paths)):
+            best = min(best, float(np.min(np.linalg.norm(paths[i] - paths[j], axis=1))))
+    return best

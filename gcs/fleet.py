@@ -1,0 +1,416 @@
+"""Many vehicles from one ground station, and who owns which vehicle when several stations share Zenoh.
+
+:class:`FleetFlight` flies a fleet (``gcs.config.load_fleet`` / ``build_fleet``: one
+:class:`gcs.config.FlightConfig` per vehicle) as one :class:`gcs.flight.Flight` per vehicle, each in
+its own thread with its own MAVLink link and Zenoh session, in one process. The vehicles are
+independent: one that fails (link lost, mocap lost, refused) fails safe on its own exactly as a
+single flight does, and the others go on. :meth:`FleetFlight.interrupt` (signal-safe) passes the
+operator's Ctrl-C to every flight: the first lands them all, a second leaves them all holding and
+ends. With ``sim`` one ``plant_sim`` process simulates every vehicle
+(:func:`gcs.sim_child.plant_config_for_fleet`); it starts once every vehicle's MAVLink link is
+open, so that no vehicle misses the plant's first messages.
+
+Recording (docs/FLEET.md): ``<record_dir>/fleet.json`` (vehicles, each one's outcome and headline
+metrics) and one ordinary single-vehicle recording per vehicle in ``<record_dir>/<vehicle>/``, so
+``gcs report`` / ``gcs replay`` work on each unchanged. The dashboard: every vehicle's Rerun log
+writes under ``/vehicles/<name>/...`` with one shared recording id (the fleet folder's name), so a
+viewer merges them into one recording laid out by ``gcs.dashboard.fleet_blueprint``.
+
+Ownership (docs/PROTOCOL.md, Ownership): a flying station declares the Zenoh liveliness token
+``gcs/<vehicle>/owner/<station zid>`` for each vehicle it flies and, before it records or sends
+anything, refuses a vehicle for which another station's token is alive (:func:`claim_vehicle`).
+Liveliness tokens vanish with their session, so a crashed station releases its vehicles.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gcs.config import FlightConfig
+from gcs.errors import FlightAborted
+
+#: How long a station waits for the answers to its ownership query, s (wall). A router answers
+#: from its token table at once; the deadline only matters when a peer never answers.
+OWNER_QUERY_TIMEOUT_S = 2.0
+FLEET_FILE = "fleet.json"
+_PROGRESS_PERIOD_S = 0.2
+
+
+# --- ownership -----------------------------------------------------------------------------------
+
+
+def owner_key(vehicle: str, station: str) -> str:
+    """The liveliness token a station holds while it flies ``vehicle``: ``gcs/<vehicle>/owner/<station>``."""
+    return f"gcs/{vehicle}/owner/{station}"
+
+
+def owner_pattern(vehicle: str) -> str:
+    """Every station's token for ``vehicle``: ``gcs/<vehicle>/owner/*``."""
+    return f"gcs/{vehicle}/owner/*"
+
+
+class VehicleOwned(FlightAborted):
+    """Another ground station already flies this vehicle: refused before anything was sent."""
+
+
+class OwnerClaim:
+    """A held ownership token; :meth:`close` (idempotent) releases it (so does closing the session)."""
+
+    def __init__(self, token: Any, key: str) -> None:
+        self.token = token
+        self.key = key
+
+    def close(self) -> None:
+        token, self.token = self.token, None
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:  # the session is already closed: the token went with it
+                pass
+
+
+def claim_vehicle(session: Any, vehicle: str, *, timeout_s: float = OWNER_QUERY_TIMEOUT_S) -> OwnerClaim:
+    """Declare this station's ownership token for ``vehicle``, then refuse if any other is alive.
+
+    The token is declared *before* the query, on the same session, so of two stations starting at
+    once at least one sees the other (the router registers each token before it answers that
+    station's query); each then refuses, which is safe — two stations never both command the
+    vehicle. Raises :class:`VehicleOwned` naming the other token.
+    """
+    station = str(session.info.zid())
+    key = owner_key(vehicle, station)
+    token = session.liveliness().declare_token(key)
+    try:
+        replies = session.liveliness().get(owner_pattern(vehicle), timeout=timeout_s)
+        others = sorted({str(r.ok.key_expr) for r in replies if r.ok is not None} - {key})
+    except BaseException:
+        token.undeclare()
+        raise
+    if others:
+        token.undeclare()
+        raise VehicleOwned(
+            f"vehicle {vehicle!r} is already flown by another ground station (its Zenoh liveliness token "
+            f"{others[0]} is alive): refused before arming; two stations must never command one vehicle")
+    return OwnerClaim(token, key)
+
+
+# --- flying a fleet ------------------------------------------------------------------------------
+
+
+@dataclass
+class VehicleResult:
+    """How one vehicle of a fleet ended. ``outcome``: a :class:`gcs.sequencer.Outcome` value, or
+    ``"aborted"`` when its flight could not start (``message`` says why)."""
+
+    name: str
+    record_dir: Path
+    outcome: str
+    message: str
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def completed(self) -> bool:
+        return self.outcome == "completed"
+
+    @property
+    def interrupted(self) -> bool:
+        return self.outcome in ("interrupted", "held")
+
+    def headline(self) -> dict[str, Any]:
+        """fleet.json's entry: outcome, message, folder and the MAE per channel (m, rad) and loop figures."""
+        m = self.metrics.get("metrics") or {}
+        loop = self.metrics.get("loop") or {}
+        mae = {ch: (m.get(ch) or {}).get("mae") for ch in ("x", "y", "z", "yaw", "xy")}
+        return {"outcome": self.outcome, "message": self.message, "record_dir": self.record_dir.name,
+                "mae": mae, "ticks": loop.get("ticks"), "duration_s": self.metrics.get("duration_s")}
+
+
+@dataclass
+class FleetResult:
+    """Every vehicle's result, in fleet order."""
+
+    record_dir: Path
+    vehicles: list[VehicleResult]
+
+    @property
+    def completed(self) -> bool:
+        return all(v.completed for v in self.vehicles)
+
+    def raise_if_not_completed(self) -> None:
+        """:class:`FlightInterrupted` (exit 130) if Ctrl-C ended any vehicle, else
+        :class:`FlightAborted` naming every vehicle that did not complete."""
+        from gcs.flight import FlightInterrupted
+
+        failed = [v for v in self.vehicles if not v.completed]
+        if not failed:
+            return
+        text = (f"{len(failed)} of {len(self.vehicles)} vehicles did not complete: "
+                + "; ".join(f"{v.name} {v.outcome} ({v.message})" for v in failed))
+        if any(v.interrupted for v in failed):
+            raise FlightInterrupted(text)
+        raise FlightAborted(text)
+
+
+class _PlantGate:
+    """Starts the plant once every vehicle's link is open (or its flight ended before that)."""
+
+    def __init__(self, n: int) -> None:
+        self._cond = threading.Condition()
+        self._arrived: set[int] = set()
+        self._n = n
+        self._state = "waiting"  # -> "started" | "failed"
+        self._error = ""
+
+    def arrive(self, i: int) -> None:
+        """Vehicle ``i``'s thread: its link is open (called from its ``start_plant``), or it ended."""
+        with self._cond:
+            self._arrived.add(i)
+            self._cond.notify_all()
+
+    def wait_all(self) -> None:
+        with self._cond:
+            self._cond.wait_for(lambda: len(self._arrived) >= self._n)
+
+    def settle(self, error: str | None) -> None:
+        """The plant started (``None``) or did not (why); only the first word counts."""
+        with self._cond:
+            if self._state == "waiting":
+                self._state, self._error = ("failed", error) if error is not None else ("started", "")
+            self._cond.notify_all()
+
+    def wait_started(self) -> None:
+        with self._cond:
+            self._cond.wait_for(lambda: self._state != "waiting")
+            if self._state == "failed":
+                raise FlightAborted(self._error)
+
+
+class FleetFlight:
+    """A fleet flight. Build it (pure: no sockets; the plans are checked), then :meth:`run` it once.
+
+    ``flights``: one config per vehicle (names unique). ``record_dir``: the fleet's folder.
+    ``sim``/``lockstep``/``sim_overrides``: start one SITL plant for all vehicles
+    (``sim_overrides``: the CLI's ``autopilot``, ``airframe``, ``seed``). ``log(vehicle, kind, line)``
+    and ``progress(line)`` (one compact line for all vehicles, about 5 Hz) as for a single flight.
+    """
+
+    def __init__(self, flights: Sequence[FlightConfig], *, record_dir: Path, sim: bool = False,
+                 lockstep: bool = False, sim_overrides: Mapping[str, Any] | None = None,
+                 log: Callable[[str, str, str], None] | None = None, progress: Callable[[str], None] | None = None,
+                 meta: Mapping[str, Any] | None = None, allow_command_disturb: bool = False,
+                 claim_owner: bool = True) -> None:
+        from gcs.flight import Flight
+        from gcs.sequencer import Flavour
+
+        if not flights:
+            raise FlightAborted("a fleet needs at least one vehicle")
+        self.configs = list(flights)
+        self.names = [c.vehicle for c in self.configs]
+        if len(set(self.names)) != len(self.names):
+            raise FlightAborted(f"vehicle names must be unique in a fleet: {', '.join(self.names)}")
+        self.record_dir = Path(record_dir)
+        self.sim = sim
+        self.lockstep = lockstep
+        self.log = log
+        self.progress = progress
+        self._lines: dict[str, str] = {}
+        self._progress_lock = threading.Lock()
+        self._last_progress = -math.inf
+        self.plant_config: dict[str, Any] | None = None
+        flavours: list[Flavour | None] = [None] * len(self.configs)
+        if sim:
+            from gcs.sim_child import TRUTH_FILE, plant_config_for_fleet
+
+            ov = {k: v for k, v in (sim_overrides or {}).items() if v is not None}
+            self.plant_config = plant_config_for_fleet(
+                self.configs, lockstep=lockstep, truth_logs=[self.vehicle_dir(n) / TRUTH_FILE for n in self.names],
+                overrides=ov)
+            entries = self.plant_config.get("vehicle")
+            for i in range(len(self.configs)):
+                entry = entries[i] if isinstance(entries, list) and i < len(entries) else {}
+                flavours[i] = Flavour(entry.get("autopilot", self.plant_config.get("autopilot", "px4")))
+        self.blueprint, prefixes = self._dashboard()
+        self.recording_id = self.record_dir.name
+        self.flights: list[Flight] = []
+        viewer_url = self.configs[0].viewer_url or "rerun+http://127.0.0.1:9876/proxy"
+        for i, cfg in enumerate(self.configs):
+            if i > 0 and cfg.viewer in ("spawn", "serve"):
+                # One viewer for the fleet: the first vehicle's log spawns or serves it, the others join.
+                cfg = cfg.model_copy(update={"viewer": "connect", "viewer_url": viewer_url})
+            name = cfg.vehicle
+            try:
+                flight = Flight(cfg, record_dir=self.vehicle_dir(name), expected_flavour=flavours[i],
+                                log=self._vehicle_log(name), progress=self._vehicle_progress(name),
+                                meta={**dict(meta or {}), "fleet": {"vehicles": self.names, "index": i}},
+                                allow_command_disturb=allow_command_disturb, command_disturb_endpoint=None,
+                                entity_prefix=prefixes[i], recording_id=self.recording_id if prefixes[i] else None,
+                                blueprint=self.blueprint, claim_owner=claim_owner)
+            except FlightAborted as exc:
+                raise FlightAborted(f"vehicle {name!r}: {exc}") from None
+            self.flights.append(flight)
+        self._ran = False
+
+    def _dashboard(self) -> tuple[Any, list[str]]:
+        """The fleet blueprint and per-vehicle entity prefixes, if the Rerun log supports them yet."""
+        from gcs.rerun_log import RerunLog
+
+        params = inspect.signature(RerunLog).parameters
+        if len(self.names) == 1 or "entity_prefix" not in params:
+            return None, [""] * len(self.names)
+        blueprint = None
+        if "blueprint" in params:
+            try:
+                from gcs.dashboard import fleet_blueprint  # type: ignore[attr-defined,unused-ignore]
+
+                blueprint = fleet_blueprint(self.names)
+            except ImportError:
+                blueprint = None
+        return blueprint, [f"vehicles/{n}" for n in self.names]
+
+    def vehicle_dir(self, name: str) -> Path:
+        return self.record_dir / name
+
+    @property
+    def duration_s(self) -> float:
+        return max(f.duration_s for f in self.flights)
+
+    @property
+    def loop_started(self) -> bool:
+        return any(f.loop_started for f in self.flights)
+
+    def interrupt(self) -> None:
+        """Ctrl-C (signal-safe: only counts): the first lands every vehicle, the second holds and exits."""
+        for f in self.flights:
+            f.interrupt()
+
+    # --- callbacks from the vehicles' threads ------------------------------------------------------
+
+    def _vehicle_log(self, name: str) -> Callable[[str, str], None] | None:
+        if self.log is None:
+            return None
+        outer = self.log
+
+        def log(kind: str, line: str) -> None:
+            outer(name, kind, line)
+
+        return log
+
+    def _vehicle_progress(self, name: str) -> Callable[[str], None] | None:
+        if self.progress is None:
+            return None
+
+        def progress(line: str) -> None:
+            # "phase  time  err ..." -> "name phase time": the first two fields.
+            fields = [f.strip() for f in line.split("  ") if f.strip()]
+            with self._progress_lock:
+                self._lines[name] = " ".join(fields[:2])
+                mono = time.monotonic()
+                if mono - self._last_progress < _PROGRESS_PERIOD_S:
+                    return
+                self._last_progress = mono
+                text = " | ".join(f"{n} {self._lines.get(n, 'starting')}" for n in self.names)
+            if self.progress is not None:
+                self.progress(text)
+
+        return progress
+
+    # --- running ------------------------------------------------------------------------------------
+
+    def run(self) -> FleetResult:
+        """Fly every vehicle; returns when all have ended. Writes fleet.json. Raises :class:`FlightAborted`
+        only when the plant could not be started (then no vehicle was commanded)."""
+        from gcs.flight import FlightResult
+
+        if self._ran:
+            raise RuntimeError("a FleetFlight runs once")
+        self._ran = True
+        for name in self.names:
+            self.vehicle_dir(name).mkdir(parents=True, exist_ok=True)
+        n = len(self.flights)
+        gate = _PlantGate(n)
+        results: list[VehicleResult | None] = [None] * n
+        child: Any = None
+        if self.plant_config is not None:
+            from gcs.sim_child import SimChild
+
+            child = SimChild(self.plant_config)
+
+        def fly(i: int) -> None:
+            flight, name = self.flights[i], self.names[i]
+
+            def start_plant() -> None:
+                gate.arrive(i)
+                gate.wait_started()
+
+            try:
+                res: FlightResult = flight.run(start_plant=start_plant if child is not None else None)
+                results[i] = VehicleResult(name, self.vehicle_dir(name), res.outcome.value, res.message, res.metrics)
+            except FlightAborted as exc:
+                results[i] = VehicleResult(name, self.vehicle_dir(name), "aborted", str(exc))
+                if self.log is not None:
+                    self.log(name, "abort", str(exc))
+            except Exception as exc:  # a bug in one vehicle's loop must not take the others down
+                results[i] = VehicleResult(name, self.vehicle_dir(name), "aborted",
+                                           f"internal error {type(exc).__name__}: {exc}")
+                if self.log is not None:
+                    self.log(name, "error", f"internal error {type(exc).__name__}: {exc}")
+            finally:
+                gate.arrive(i)
+
+        threads = [threading.Thread(target=fly, args=(i,), name=f"flight-{self.names[i]}", daemon=True)
+                   for i in range(n)]
+        plant_error: str | None = None
+        try:
+            for t in threads:
+                t.start()
+            if child is not None:
+                gate.wait_all()
+                try:
+                    child.start()
+                    for f in self.flights:
+                        f.plant_alive = lambda: bool(child.alive)
+                        f.plant_stderr = child.stderr_tail
+                except FlightAborted as exc:
+                    plant_error = str(exc)
+                finally:
+                    gate.settle(plant_error)
+            # join() with a timeout keeps the main thread responsive to Ctrl-C (signal handlers run there).
+            for t in threads:
+                while t.is_alive():
+                    t.join(0.2)
+        finally:
+            if child is not None:
+                gate.settle("the fleet stopped before the plant started")
+                # After every flight: the plant's truth logs are complete once it has stopped.
+                child.stop()
+        if plant_error is not None:
+            raise FlightAborted(plant_error)
+        out = FleetResult(self.record_dir, [r if r is not None else
+                                            VehicleResult(self.names[i], self.vehicle_dir(self.names[i]), "aborted",
+                                                          "the flight did not start")
+                                            for i, r in enumerate(results)])
+        write_fleet_json(out)
+        return out
+
+
+def write_fleet_json(result: FleetResult) -> Path:
+    """``<record_dir>/fleet.json``: the vehicles in order, whether all completed, and each one's headline."""
+    path = result.record_dir / FLEET_FILE
+    data = {"vehicles": [v.name for v in result.vehicles], "completed": result.completed,
+            "results": {v.name: v.headline() for v in result.vehicles}}
+    path.write_text(json.dumps(data, indent=2, default=str) + "\n", encoding="utf-8")
+    return path
+
+
+def read_fleet_json(record_dir: Path) -> dict[str, Any]:
+    """fleet.json of a fleet recording."""
+    data: dict[str, Any] = json.loads((Path(record_dir) / FLEET_FILE).read_text(encoding="utf-8"))
+    return data

@@ -23,7 +23,7 @@ from rich.table import Table
 from rich.text import Text
 
 from gcs.cli import app
-from gcs.config import FlightConfig, load_config
+from gcs.config import MAX_FLEET, FlightConfig, load_config
 from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
 from gcs.errors import UserFacingError
 from gcs.sequencer import Flavour
@@ -146,6 +146,141 @@ def build_config(*, config: Path | None, controller: str | None, traj: str | Non
     return cfg
 
 
+def _is_fleet_file(config: Path | None) -> bool:
+    """Whether the config file has [[vehicle]] tables (unreadable: no; load_fleet/load_config say why)."""
+    if config is None:
+        return False
+    from gcs.config import ConfigError, is_fleet_data, read_toml
+
+    try:
+        return is_fleet_data(read_toml(config))
+    except ConfigError:
+        return False
+
+
+def build_fleet_configs(*, config: Path | None, vehicles: int | None, spacing: float | None, controller: str | None,
+                        traj: str | None, duration: float | None, traj_param: list[str] | None, mavlink: str | None,
+                        mocap_key: list[str] | None, zenoh_connect: list[str] | None, zenoh_listen: list[str] | None,
+                        viewer: str | None, viewer_url: str | None, record: Path | None, vehicle: str | None,
+                        loop_mode: str | None, sim: bool, lockstep: bool,
+                        disturb: list[str] | None = None) -> list[FlightConfig]:
+    """A fleet's per-vehicle configurations: the file's [[vehicle]] tables, or ``--vehicles N`` built
+    from the single-vehicle configuration (:func:`gcs.config.build_fleet`). The shared options
+    apply to every vehicle; options that name one vehicle's link or keys are refused for a fleet file."""
+    from gcs.config import build_fleet, load_fleet
+
+    if _is_fleet_file(config):
+        if vehicles is not None:
+            raise FlyUsageError(f"--vehicles builds a fleet, but {config} already is one ([[vehicle]] tables): "
+                                "give one or the other")
+        for given, opt in ((vehicle, "--vehicle"), (mavlink, "--mavlink"), (mocap_key, "--mocap-key")):
+            if given:
+                raise FlyUsageError(f"{opt} names one vehicle's setting, but {config} is a fleet: set it in its "
+                                    "[[vehicle]] table")
+        # The shared options through the single-vehicle path first (usage checks, trajectory, disturbances).
+        base = build_config(config=None, controller=controller, traj=traj, duration=duration, traj_param=traj_param,
+                            mavlink=None, mocap_key=None, zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen,
+                            viewer=viewer, viewer_url=viewer_url, record=record, vehicle=None, loop_mode=loop_mode,
+                            sim=sim, lockstep=lockstep, disturb=disturb)
+        vmode, vurl = _viewer(viewer, viewer_url)
+        overrides: dict[str, Any] = {
+            "controller": controller, "trajectory.name": traj, "trajectory.duration_s": duration,
+            "zenoh.connect": list(zenoh_connect) if zenoh_connect else None,
+            "zenoh.listen": list(zenoh_listen) if zenoh_listen else None, "viewer": vmode, "viewer_url": vurl,
+            "record.dir": str(record) if record is not None else None,
+            "loop.mode": "lockstep" if lockstep else loop_mode,
+        }
+        if traj is not None and _file_trajectory_name(config) not in (None, traj):
+            overrides["trajectory.params"] = {}
+        for name, value in _traj_params(traj_param).items():
+            overrides[f"trajectory.params.{name}"] = value
+        if disturb:
+            overrides["disturbances"] = [d.model_dump(mode="json", exclude_none=True) for d in base.disturbances]
+        fleet = load_fleet(config, overrides)
+        if fleet[0].trajectory.duration_s is None:
+            t = fleet[0].trajectory
+            from gcs.trajectories import make_trajectory
+
+            overrides["trajectory.duration_s"] = default_duration_s(
+                t.name, dict(t.params), make_trajectory(t.name, t.params).default_duration_s)
+            fleet = load_fleet(config, overrides)
+        return fleet
+    assert vehicles is not None
+    if vehicle is not None:
+        raise FlyUsageError("--vehicles N names the vehicles drone1..droneN: --vehicle contradicts it")
+    base = build_config(config=config, controller=controller, traj=traj, duration=duration, traj_param=traj_param,
+                        mavlink=mavlink, mocap_key=mocap_key, zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen,
+                        viewer=viewer, viewer_url=viewer_url, record=record, vehicle=None, loop_mode=loop_mode,
+                        sim=sim, lockstep=lockstep, disturb=disturb)
+    return build_fleet(base, vehicles, spacing_m=spacing)
+
+
+def print_fleet_summary(console: Console, result: Any, cfg: FlightConfig) -> None:
+    """One row per vehicle: outcome, MAE per channel (m, rad), ticks and its recording folder."""
+    table = Table(title=f"{cfg.controller} on {cfg.trajectory.name}, {len(result.vehicles)} vehicles: "
+                        f"{'all completed' if result.completed else 'NOT all completed'}", title_justify="left")
+    for col, right in (("vehicle", False), ("outcome", False), ("xy MAE (m)", True), ("z MAE (m)", True),
+                       ("yaw MAE (rad)", True), ("ticks", True)):
+        table.add_column(col, justify="right" if right else "left")
+
+    def fmt(v: Any) -> str:
+        return "-" if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) else f"{v:.4f}"
+
+    for v in result.vehicles:
+        h = v.headline()
+        mae = h["mae"]
+        outcome = Text(v.outcome, style="" if v.completed else "bold red")
+        table.add_row(v.name, outcome, fmt(mae["xy"]), fmt(mae["z"]), fmt(mae["yaw"]),
+                      str(h["ticks"]) if h["ticks"] is not None else "-")
+    console.print(table)
+    for v in result.vehicles:
+        if not v.completed:
+            console.print(Text(f"{v.name}: {v.message}", style="bold red"), soft_wrap=True)
+    console.print(f"recording: {result.record_dir} (fleet.json; one folder per vehicle)", soft_wrap=True)
+
+
+def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, lockstep: bool, quiet: bool,
+               allow_command_disturb: bool, sim_overrides: dict[str, Any]) -> None:
+    from gcs.fleet import FleetFlight
+    from gcs.recorder import default_run_dir
+
+    cfg = fleet[0]
+    record_dir = Path(cfg.record.dir) if cfg.record.dir is not None else default_run_dir(
+        cfg.record.root, cfg.controller, f"{cfg.trajectory.name}_x{len(fleet)}")
+    out = Console()
+    err = Console(stderr=True)
+    show_progress = not quiet and err.is_terminal
+    live: Live | None = None
+
+    def log(name: str, kind: str, line: str) -> None:
+        if quiet:
+            return
+        style = {"error": "bold red", "abort": "bold red", "warning": "yellow", "failsafe": "yellow",
+                 "disturbance": "magenta"}.get(kind, "")
+        (live.console if live is not None else err).print(Text(f"[{name}] {line}", style=style))
+
+    def progress(line: str) -> None:
+        if live is not None:
+            live.update(Text(line), refresh=True)
+
+    flight = FleetFlight(fleet, record_dir=record_dir, sim=sim, lockstep=lockstep, sim_overrides=sim_overrides,
+                         log=log, progress=progress if show_progress else None,
+                         meta={"sim": {"lockstep": lockstep}} if sim else None,
+                         allow_command_disturb=allow_command_disturb)
+    if not quiet:
+        where = f"one SITL plant{' (lockstep)' if lockstep else ''}" if sim else "their own MAVLink links"
+        err.print(f"flying {len(fleet)} vehicles ({', '.join(flight.names)}) on {cfg.trajectory.name} for "
+                  f"{flight.duration_s:g} s with {cfg.controller} via {where}; recording to {record_dir}")
+    holder.attach(flight)
+    with ExitStack() as stack:
+        if show_progress:
+            live = stack.enter_context(Live(Text(""), console=err, auto_refresh=False, transient=True))
+        result = flight.run()
+    print_fleet_summary(out, result, cfg)
+    sys.stdout.flush()
+    result.raise_if_not_completed()
+
+
 def _file_trajectory_name(config: Path | None) -> str | None:
     """The trajectory name a config file sets (None: none, or the file is unreadable: load_config says why)."""
     if config is None:
@@ -224,6 +359,8 @@ def fly(
     disturb: Annotated[list[str] | None, typer.Option("--disturb", help="Scheduled disturbance at trajectory time t (repeatable): \"t=20 impulse z -0.4\", \"t=5 force yaw 0.02 10\", \"t=30 wind 2 90 20 moderate\", \"t=40 clear\"; add target=command to add it to the commands sent.")] = None,
     allow_command_disturb: Annotated[bool, typer.Option("--allow-command-disturb", help="Let `gcs disturb --target command` add disturbances to the commands this flight sends (refused otherwise).")] = False,
     disturb_endpoint: Annotated[str, typer.Option("--disturb-endpoint", help="Zenoh endpoint this flight listens on for `gcs disturb --target command` (none: only its --zenoh endpoints).")] = DEFAULT_COMMAND_ENDPOINT,
+    vehicles: Annotated[int | None, typer.Option("--vehicles", min=1, max=MAX_FLEET, help="Fly N vehicles drone1..droneN (MAVLink ports 14550..14550+N-1, or --mavlink's port up) in a formation inside the geofence; with --sim one plant simulates them all. (default: one vehicle, or the config's [[vehicle]] tables)")] = None,
+    spacing: Annotated[float | None, typer.Option("--spacing", help="With --vehicles: clearance between neighbouring vehicles' paths, m. (default: 1.0)")] = None,
 ) -> None:
     """Fly a trajectory: connect, pre-flight checks, arm, take off, approach the start, track, land, record.
 
@@ -232,39 +369,71 @@ def fly(
     """
     from gcs.flight import FlightInterrupted
 
-    holder: dict[str, Any] = {}
-
-    def on_sigint(_signum: int, _frame: Any) -> None:
-        flight = holder.get("flight")
-        if flight is None or not flight.loop_started:
-            raise KeyboardInterrupt  # still starting (plant, sessions): stop here, cleaned up on the way out
-        flight.interrupt()
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    holder = _Interrupts()
+    # Signal-safe: the handler only counts and passes the count on (Flight.interrupt counts too);
+    # the start-up checks it between its steps and the loop acts on it. Raising from the handler
+    # could land anywhere, e.g. inside the clean-up of a half-started plant or viewer.
+    previous = signal.signal(signal.SIGINT, holder.on_sigint)
     try:
         _fly(holder, controller=controller, traj=traj, duration=duration, traj_param=traj_param, sim=sim,
              lockstep=lockstep, autopilot=autopilot, airframe=airframe, seed=seed, mavlink=mavlink,
              mocap_key=mocap_key, zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer,
              viewer_url=viewer_url, record=record, config=config, vehicle=vehicle, loop_mode=loop_mode, quiet=quiet,
-             disturb=disturb, allow_command_disturb=allow_command_disturb, disturb_endpoint=disturb_endpoint)
-    except KeyboardInterrupt:
+             disturb=disturb, allow_command_disturb=allow_command_disturb, disturb_endpoint=disturb_endpoint,
+             vehicles=vehicles, spacing=spacing)
+    except KeyboardInterrupt:  # a Ctrl-C that arrived before this handler was installed
         raise FlightInterrupted("Ctrl-C before the flight started: stopped; nothing was commanded") from None
     finally:
         signal.signal(signal.SIGINT, previous)
 
 
-def _fly(holder: dict[str, Any], *, controller: Controller | None, traj: str | None, duration: float | None,
+class _Interrupts:
+    """The operator's Ctrl-C presses, and the flight (or fleet) to pass them to once it exists."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.target: Any = None
+
+    def on_sigint(self, _signum: int, _frame: Any) -> None:
+        self.count += 1
+        target = self.target
+        if target is not None:
+            target.interrupt()
+
+    def attach(self, target: Any) -> None:
+        """From now on Ctrl-C goes to ``target``; stop here if it was pressed before (nothing sent yet)."""
+        from gcs.flight import FlightInterrupted
+
+        self.target = target
+        if self.count:
+            raise FlightInterrupted("Ctrl-C before the flight started: stopped; nothing was commanded")
+
+
+def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None, duration: float | None,
          traj_param: list[str] | None, sim: bool, lockstep: bool, autopilot: Autopilot | None, airframe: str | None,
          seed: int | None, mavlink: str | None, mocap_key: list[str] | None, zenoh_connect: list[str] | None,
          zenoh_listen: list[str] | None, viewer: str | None, viewer_url: str | None, record: Path | None,
          config: Path | None, vehicle: str | None, loop_mode: LoopMode | None, quiet: bool,
          disturb: list[str] | None = None, allow_command_disturb: bool = False,
-         disturb_endpoint: str = "none") -> None:
+         disturb_endpoint: str = "none", vehicles: int | None = None, spacing: float | None = None) -> None:
     from gcs.flight import Flight
     from gcs.recorder import default_run_dir
 
     if not sim and (autopilot is not None or airframe is not None or seed is not None):
         raise FlyUsageError("--autopilot, --airframe and --seed describe the SITL plant: they need --sim")
+    if spacing is not None and vehicles is None:
+        raise FlyUsageError("--spacing places the vehicles of --vehicles N: it needs --vehicles")
+    if vehicles is not None or _is_fleet_file(config):
+        fleet = build_fleet_configs(
+            config=config, vehicles=vehicles, spacing=spacing, controller=controller.value if controller else None,
+            traj=traj, duration=duration, traj_param=traj_param, mavlink=mavlink, mocap_key=mocap_key,
+            zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer, viewer_url=viewer_url,
+            record=record, vehicle=vehicle, loop_mode=loop_mode.value if loop_mode else None, sim=sim,
+            lockstep=lockstep, disturb=disturb)
+        _fly_fleet(holder, fleet, sim=sim, lockstep=lockstep, quiet=quiet, allow_command_disturb=allow_command_disturb,
+                   sim_overrides={"autopilot": autopilot.value if autopilot else None, "airframe": airframe,
+                                  "seed": seed})
+        return
     cfg = build_config(config=config, controller=controller.value if controller else None, traj=traj,
                        duration=duration, traj_param=traj_param, mavlink=mavlink, mocap_key=mocap_key,
                        zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer, viewer_url=viewer_url,
@@ -314,13 +483,13 @@ def _fly(holder: dict[str, Any], *, controller: Controller | None, traj: str | N
         err.print(f"flying {cfg.trajectory.name} for {flight.duration_s:g} s with {cfg.controller} via {where}; "
                   f"recording to {record_dir}")
 
-    holder["flight"] = flight
+    holder.attach(flight)
     # Created only once the plan is accepted; the plant writes truth.csv into it from its first step.
     Path(record_dir).mkdir(parents=True, exist_ok=True)
 
     def start_plant() -> None:
         if child is not None:
-            child.start()
+            child.start()  # Ctrl-C meanwhile is counted; the loop stops before takeoff
 
     with ExitStack() as stack:
         if child is not None:

@@ -205,6 +205,27 @@ def source_to_enu(pos_src_m: ArrayLike, q_src_xyzw: ArrayLike, frame: str) -> tu
     raise ValueError(f"unknown source frame {frame!r}; allowed: {', '.join(SOURCE_FRAMES)}")
 
 
+Pos3 = tuple[float, float, float]
+Quat4 = tuple[float, float, float, float]
+
+
+def source_to_enu_floats(pos_src_m: Pos3, q_src_xyzw: Quat4, frame: str) -> tuple[Pos3, Quat4]:
+    """:func:`source_to_enu` on plain floats (the fusion's per-sample path, where numpy's per-call
+    cost on 3- and 4-vectors is most of the work). ``q_src_xyzw`` must be a unit quaternion; the
+    result is the same rotation (for ``ned``/``yup`` with w >= 0, as :func:`source_to_enu`)."""
+    x, y, z = pos_src_m
+    if frame == "enu":
+        return (x, y, z), q_src_xyzw
+    m = _rot(*q_src_xyzw)
+    if frame == "ned":
+        # As quat_ned_frd_to_enu_flu: swap the first two rows, negate the third, negate columns 2, 3.
+        return (y, x, -z), _shepperd(m[3], -m[4], -m[5], m[0], -m[1], -m[2], -m[6], m[7], m[8])
+    if frame == "yup":
+        # R r R^T with R = _R_ENU_FROM_YUP: entries (i, j) = s_i s_j r[p_i][p_j], p = (0, 2, 1), s = (1, -1, 1).
+        return (x, -z, y), _shepperd(m[0], -m[2], m[1], -m[6], m[8], -m[7], m[3], -m[5], m[4])
+    raise ValueError(f"unknown source frame {frame!r}; allowed: {', '.join(SOURCE_FRAMES)}")
+
+
 def enu_to_source(pos_enu_m: ArrayLike, q_enu_xyzw: ArrayLike, frame: str) -> tuple[Vec, Vec]:
     """Inverse of :func:`source_to_enu` (what a camera system in ``frame`` would publish)."""
     p = np.asarray(pos_enu_m, dtype=np.float64)

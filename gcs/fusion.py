@@ -78,6 +78,8 @@ from gcs import cdr, frames
 from gcs.config import FusionConfig, SourceConfig
 
 Vec = NDArray[np.float64]
+Pos3 = frames.Pos3
+Quat4 = frames.Quat4
 
 RATE_BURST = 8
 MAX_ABS_POS_M = 1.0e4
@@ -180,12 +182,17 @@ class SourceHealth:
     excluded: int = 0
 
 
+# Per-sample state is plain floats: on 3- and 4-vectors numpy's per-call cost is most of the work
+# (one pose: 65 -> ~25 us). Arrays are made only for the FusedPose handed out.
+_ZERO3: Pos3 = (0.0, 0.0, 0.0)
+
+
 @dataclass(slots=True)
 class _Sample:
     arrival_s: float
     stamp_ns: int
-    pos: Vec
-    quat: Vec
+    pos: Pos3  # ENU m
+    quat: Quat4  # x y z w, unit
     yaw: float
 
     @property
@@ -196,14 +203,14 @@ class _Sample:
 @dataclass
 class _Source:
     cfg: SourceConfig
-    rot: Vec  # Rz(yaw_offset)
-    q_off: Vec  # qz(yaw_offset), x y z w
-    offset: Vec
+    rot_cs: tuple[float, float]  # (cos, sin) of yaw_offset: Rz(yaw_offset)
+    q_off: Quat4  # qz(yaw_offset), x y z w
+    offset: Pos3
     weight: float
     aligned: bool  # no offset and no yaw offset: skip the alignment
     frame_id: str | None = None  # header.frame_id of the first accepted sample
     min_delay_s: float = math.inf  # smallest arrival - stamp of an accepted sample (clock offset + latency)
-    vel: Vec = field(default_factory=lambda: np.zeros(3))  # ENU m/s, from the history
+    vel: Pos3 = _ZERO3  # ENU m/s, from the history
     yaw_rate: float = 0.0  # rad/s
     last: _Sample | None = None
     history: deque[_Sample] = field(default_factory=lambda: deque(maxlen=_HISTORY))
@@ -230,8 +237,24 @@ def quat_multiply(a: Vec, b: Vec) -> Vec:
     ])
 
 
-def _qz(angle_rad: float) -> Vec:
-    return np.array([0.0, 0.0, math.sin(angle_rad / 2.0), math.cos(angle_rad / 2.0)])
+def _qmul(a: Quat4, b: Quat4) -> Quat4:
+    """:func:`quat_multiply` on plain floats."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
+
+
+def _qz(angle_rad: float) -> Quat4:
+    return (0.0, 0.0, math.sin(angle_rad / 2.0), math.cos(angle_rad / 2.0))
+
+
+def _yaw(q: Quat4) -> float:
+    """As :func:`gcs.frames.yaw_from_quat`, on a tuple."""
+    x, y, z, w = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 class Fusion:
@@ -247,9 +270,9 @@ class Fusion:
             c, sn = math.cos(s.yaw_offset_rad), math.sin(s.yaw_offset_rad)
             self._src.append(_Source(
                 cfg=s,
-                rot=np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]]),
+                rot_cs=(c, sn),
                 q_off=_qz(s.yaw_offset_rad),
-                offset=np.array(s.offset_enu_m, dtype=np.float64),
+                offset=(float(s.offset_enu_m[0]), float(s.offset_enu_m[1]), float(s.offset_enu_m[2])),
                 # Relative weights in (0, 1]: 1/sigma^2 scaled so that tiny sigmas cannot overflow.
                 weight=(sigma_min / s.sigma_m) ** 2,
                 aligned=s.yaw_offset_rad == 0.0 and s.offset_enu_m == (0.0, 0.0, 0.0),
@@ -303,26 +326,24 @@ class Fusion:
         norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         if abs(norm - 1.0) > self.cfg.quat_norm_tol:
             return RejectReason.BAD_QUATERNION
-        ux, uy, uz, uw = qx / norm, qy / norm, qz / norm, qw / norm
-        raw_p = np.array(msg.position, dtype=np.float64)
-        raw_q = np.array((ux, uy, uz, uw))
+        q_unit: Quat4 = (qx / norm, qy / norm, qz / norm, qw / norm)
         if src.cfg.frame == "enu":
-            p_enu, q_enu = raw_p, raw_q
+            p_enu, q_enu = (px, py, pz), q_unit
         else:
-            p_enu, q_enu = frames.source_to_enu(raw_p, raw_q, src.cfg.frame)
+            p_enu, q_enu = frames.source_to_enu_floats((px, py, pz), q_unit, src.cfg.frame)
         if src.aligned:
             pos, quat = p_enu, q_enu
-            if src.cfg.frame == "enu":  # the common case: the yaw of the floats at hand
-                yaw = math.atan2(2 * (uw * uz + ux * uy), 1 - 2 * (uy * uy + uz * uz))
-            else:
-                yaw = frames.yaw_from_quat(quat)
         else:
-            pos = src.rot @ p_enu + src.offset
-            if max(abs(float(c)) for c in pos) > MAX_ABS_POS_M:
+            c, sn = src.rot_cs
+            ox, oy, oz = src.offset
+            ex, ey, ez = p_enu
+            pos = (c * ex - sn * ey + ox, sn * ex + c * ey + oy, ez + oz)
+            if max(abs(pos[0]), abs(pos[1]), abs(pos[2])) > MAX_ABS_POS_M:
                 return RejectReason.NONFINITE
-            quat = quat_multiply(src.q_off, q_enu)
-            quat /= math.sqrt(float(quat @ quat))
-            yaw = frames.yaw_from_quat(quat)
+            rx, ry, rz, rw = _qmul(src.q_off, q_enu)
+            n = math.sqrt(rx * rx + ry * ry + rz * rz + rw * rw)
+            quat = (rx / n, ry / n, rz / n, rw / n)
+        yaw = _yaw(quat)
         sample = _Sample(arrival_s, msg.stamp_sec * 1_000_000_000 + msg.stamp_nanosec, pos, quat, yaw)
 
         last = src.last
@@ -359,13 +380,14 @@ class Fusion:
         scale = max(1.0, dt_s / JUMP_WINDOW_S)
         return self.cfg.max_jump_m * scale, self.cfg.max_yaw_jump_rad * scale
 
-    def _jump(self, ref: _Sample, velocity: tuple[Vec, float] | None, s: _Sample) -> RejectReason | None:
+    def _jump(self, ref: _Sample, velocity: tuple[Pos3, float] | None, s: _Sample) -> RejectReason | None:
         dt = (s.stamp_ns - ref.stamp_ns) * 1e-9
-        vel, yaw_rate = velocity if velocity is not None else (np.zeros(3), 0.0)
+        vel, yaw_rate = velocity if velocity is not None else (_ZERO3, 0.0)
         horizon = min(dt, MAX_VELOCITY_BASELINE_S)
         lim_p, lim_yaw = self._limits(dt)
-        d = s.pos - (ref.pos + vel * horizon)
-        if math.sqrt(float(d @ d)) > lim_p:
+        (sx, sy, sz), (rx, ry, rz), (vx, vy, vz) = s.pos, ref.pos, vel
+        dx, dy, dz = sx - (rx + vx * horizon), sy - (ry + vy * horizon), sz - (rz + vz * horizon)
+        if math.sqrt(dx * dx + dy * dy + dz * dz) > lim_p:
             return RejectReason.JUMP
         if lim_yaw < math.pi and abs(frames.wrap_pi(s.yaw - (ref.yaw + yaw_rate * horizon))) > lim_yaw:
             return RejectReason.JUMP
@@ -423,40 +445,41 @@ class Fusion:
         assert primary.last is not None
         if len(healthy) == 1:
             used = [healthy[0]]
-            pos = primary.last.pos.copy()
-            quat = primary.last.quat.copy()
+            pos, quat = primary.last.pos, primary.last.quat
             yaw = primary.last.yaw
             t_s = primary.last.arrival_s
         else:
-            poses: list[tuple[int, Vec, Vec]] = []
+            poses: list[tuple[int, Pos3, Quat4]] = []
             for i in healthy:
                 src = self._src[i]
                 last = src.last
                 assert last is not None
                 h = min(max(0.0, now_s - last.arrival_s), stale)
-                q = quat_multiply(_qz(src.yaw_rate * h), last.quat) if src.yaw_rate and h else last.quat
-                poses.append((i, last.pos + src.vel * h, q))
-            ref_pos = poses[0][1]
+                q = _qmul(_qz(src.yaw_rate * h), last.quat) if src.yaw_rate and h else last.quat
+                (lx, ly, lz), (vx, vy, vz) = last.pos, src.vel
+                poses.append((i, (lx + vx * h, ly + vy * h, lz + vz * h), q))
+            rx, ry, rz = poses[0][1]
             kept = [poses[0]]
             for entry in poses[1:]:
-                d = entry[1] - ref_pos
-                if math.sqrt(float(d @ d)) > self.cfg.max_jump_m:
+                ex, ey, ez = entry[1]
+                if math.sqrt((ex - rx) ** 2 + (ey - ry) ** 2 + (ez - rz) ** 2) > self.cfg.max_jump_m:
                     self._src[entry[0]].excluded += 1
                 else:
                     kept.append(entry)
             used = [i for i, _, _ in kept]
-            wsum = 0.0
-            pos = np.zeros(3)
-            acc = np.zeros(4)
+            wsum = px = py = pz = ax = ay = az = aw = 0.0
             q_ref = kept[0][2]
             for i, p, q in kept:
                 w = self._src[i].weight
                 wsum += w
-                pos += w * p
-                acc += w * q if float(q @ q_ref) >= 0.0 else -w * q
-            pos /= wsum
-            quat = acc / math.sqrt(float(acc @ acc))
-            yaw = frames.yaw_from_quat(quat)
+                px, py, pz = px + w * p[0], py + w * p[1], pz + w * p[2]
+                if q[0] * q_ref[0] + q[1] * q_ref[1] + q[2] * q_ref[2] + q[3] * q_ref[3] < 0.0:
+                    w = -w  # q and -q are one attitude: average on q_ref's side
+                ax, ay, az, aw = ax + w * q[0], ay + w * q[1], az + w * q[2], aw + w * q[3]
+            pos = (px / wsum, py / wsum, pz / wsum)
+            n = math.sqrt(ax * ax + ay * ay + az * az + aw * aw)
+            quat = (ax / n, ay / n, az / n, aw / n)
+            yaw = _yaw(quat)
             t_s = max(s.arrival_s for i in used if (s := self._src[i].last) is not None)
 
         if self._yaw_unwrapped is not None:
@@ -466,8 +489,8 @@ class Fusion:
         pose = FusedPose(
             t_s=t_s,
             stamp_s=primary.last.stamp_s,
-            pos_enu_m=pos,
-            quat_enu_xyzw=quat,
+            pos_enu_m=np.array(pos),
+            quat_enu_xyzw=np.array(quat),
             yaw_rad=yaw,
             age_s=max(0.0, now_s - t_s),
             sources_used=tuple(used),
@@ -501,11 +524,11 @@ class Fusion:
         return out
 
 
-def _velocity(history: deque[_Sample]) -> tuple[Vec, float]:
+def _velocity(history: deque[_Sample]) -> tuple[Pos3, float]:
     """(vel_enu_mps, yaw_rate_radps) from the last sample and the newest one at least
     VELOCITY_BASELINE_S older (or the oldest kept), by stamp spacing; bounded; zero if unknown."""
     if len(history) < 2:
-        return np.zeros(3), 0.0
+        return _ZERO3, 0.0
     last = history[-1]
     before = history[0]
     limit = last.stamp_ns - int(VELOCITY_BASELINE_S * 1e9)
@@ -515,11 +538,14 @@ def _velocity(history: deque[_Sample]) -> tuple[Vec, float]:
             break
     dt = (last.stamp_ns - before.stamp_ns) * 1e-9
     if not 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
-        return np.zeros(3), 0.0
-    vel = (last.pos - before.pos) / dt
-    speed = math.sqrt(float(vel @ vel))  # np.linalg.norm's own arithmetic, without its call overhead
+        return _ZERO3, 0.0
+    (lx, ly, lz), (bx, by, bz) = last.pos, before.pos
+    vx, vy, vz = (lx - bx) / dt, (ly - by) / dt, (lz - bz) / dt
+    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
     if speed > MAX_SPEED_MPS:
-        vel *= MAX_SPEED_MPS / speed
+        k = MAX_SPEED_MPS / speed
+        vx, vy, vz = vx * k, vy * k, vz * k
+    vel = (vx, vy, vz)
     yaw_rate = frames.wrap_pi(last.yaw - before.yaw) / dt
     yaw_rate = max(-MAX_YAW_RATE_RADPS, min(MAX_YAW_RATE_RADPS, yaw_rate))
     return vel, yaw_rate

@@ -208,3 +208,20 @@ def test_unknown_frame() -> None:
         frames.source_to_enu([0, 0, 0], [0, 0, 0, 1], "zup")
     with pytest.raises(ValueError, match="allowed: enu, ned, yup"):
         frames.enu_to_source([0, 0, 0], [0, 0, 0, 1], "zup")
+
+
+@pytest.mark.parametrize("frame", ["enu", "ned", "yup"])
+def test_source_to_enu_floats_matches_the_array_version(frame: str) -> None:
+    # The fusion's per-sample path uses the float version; it must be the same conversion.
+    rng = np.random.default_rng(11)
+    for _ in range(500):
+        p = rng.normal(size=3) * 5.0
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        a_p, a_q = frames.source_to_enu(p, q, frame)
+        b_p, b_q = frames.source_to_enu_floats(tuple(p.tolist()), tuple(q.tolist()), frame)
+        np.testing.assert_allclose(b_p, a_p, atol=1e-12)
+        # q and -q are one rotation
+        assert min(np.abs(np.array(b_q) - a_q).max(), np.abs(np.array(b_q) + a_q).max()) < 1e-12
+    with pytest.raises(ValueError, match="unknown source frame"):
+        frames.source_to_enu_floats((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), "xyz")

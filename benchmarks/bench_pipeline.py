@@ -1,8 +1,9 @@
 """Benchmark 2: pipeline latency, a pose published on Zenoh -> the SET_POSITION_TARGET datagram on the
-wire, at 120 Hz real time, 1 vehicle, measured from outside the ground station process.
+wire, at 120 Hz real time, for 1, 10 and 50 vehicles, measured from outside the ground station process.
 
-The station: ``gcs fly`` (mocap loop mode, hover) as its own process, flying ``plant_sim`` in
-real time. This process sits between them and is the only clock that matters:
+**1 vehicle, real plant.** The station: ``gcs fly`` (mocap loop mode, hover) as its own process,
+flying ``plant_sim`` in real time. This process sits between them and is the only clock that
+matters:
 
 * the plant publishes its mocap poses on a private key; this process re-publishes each one on
   the key ``gcs fly`` subscribes to, noting the time of the put (the pose "published");
@@ -14,24 +15,54 @@ and sends one setpoint per tick); a setpoint with no new pose since the previous
 tick) is left out. The floor is measured the same way with the bare transports
 (:func:`benchmarks.transport.paced`: the echo peer answers every pose with one setpoint), and
 the station's own overhead is the difference (and the ratio) of the two.
+
+**N vehicles, stand-in.** The plant cannot simulate 10 or 50 vehicles in real time on 2 cores, so
+this process stands in for them (:class:`StandInFleet`, one thread): N scripted PX4-like vehicles
+on real MAVLink 2 over UDP (:class:`StandInVehicle`: heartbeat and EXTENDED_SYS_STATE at 10 Hz,
+every command acknowledged, disarmed shortly after LAND), each held still at its hover pose, and
+N PoseStamped streams at 120 Hz on ``vrpn_mocap/<name>/pose``. The station is one ``gcs fly``
+process with a ``[[vehicle]]`` configuration (one MAVLink port per vehicle). Each put is stamped
+just before it (CLOCK_REALTIME) and each setpoint datagram by the kernel as it reaches our socket
+(``SO_TIMESTAMPNS``, the same clock), so this process's own scheduling does not lengthen the
+figures. Latencies count over the window in which every vehicle tracks. The floor for N is the
+same streams answered by the echo peer (one subscriber per vehicle), measured by the same code.
+(quick mode: N = 1 and 3 instead of 1, 10 and 50.)
 """
 
 from __future__ import annotations
 
 import bisect
 import json
+import math
+import re
 import select
+import selectors
 import socket
+import struct
 import subprocess
+import threading
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from benchmarks import transport
-from benchmarks.common import BenchContext, BenchError, BenchResult, Helper, Target, free_port, percentile
-from benchmarks.peers import SET_POSITION_TARGET_LOCAL_NED, mavlink2_msgid
+from benchmarks.common import (
+    REPO_ROOT,
+    BenchContext,
+    BenchError,
+    BenchResult,
+    Helper,
+    Target,
+    free_port,
+    percentile,
+    proc_cpu_s,
+)
+from benchmarks.peers import COMMAND_LONG, SET_POSITION_TARGET_LOCAL_NED, mavlink2_msgid
 
 NAME = "pipeline"
-TITLE = "pose on Zenoh -> setpoint on the wire, 120 Hz real time, 1 vehicle"
+TITLE = "pose on Zenoh -> setpoint on the wire, 120 Hz real time, 1, 10 and 50 vehicles"
 RATE_HZ = 120.0
 VEHICLE = "drone1"
 STATION_KEY = f"vrpn_mocap/{VEHICLE}/pose"
@@ -93,7 +124,7 @@ def station_run(ctx: BenchContext, track_s: float, tag: str) -> dict[str, Any]:
             cmd = [ctx.python, "-m", "gcs", "fly", "--controller", "hodfc", "--traj", "hover",
                    "--duration", f"{track_s:g}", "--mavlink", f"udpin:127.0.0.1:{gcs_port}",
                    "--zenoh-connect", endpoint, "--mocap-key", STATION_KEY, "--viewer", "none",
-                   "--record", str(record), "--quiet"]
+                   "--record", str(record), "--disturb-endpoint", "none", "--quiet"]
             gcs_proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                         stderr=subprocess.PIPE, text=True, env=ctx.env())
             plant_addr = None
@@ -128,6 +159,487 @@ def station_run(ctx: BenchContext, track_s: float, tag: str) -> dict[str, Any]:
     inside = json.loads((record / "metrics.json").read_text(encoding="utf-8"))["loop"]
     return {"latency_s": lat, "skipped": skipped, "poses": len(pose_times), "setpoints": len(sp_times),
             "inside_ms": inside.get("latency_ms", {}), "overruns": inside.get("overruns", 0)}
+
+
+# --- many vehicles: the stand-in fleet --------------------------------------------------------------
+
+#: Linux's SO_TIMESTAMPNS / SCM_TIMESTAMPNS (the same number; Python's socket module does not name it):
+#: the kernel stamps each datagram with CLOCK_REALTIME as it is queued on our socket.
+SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("qq")
+#: The mocap clock of the stand-in's poses (a lab's clock, far from ours), s.
+MOCAP_STAMP0_S = 1.7e9
+#: The stand-in vehicles' HEARTBEAT and EXTENDED_SYS_STATE rate, Hz (PX4's to a ground station).
+STANDIN_TELEMETRY_HZ = 10.0
+#: How long after MAV_CMD_NAV_LAND a stand-in vehicle disarms (it "lands" where it is), s.
+STANDIN_DISARM_AFTER_LAND_S = 0.3
+_PX4_LOITER = 4 << 16 | 3 << 24
+_PX4_LAND = 4 << 16 | 6 << 24
+_PHASE_RE = re.compile(r"^\[(?P<name>[A-Za-z0-9_\-]+)\].*?\b(?P<old>[a-z_]+) -> (?P<new>[a-z_]+)\b")
+
+
+class _DatagramOut:
+    """pymavlink's ``file`` for one stand-in vehicle: every packed message is one datagram to the station."""
+
+    def __init__(self, sock: socket.socket, addr: tuple[str, int]) -> None:
+        self.sock = sock
+        self.addr = addr
+        self.errors = 0
+
+    def write(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.addr)
+        except OSError:  # the station is not listening yet (or any more): a vehicle keeps beating
+            self.errors += 1
+
+
+class StandInVehicle:
+    """One scripted PX4-like vehicle on real MAVLink 2 over UDP, held still at ``pos_enu_m``.
+
+    It sends HEARTBEAT (MAV_AUTOPILOT_PX4, its mode and armed flag) and EXTENDED_SYS_STATE at
+    :data:`STANDIN_TELEMETRY_HZ` to ``station_port`` on 127.0.0.1, accepts every COMMAND_LONG with
+    a COMMAND_ACK (DO_SET_MODE sets the PX4 custom mode, ARM_DISARM arms, NAV_LAND switches to
+    AUTO.LAND and disarms :data:`STANDIN_DISARM_AFTER_LAND_S` later) and stamps every
+    SET_POSITION_TARGET_LOCAL_NED it receives with the kernel's receive time (CLOCK_REALTIME ns),
+    read from the raw bytes (only COMMAND_LONG goes through pymavlink's parser).
+    ``pos_enu_m`` (ENU m) and ``quat_xyzw`` (ENU, order x, y, z, w) are the pose its mocap stream reports.
+    """
+
+    def __init__(self, name: str, station_port: int, pos_enu_m: tuple[float, float, float],
+                 quat_xyzw: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)) -> None:
+        self.name = name
+        self.key = f"vrpn_mocap/{name}/pose"
+        self.station_port = station_port
+        self.pos_enu_m = pos_enu_m
+        self.quat_xyzw = quat_xyzw
+        self.sock: socket.socket | None = None
+        self.kernel_stamps = False
+        self.armed = False
+        self.mode = _PX4_LOITER
+        self.disarm_at_mono: float | None = None
+        self.next_telemetry_mono = 0.0
+        self.put_ns: list[int] = []
+        self.setpoint_ns: list[int] = []
+        self.commands: list[int] = []
+        self.bad_datagrams = 0
+        self._mav: Any = None
+        self._m: Any = None
+        self._out: _DatagramOut | None = None
+
+    @property
+    def port(self) -> int:
+        assert self.sock is not None
+        return int(self.sock.getsockname()[1])
+
+    def open(self) -> None:
+        from gcs.mavlink_link import mavutil
+
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self.kernel_stamps = True
+        except OSError:  # not Linux: stamp on reading instead (later by our own scheduling delay)
+            self.kernel_stamps = False
+        self.sock = sock
+        self._m = mavutil.mavlink
+        self._out = _DatagramOut(sock, ("127.0.0.1", self.station_port))
+        self._mav = mavutil.mavlink.MAVLink(self._out, srcSystem=1, srcComponent=1)
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+
+    def telemetry(self, now_mono: float) -> None:
+        """HEARTBEAT + EXTENDED_SYS_STATE, and the disarm that follows a LAND."""
+        m = self._m
+        if self.disarm_at_mono is not None and now_mono >= self.disarm_at_mono:
+            self.armed, self.disarm_at_mono = False, None
+        base = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (m.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        self._mav.heartbeat_send(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, base, self.mode, m.MAV_STATE_ACTIVE)
+        self._mav.extended_sys_state_send(
+            0, m.MAV_LANDED_STATE_IN_AIR if self.armed else m.MAV_LANDED_STATE_ON_GROUND)
+
+    def drain(self, now_mono: float) -> None:
+        """Read every datagram waiting on the socket."""
+        assert self.sock is not None
+        while True:
+            try:
+                data, anc, _flags, _addr = self.sock.recvmsg(4096, socket.CMSG_SPACE(_TIMESPEC.size))
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable reported on a later read
+                self.bad_datagrams += 1
+                continue
+            stamp_ns = None
+            for level, kind, payload in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(payload)
+                    stamp_ns = sec * 1_000_000_000 + nsec
+            if stamp_ns is None:
+                stamp_ns = time.time_ns()
+            msgid = mavlink2_msgid(data)
+            if msgid == SET_POSITION_TARGET_LOCAL_NED:
+                self.setpoint_ns.append(stamp_ns)
+            elif msgid == COMMAND_LONG:
+                self._command(data, now_mono)
+
+    def _command(self, data: bytes, now_mono: float) -> None:
+        m = self._m
+        try:
+            msgs = self._mav.parse_buffer(data) or []
+        except Exception:  # pymavlink raises its own error types for a bad frame
+            self.bad_datagrams += 1
+            return
+        for msg in msgs:
+            if msg.get_type() != "COMMAND_LONG":
+                continue
+            self.commands.append(int(msg.command))
+            if msg.command == m.MAV_CMD_DO_SET_MODE:
+                self.mode = int(msg.param2) << 16 | int(msg.param3) << 24
+            elif msg.command == m.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.armed = msg.param1 == 1.0
+            elif msg.command == m.MAV_CMD_NAV_LAND:
+                self.mode = _PX4_LAND
+                self.disarm_at_mono = now_mono + STANDIN_DISARM_AFTER_LAND_S
+            self._mav.command_ack_send(msg.command, m.MAV_RESULT_ACCEPTED, 0, 0, msg.get_srcSystem(),
+                                       msg.get_srcComponent())
+
+
+class StandInFleet:
+    """N stand-in vehicles and their N mocap streams, all served by one thread of the measuring process.
+
+    :meth:`run` paces the poses at ``rate_hz`` (``next += period`` on the monotonic clock; a tick
+    that falls a whole period behind is counted in ``late_ticks`` and skipped, never burst): each
+    tick puts one PoseStamped per vehicle on ``vrpn_mocap/<name>/pose`` (stamp: a mocap clock
+    from :data:`MOCAP_STAMP0_S`), noting CLOCK_REALTIME (ns) just before each put. Between ticks it
+    reads the vehicles' sockets and sends their telemetry (if ``telemetry``). One thread, so that no
+    lock or GIL hand-over sits between a pose and its time stamp; setpoints carry the kernel's
+    receive stamp, so a late read here does not lengthen them.
+    """
+
+    def __init__(self, vehicles: Sequence[StandInVehicle], endpoint: str, *, rate_hz: float = RATE_HZ,
+                 telemetry: bool = True) -> None:
+        self.vehicles = list(vehicles)
+        self.endpoint = endpoint
+        self.rate_hz = rate_hz
+        self.telemetry = telemetry
+        self.ticks = 0
+        self.late_ticks = 0
+        self._session: Any = None
+        self._pubs: list[Any] = []
+        self._sel: selectors.BaseSelector | None = None
+
+    def __enter__(self) -> StandInFleet:
+        import zenoh
+
+        from gcs.zenoh_conf import as_options, open_session
+
+        try:
+            for v in self.vehicles:
+                v.open()
+            self._sel = selectors.DefaultSelector()
+            for v in self.vehicles:
+                assert v.sock is not None
+                self._sel.register(v.sock, selectors.EVENT_READ, v)
+            self._session = open_session(as_options(listen=[self.endpoint]))
+            # As the plant publishes: reliable, blocking, unbatched.
+            self._pubs = [self._session.declare_publisher(v.key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                          express=True) for v in self.vehicles]
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for pub in self._pubs:
+            try:
+                pub.undeclare()
+            except Exception:  # the session is closing anyway
+                pass
+        self._pubs = []
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        if self._sel is not None:
+            self._sel.close()
+            self._sel = None
+        for v in self.vehicles:
+            v.close()
+
+    @property
+    def kernel_stamps(self) -> bool:
+        return all(v.kernel_stamps for v in self.vehicles)
+
+    def clear(self) -> None:
+        """Forget the stamps so far (after a warm-up)."""
+        for v in self.vehicles:
+            v.put_ns.clear()
+            v.setpoint_ns.clear()
+
+    def run(self, done: Callable[[], bool], timeout_s: float) -> bool:
+        """Serve until ``done()`` (checked every loop) or ``timeout_s`` of wall time; whether ``done()``."""
+        from gcs.cdr import encode_pose_stamped
+
+        assert self._sel is not None
+        period = 1.0 / self.rate_hz
+        telemetry_period = 1.0 / STANDIN_TELEMETRY_HZ
+        n = len(self.vehicles)
+        start = time.monotonic()
+        for i, v in enumerate(self.vehicles):  # spread the vehicles' telemetry over its period
+            v.next_telemetry_mono = start + telemetry_period * i / n
+        next_pose = start
+        deadline = start + timeout_s
+        while not done():
+            now = time.monotonic()
+            if now > deadline:
+                return False
+            if now >= next_pose:
+                self.ticks += 1
+                stamp_s = MOCAP_STAMP0_S + self.ticks * period
+                for v, pub in zip(self.vehicles, self._pubs, strict=True):
+                    payload = encode_pose_stamped(stamp_s, v.pos_enu_m, v.quat_xyzw)
+                    v.put_ns.append(time.time_ns())
+                    pub.put(payload)
+                next_pose += period
+                now = time.monotonic()
+                if next_pose <= now:  # a whole period behind: skip ahead rather than burst
+                    self.late_ticks += 1
+                    next_pose = now + period
+            wake = next_pose
+            if self.telemetry:
+                for v in self.vehicles:
+                    if now >= v.next_telemetry_mono:
+                        v.telemetry(now)
+                        v.next_telemetry_mono += telemetry_period
+                    wake = min(wake, v.next_telemetry_mono)
+            for key, _ in self._sel.select(max(0.0, wake - time.monotonic())):
+                key.data.drain(time.monotonic())
+        return True
+
+
+def grid_offsets(n: int, *, half_width_m: float = 2.5, max_spacing_m: float = 1.0) -> list[tuple[float, float]]:
+    """``n`` (x, y) offsets (ENU m) on a centred square grid inside ``±half_width_m``, at most
+    ``max_spacing_m`` apart: the stand-in fleet's formation (inside the default geofence ±3 m)."""
+    if n < 1:
+        raise ValueError(f"n = {n}: need at least one vehicle")
+    cols = math.ceil(math.sqrt(n))
+    rows = math.ceil(n / cols)
+    spacing = min(max_spacing_m, 2 * half_width_m / max(cols - 1, 1))
+    out = []
+    for i in range(n):
+        r, c = divmod(i, cols)
+        out.append(((c - (cols - 1) / 2) * spacing, (r - (rows - 1) / 2) * spacing))
+    return out
+
+
+def fleet_toml(ports: Sequence[int], endpoint: str, track_s: float, *, controller: str = "hodfc") -> str:
+    """A ``gcs fly`` fleet configuration: ``len(ports)`` vehicles drone1.. hovering on a grid
+    (:func:`grid_offsets`), vehicle ``i`` on ``udpin:127.0.0.1:ports[i]``, mocap mode at 120 Hz."""
+    lines = [f'controller = "{controller}"', 'viewer = "none"', "",
+             "[trajectory]", 'name = "hover"', f"duration_s = {track_s!r}", "",
+             "[zenoh]", f'connect = ["{endpoint}"]', "",
+             "[loop]", 'mode = "mocap"', f"rate_hz = {RATE_HZ!r}", "",
+             "[flight]", "settle_s = 0.5", ""]
+    for i, ((x, y), port) in enumerate(zip(grid_offsets(len(ports)), ports, strict=True)):
+        lines += ["[[vehicle]]", f'name = "drone{i + 1}"', f"offset_enu_m = [{x!r}, {y!r}, 0.0]",
+                  f'mavlink = {{ connection = "udpin:127.0.0.1:{port}" }}', ""]
+    return "\n".join(lines)
+
+
+def window_latencies(put_ns: Sequence[int], setpoint_ns: Sequence[int], window_ns: tuple[int, int]
+                     ) -> tuple[list[float], int, int]:
+    """Per vehicle: the latency (s) of each setpoint inside ``window_ns`` after the newest pose put
+    before it, the count of setpoints in the window left out (no new pose since the previous
+    setpoint) and the count of poses put inside the window. Times CLOCK_REALTIME ns, sorted."""
+    lo, hi = window_ns
+    out: list[float] = []
+    skipped = 0
+    last_j = -1
+    for t in setpoint_ns:
+        j = bisect.bisect_right(put_ns, t) - 1
+        if t < lo:
+            last_j = j
+            continue
+        if t > hi:
+            break
+        if j < 0 or j == last_j:
+            skipped += 1
+            continue
+        last_j = j
+        out.append((t - put_ns[j]) * 1e-9)
+    poses = bisect.bisect_right(put_ns, hi) - bisect.bisect_left(put_ns, lo)
+    return out, skipped, poses
+
+
+@dataclass
+class FleetRun:
+    """What one stand-in measurement gave: latencies over all vehicles (s), counts, and for a
+    station run its loop figures, CPU share and outcomes."""
+
+    n: int
+    latency_s: list[float]
+    setpoints: int
+    skipped: int
+    poses: int
+    window_s: float
+    min_rate_hz: float
+    mean_rate_hz: float
+    late_ticks: int
+    kernel_stamps: bool
+    overruns: int = 0
+    inside_p99_ms: float = math.nan
+    cpu_share: float = math.nan
+    completed: int = 0
+
+    @property
+    def matched_per_pose(self) -> float:
+        return len(self.latency_s) / self.poses if self.poses else math.nan
+
+
+def _summarise(fleet: StandInFleet, window_ns: tuple[int, int], n: int) -> FleetRun:
+    lat: list[float] = []
+    skipped = poses = setpoints = 0
+    rates = []
+    window_s = (window_ns[1] - window_ns[0]) * 1e-9
+    if window_s <= 0:
+        raise BenchError("the measurement window is empty")
+    for v in fleet.vehicles:
+        sp = sorted(v.setpoint_ns)
+        got, sk, po = window_latencies(v.put_ns, sp, window_ns)
+        lat += got
+        skipped += sk
+        poses += po
+        in_window = bisect.bisect_right(sp, window_ns[1]) - bisect.bisect_left(sp, window_ns[0])
+        setpoints += in_window
+        rates.append(in_window / window_s)
+    return FleetRun(n, lat, setpoints, skipped, poses, window_s, min(rates), sum(rates) / len(rates),
+                    fleet.late_ticks, fleet.kernel_stamps)
+
+
+def fleet_floor_run(ctx: BenchContext, n: int, floor_s: float, tag: str) -> FleetRun:
+    """The transport floor for ``n`` vehicles: the same stand-in streams answered by the echo peer
+    (one Zenoh session, one subscriber per vehicle, one setpoint datagram per pose)."""
+    zport = free_port(socket.SOCK_STREAM)
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    vehicles = [StandInVehicle(f"drone{i + 1}", 0, (x, y, 1.0)) for i, (x, y) in enumerate(grid_offsets(n))]
+    with StandInFleet(vehicles, endpoint, telemetry=False) as fleet:
+        cmd = [ctx.python, "-m", "benchmarks.peers", "echo", "--connect", endpoint, "--seconds", "900"]
+        for v in vehicles:
+            cmd += ["--key", v.key, "--reply-port", str(v.port)]
+        with Helper(cmd, "echo ready", ctx, name=f"echo-{tag}"):
+            # The subscribers' declarations reach us a little after "ready": publish until all answer.
+            if not fleet.run(lambda: all(v.setpoint_ns for v in vehicles), 30.0):
+                raise BenchError(f"the echo peer did not answer all {n} streams within 30 s")
+            fleet.run(lambda: False, 0.2)  # the warm-up answers in flight
+            fleet.clear()
+            t0 = time.time_ns()
+            fleet.run(lambda: False, floor_s)
+            t1 = time.time_ns()
+            fleet.run(lambda: False, 0.2)  # the last answers
+    return _summarise(fleet, (t0, t1), n)
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> FleetRun:
+    """One ``gcs fly`` process flying ``n`` stand-in vehicles ([[vehicle]] config, mocap mode,
+    hover, --viewer none), observed from here over the window in which every vehicle tracks
+    (from the last one's ``-> track`` to the first one's ``track ->`` in its event log); the
+    station's CPU share (``/proc/PID/stat``, all its threads) over the same window."""
+    from gcs.config import ConfigError, load_fleet
+
+    zport = free_port(socket.SOCK_STREAM)
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    ports = [free_port(socket.SOCK_DGRAM) for _ in range(n)]
+    cfg_path = ctx.work_dir / f"fleet-{tag}.toml"
+    cfg_path.write_text(fleet_toml(ports, endpoint, track_s), encoding="utf-8")
+    try:
+        configs = load_fleet(cfg_path)
+    except ConfigError as exc:
+        raise BenchError(f"gcs.config refuses the {n}-vehicle fleet: {exc}") from None
+    vehicles = []
+    for cfg, port in zip(configs, ports, strict=True):
+        pos, _yaw = cfg.trajectory.build().start_pose()  # hover: yaw 0, the identity quaternion
+        vehicles.append(StandInVehicle(cfg.vehicle, port, (float(pos[0]), float(pos[1]), float(pos[2]))))
+    record = ctx.work_dir / f"fleet-{tag}"
+    cmd = [ctx.python, "-m", "gcs", "fly", "--config", str(cfg_path), "--record", str(record), "--viewer", "none"]
+    names = {v.name for v in vehicles}
+    entered: dict[str, int] = {}
+    left: dict[str, int] = {}
+    marks: dict[str, tuple[int, float]] = {}
+    err_path = ctx.work_dir / f"fleet-{tag}.stderr"
+    with StandInFleet(vehicles, endpoint) as fleet, err_path.open("w", encoding="utf-8") as err_file, \
+            (ctx.work_dir / f"fleet-{tag}.stdout").open("w", encoding="utf-8") as out_file:
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out_file, stderr=subprocess.PIPE,
+                                text=True, env=ctx.env(), cwd=str(REPO_ROOT))
+
+        def watch() -> None:
+            assert proc.stderr is not None
+            for line in proc.stderr:
+                err_file.write(line)
+                m = _PHASE_RE.match(line)
+                if m is None or m["name"] not in names:
+                    continue
+                now_ns = time.time_ns()
+                if m["new"] == "track":
+                    entered.setdefault(m["name"], now_ns)
+                    if len(entered) == len(names) and "start" not in marks and not left:
+                        marks["start"] = (now_ns, _cpu_or_nan(proc.pid))
+                elif m["old"] == "track":
+                    left.setdefault(m["name"], now_ns)
+                    if "end" not in marks:
+                        marks["end"] = (now_ns, _cpu_or_nan(proc.pid))
+
+        reader = threading.Thread(target=watch, name=f"fleet-{tag}-stderr", daemon=True)
+        reader.start()
+        try:
+            finished = fleet.run(lambda: proc.poll() is not None, track_s + 120.0 + 2.0 * n)
+            if not finished:
+                raise BenchError(f"gcs fly with {n} vehicles did not finish in time")
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(10)
+            reader.join(5.0)
+            if proc.stderr is not None:
+                proc.stderr.close()
+    if "start" not in marks or "end" not in marks:
+        tail = " | ".join(err_path.read_text(encoding="utf-8", errors="replace").strip().splitlines()[-6:])
+        raise BenchError(f"gcs fly with {n} vehicles (exit {proc.returncode}): {len(entered)} of {n} vehicles "
+                         f"reached the tracking phase together; its stderr ends: {tail}")
+    (t0, c0), (t1, c1) = marks["start"], marks["end"]
+    run = _summarise(fleet, (t0, t1), n)
+    run.cpu_share = (c1 - c0) / ((t1 - t0) * 1e-9)
+    fleet_json = _read_json(record / "fleet.json")
+    results = fleet_json.get("results") or {}
+    run.completed = sum(1 for r in results.values() if isinstance(r, dict) and r.get("outcome") == "completed")
+    inside = []
+    for v in vehicles:
+        loop = _read_json(record / v.name / "metrics.json").get("loop") or {}
+        run.overruns += int(loop.get("overruns") or 0)
+        p99 = (loop.get("latency_ms") or {}).get("p99")
+        if isinstance(p99, int | float):
+            inside.append(float(p99))
+    run.inside_p99_ms = max(inside) if inside else math.nan
+    return run
+
+
+def _cpu_or_nan(pid: int) -> float:
+    try:
+        return proc_cpu_s(pid)
+    except OSError:  # the process is gone
+        return math.nan
 
 
 def run(ctx: BenchContext) -> BenchResult:
@@ -177,7 +689,84 @@ def run(ctx: BenchContext) -> BenchResult:
     fl50 = res.find("floor: Zenoh -> echo process -> UDP", "p50").best
     res.notes.append(f"best against best: p50 {st50:.2f} ms vs floor {fl50:.2f} ms (+{st50 - fl50:.2f} ms, "
                      f"x{st50 / fl50:.1f}); p99 {st99:.2f} vs {fl99:.2f} ms (+{st99 - fl99:.2f} ms)")
-    res.notes.append(f"floor: {floor_n} poses at 120 Hz per repeat; station: a hover tracked for {track_s:g} s "
-                     "(plus take-off and landing), setpoints of the first second left out; "
+    res.notes.append(f"1 vehicle, real plant: floor {floor_n} poses at 120 Hz per repeat; station: a hover tracked "
+                     f"for {track_s:g} s (plus take-off and landing), setpoints of the first second left out; "
                      f"{ctx.repeats} repeats")
+    fleet_measurements(ctx, res)
     return res
+
+
+def fleet_sizes(quick: bool) -> tuple[int, ...]:
+    """The stand-in fleet sizes: 1, 10 and 50 vehicles (quick mode: 1 and 3)."""
+    return (1, 3) if quick else (1, 10, 50)
+
+
+#: A fleet "holds 120 Hz" when its slowest vehicle's setpoint rate is at least this share of it.
+HOLD_RATE_SHARE = 0.95
+
+
+def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
+    """The stand-in runs for every fleet size: floor, station, overhead, rate, targets."""
+    sizes = fleet_sizes(ctx.quick)
+    track_s = 2.0 if ctx.quick else 10.0
+    floor_s = 2.0 if ctx.quick else 10.0
+    qs = (("p50", 50.0), ("p99", 99.0), ("max", 100.0))
+    biggest = max(sizes)
+    for n in sizes:
+        floors: list[FleetRun] = []
+        stations: list[FleetRun] = []
+        try:
+            for rep in range(ctx.repeats):
+                floors.append(fleet_floor_run(ctx, n, floor_s, f"{n}-{rep}"))
+                stations.append(fleet_station_run(ctx, n, track_s, f"{n}-{rep}"))
+        except BenchError as exc:
+            res.notes.append(f"{n} vehicles (stand-in): NOT MEASURED: {exc}")
+            if n == biggest:
+                res.targets.append(Target(f"station overhead p99, {n} vehicles (stand-in)", math.nan, 3.0, "ms",
+                                          note=f"could not run: {exc}"))
+            continue
+        fcase = f"floor, {n} vehicles: Zenoh -> echo process -> UDP"
+        scase = f"station, {n} vehicles: gcs fly [[vehicle]], stand-in vehicles"
+        for label, q in qs:
+            res.add(fcase, label, "ms", [percentile(f.latency_s, q) * 1e3 for f in floors])
+        res.add(fcase, "answers per pose", "ratio", [f.matched_per_pose for f in floors], better="higher")
+        for label, q in qs:
+            res.add(scase, label, "ms", [percentile(s.latency_s, q) * 1e3 for s in stations])
+        res.add(scase, "setpoints matched per pose", "ratio", [s.matched_per_pose for s in stations],
+                better="higher")
+        res.add(scase, "setpoints without a new pose", "count", [s.skipped for s in stations])
+        res.add(scase, "slowest vehicle's setpoint rate", "Hz", [s.min_rate_hz for s in stations], better="higher")
+        res.add(scase, "mean setpoint rate per vehicle", "Hz", [s.mean_rate_hz for s in stations], better="higher")
+        res.add(scase, "loop overruns (all vehicles, whole flight)", "count", [s.overruns for s in stations])
+        res.add(scase, "station's own view p99 (worst vehicle)", "ms", [s.inside_p99_ms for s in stations])
+        res.add(scase, "CPU share of one core (tracking)", "%", [100 * s.cpu_share for s in stations])
+        res.add(scase, "vehicles completed", "count", [s.completed for s in stations], better="higher")
+        res.add(f"stand-in, {n} vehicles", "pose ticks a period late (measurer)", "count",
+                [r.late_ticks for r in floors + stations])
+        for label, q in qs:
+            res.add(f"station overhead, {n} vehicles (station - floor)", label, "ms",
+                    [(percentile(s.latency_s, q) - percentile(f.latency_s, q)) * 1e3
+                     for f, s in zip(floors, stations, strict=True)])
+        st99 = res.find(scase, "p99").best
+        fl99 = res.find(fcase, "p99").best
+        limit = 0.5 if n == 1 else 3.0 if n == biggest else None
+        if limit is not None:
+            what = "" if ctx.quick or n in (1, 50) else " (quick mode: the target is for 50)"
+            res.targets.append(Target(f"station overhead p99, {n} vehicle{'s' if n > 1 else ''} (stand-in){what}",
+                                      st99 - fl99, limit, "ms",
+                                      note="best station p99 minus best floor p99 over the repeats"))
+        slowest = res.find(scase, "slowest vehicle's setpoint rate").best
+        res.targets.append(Target(f"holds {RATE_HZ:g} Hz with {n} vehicles (slowest vehicle's setpoint rate)",
+                                  slowest, HOLD_RATE_SHARE * RATE_HZ, "Hz", kind="min",
+                                  note=f"at least {100 * HOLD_RATE_SHARE:.0f} % of {RATE_HZ:g} Hz while all track"))
+        stamps = "kernel receive stamps (SO_TIMESTAMPNS)" if all(s.kernel_stamps for s in stations) \
+            else "stamps on reading (no kernel stamps here)"
+        res.notes.append(
+            f"{n} vehicles (stand-in): p99 {st99:.2f} ms vs floor {fl99:.2f} ms (+{st99 - fl99:.2f} ms); "
+            f"slowest vehicle {slowest:.1f} Hz; {stations[0].setpoints} setpoints over {stations[0].window_s:.1f} s "
+            f"of joint tracking in the first repeat; {stamps}")
+    res.notes.append(
+        f"stand-in fleets of {', '.join(str(n) for n in sizes)} vehicles"
+        + (" (quick mode: 1 and 3 instead of 1, 10 and 50)" if ctx.quick else "")
+        + f": a hover tracked {track_s:g} s, floor {floor_s:g} s, {ctx.repeats} repeats; the vehicles and "
+        "the pose streams are served by one thread of this measuring process (benchmarks/README.md)")

@@ -1,11 +1,12 @@
 """Helper processes of the benchmarks (``python -m benchmarks.peers MODE ...``).
 
 * ``echo`` — the bare transport floor: a minimal Zenoh -> UDP echo in Python. It subscribes to
-  one key (callback on Zenoh's receive thread, as ``gcs fly`` does), decodes each PoseStamped
-  with ``gcs.cdr`` and answers with one MAVLink 2 SET_POSITION_TARGET_LOCAL_NED datagram whose
-  ``time_boot_ms`` is the pose's stamp in ms, so the sender can match answers to poses exactly.
-  This is what a ground station must do at the least per pose; everything ``gcs fly`` does
-  beyond it is the station's own overhead.
+  one key per vehicle (``--key K --reply-port P`` pairs, repeatable; callbacks on Zenoh's receive
+  thread, as ``gcs fly`` does), decodes each PoseStamped with ``gcs.cdr`` and answers with one
+  MAVLink 2 SET_POSITION_TARGET_LOCAL_NED datagram to that key's port whose ``time_boot_ms`` is
+  the pose's stamp in ms, so the sender can match answers to poses exactly. This is what a ground
+  station must do at the least per pose; everything ``gcs fly`` does beyond it is the station's
+  own overhead.
 * ``busy`` — one process spinning on a core for ``--seconds`` (the "other core loaded" case).
 
 Each prints one line ``<mode> ready`` on stdout when it is up and stops on SIGTERM/SIGINT or
@@ -24,6 +25,8 @@ from typing import Any
 
 #: MAVLink message id of SET_POSITION_TARGET_LOCAL_NED.
 SET_POSITION_TARGET_LOCAL_NED = 84
+#: MAVLink message id of COMMAND_LONG (the only message a stand-in vehicle parses with pymavlink).
+COMMAND_LONG = 76
 _MAV2_MAGIC = 0xFD
 
 
@@ -72,33 +75,42 @@ def _stop_event(seconds: float) -> threading.Event:
     return stop
 
 
-def echo(connect: str, key: str, reply_port: int, seconds: float) -> int:
+def echo(connect: str, keys: list[str], reply_ports: list[int], seconds: float) -> int:
+    """Answer every PoseStamped on ``keys[i]`` with one setpoint datagram to ``reply_ports[i]``."""
     import zenoh
 
     from gcs import cdr
     from gcs.zenoh_conf import as_options, open_session
 
+    if len(keys) != len(reply_ports) or not keys:
+        raise SystemExit("echo: give one --reply-port per --key")
     encode = setpoint_encoder()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    target = ("127.0.0.1", reply_port)
     counts = {"answered": 0, "bad": 0}
 
-    def on_sample(sample: Any) -> None:
-        try:
-            pose = cdr.decode_pose_stamped(sample.payload.to_bytes())
-        except ValueError:
-            counts["bad"] += 1
-            return
-        sock.sendto(encode(pose.stamp_sec * 1000 + pose.stamp_nanosec // 1_000_000), target)
-        counts["answered"] += 1
+    def answer_to(port: int) -> Any:
+        target = ("127.0.0.1", port)
+
+        def on_sample(sample: Any) -> None:
+            try:
+                pose = cdr.decode_pose_stamped(sample.payload.to_bytes())
+            except ValueError:
+                counts["bad"] += 1
+                return
+            sock.sendto(encode(pose.stamp_sec * 1000 + pose.stamp_nanosec // 1_000_000), target)
+            counts["answered"] += 1
+
+        return on_sample
 
     stop = _stop_event(seconds)
     session = open_session(as_options(connect=[connect]))
     try:
-        sub = session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
+        subs = [session.declare_subscriber(key, zenoh.handlers.Callback(answer_to(port), indirect=False))
+                for key, port in zip(keys, reply_ports, strict=True)]
         print("echo ready", flush=True)
         stop.wait()
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
     finally:
         session.close()
         sock.close()
@@ -121,14 +133,15 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="mode", required=True)
     e = sub.add_parser("echo", help="Zenoh PoseStamped in -> one SET_POSITION_TARGET_LOCAL_NED over UDP out")
     e.add_argument("--connect", required=True, help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
-    e.add_argument("--key", required=True)
-    e.add_argument("--reply-port", type=int, required=True, help="UDP port on 127.0.0.1 to answer to")
+    e.add_argument("--key", required=True, action="append", help="key to answer (repeatable: one per vehicle)")
+    e.add_argument("--reply-port", type=int, required=True, action="append",
+                   help="UDP port on 127.0.0.1 to answer the matching --key's poses to (repeatable)")
     e.add_argument("--seconds", type=float, default=600.0, help="stop after this much wall time")
     b = sub.add_parser("busy", help="spin one core")
     b.add_argument("--seconds", type=float, default=60.0)
     args = ap.parse_args(argv)
     if args.mode == "echo":
-        return echo(args.connect, args.key, args.reply_port, args.seconds)
+        return echo(args.connect, list(args.key), list(args.reply_port), args.seconds)
     return busy(args.seconds)
 
 

@@ -14,7 +14,11 @@ errors, counts them in ``write_errors`` and keeps the message in ``errors``.
 
 Long flights: rewriting the whole table costs time proportional to its length;
 the writer keeps that under ~20 % of one core by stretching its interval when a
-rewrite takes longer than 0.2 s (flights of tens of minutes at 120 Hz).
+rewrite takes longer than 0.2 s (flights of tens of minutes at 120 Hz). Memory
+stays the rows themselves (~200 B per tick): the columns are stored in immutable
+chunks that each rewrite reads in place (see :class:`_Columns`; copying whole
+columns once a second was ~30 % of a long flight's memory growth), and Arrow's
+allocator gives the encoder's buffers back after each rewrite.
 """
 
 from __future__ import annotations
@@ -88,62 +92,103 @@ def default_run_dir(root: Path, controller: str, trajectory: str, now_utc: datet
     return cand
 
 
+#: Rows per column chunk. A full chunk is never written to again, so each rewrite of samples.parquet
+#: reads it without copying (and its Arrow form is built once); only the open chunk is copied.
+CHUNK_ROWS = 4096
+
+
 class _Columns:
-    """Append-only typed columns: float64 in ``array('d')``, strings in lists (thread-safe snapshot)."""
+    """Append-only typed columns in chunks of :data:`CHUNK_ROWS` rows: float64 in preallocated
+    ``array('d')`` chunks, strings in lists.
+
+    Why chunks: a snapshot of flat growing columns copies every row once a second, and those
+    transient copies of ever larger blocks (hundreds of KiB per column after a few minutes) were
+    what grew the process's memory during long flights. Full chunks are immutable and shared with
+    the Arrow table (zero-copy), so a snapshot costs one open chunk per column whatever the flight's
+    length. The appends happen under the recorder's lock; :meth:`arrow` runs without it.
+    """
 
     def __init__(self) -> None:
         self.n = 0
-        self.floats: dict[str, array[float]] = {}
-        self.strings: dict[str, list[str | None]] = {}
         self.order: list[str] = []
+        self.is_string: dict[str, bool] = {}
+        #: Full chunks per column (``array('d')`` or ``list``); never modified once here.
+        self.full: dict[str, list[Any]] = {}
+        #: The open chunk per column; ``self.n % CHUNK_ROWS`` of its rows are set.
+        self.open: dict[str, Any] = {}
+        # Arrow arrays of full chunks, built once by the writer: (column, chunk index) -> pa.Array.
+        self._arrow_cache: dict[tuple[str, int], pa.Array] = {}
+
+    @staticmethod
+    def _new_chunk(is_string: bool) -> Any:
+        return [None] * CHUNK_ROWS if is_string else array("d", [math.nan]) * CHUNK_ROWS
 
     def _add_column(self, name: str, is_string: bool) -> None:
-        if is_string:
-            self.strings[name] = [None] * self.n
-        else:
-            self.floats[name] = array("d", [math.nan]) * self.n if self.n else array("d")
+        # Rows before the column existed read NaN / null: new chunks hold those already.
+        self.is_string[name] = is_string
+        self.full[name] = [self._new_chunk(is_string) for _ in range(self.n // CHUNK_ROWS)]
+        self.open[name] = self._new_chunk(is_string)
         self.order.append(name)
 
     def append(self, row: Mapping[str, Any]) -> list[str]:
         """Append one row; returns problems (values that could not be stored as their column's type)."""
         problems: list[str] = []
         for name, value in row.items():
-            if name not in self.floats and name not in self.strings:
+            if name not in self.is_string:
                 self._add_column(name, name in STRING_COLUMNS or isinstance(value, str))
-        for name, col in self.floats.items():
-            v = row.get(name, math.nan)
-            try:
-                col.append(math.nan if v is None else float(v))
-            except (TypeError, ValueError):
-                col.append(math.nan)
-                problems.append(f"column {name!r}: {v!r} is not a number")
-        for name, scol in self.strings.items():
+        i = self.n % CHUNK_ROWS
+        for name, col in self.open.items():
             v = row.get(name)
-            scol.append(None if v is None else str(v))
+            if self.is_string[name]:
+                col[i] = None if v is None else str(v)
+                continue
+            try:
+                col[i] = math.nan if v is None else float(v)
+            except (TypeError, ValueError):
+                col[i] = math.nan
+                problems.append(f"column {name!r}: {v!r} is not a number")
         self.n += 1
+        if self.n % CHUNK_ROWS == 0:
+            for name, col in self.open.items():
+                self.full[name].append(col)
+                self.open[name] = self._new_chunk(self.is_string[name])
         return problems
 
-    def snapshot(self) -> tuple[int, dict[str, Any]]:
-        """Copies of the first ``n`` rows of every column (called with the recorder's lock held)."""
+    def snapshot(self) -> tuple[int, dict[str, list[Any]]]:
+        """The first ``n`` rows of every column as chunk lists: the full chunks themselves (immutable)
+        and a copy of the open chunk's rows. Called with the recorder's lock held; cheap."""
         n = self.n
-        cols: dict[str, Any] = {}
+        k = n % CHUNK_ROWS
+        cols: dict[str, list[Any]] = {}
         for name in self.order:
-            if name in self.floats:
-                cols[name] = self.floats[name][:n]
-            else:
-                cols[name] = self.strings[name][:n]
+            chunks = list(self.full[name])
+            if k:
+                chunks.append(self.open[name][:k])
+            cols[name] = chunks
         return n, cols
 
+    def arrow(self, cols: Mapping[str, list[Any]]) -> dict[str, pa.ChunkedArray]:
+        """A snapshot's columns as Arrow chunked arrays (full chunks converted once and cached)."""
+        out: dict[str, pa.ChunkedArray] = {}
+        for name, chunks in cols.items():
+            string = self.is_string[name]
+            typ = pa.string() if string else pa.float64()
+            parts = []
+            for j, chunk in enumerate(chunks):
+                full = len(chunk) == CHUNK_ROWS
+                arr = self._arrow_cache.get((name, j)) if full else None
+                if arr is None:
+                    arr = pa.array(chunk, type=typ) if string else pa.array(np.frombuffer(chunk, dtype=np.float64))
+                    if full:
+                        self._arrow_cache[(name, j)] = arr
+                parts.append(arr)
+            out[name] = pa.chunked_array(parts, type=typ)
+        return out
 
-def _table(cols: Mapping[str, Any]) -> pa.Table:
-    arrays = {}
-    for name, col in cols.items():
-        if isinstance(col, array):
-            arrays[name] = pa.array(np.frombuffer(col, dtype=np.float64) if len(col) else np.zeros(0))
-        else:
-            arrays[name] = pa.array(col, type=pa.string())
-    ordered = [c for c in CORE_COLUMNS if c in arrays] + [c for c in arrays if c not in CORE_COLUMNS]
-    return pa.table({c: arrays[c] for c in ordered})
+
+def _table(cols: Mapping[str, pa.ChunkedArray]) -> pa.Table:
+    ordered = [c for c in CORE_COLUMNS if c in cols] + [c for c in cols if c not in CORE_COLUMNS]
+    return pa.table({c: cols[c] for c in ordered})
 
 
 class FlightRecorder:
@@ -272,12 +317,16 @@ class FlightRecorder:
         with self._lock:
             n, cols = self._cols.snapshot()
         try:
-            table = _table(cols)
+            table = _table(self._cols.arrow(cols))
             with self._io_lock:
                 self._atomic(SAMPLES_FILE, lambda p: pq.write_table(table, p))
         except Exception as exc:
             self._fail(f"{SAMPLES_FILE}: {exc}")
             return False
+        finally:
+            # Hand the encoder's buffers back to the OS now: Arrow's allocator (mimalloc) would keep
+            # them cached, each rewrite a little larger than the last.
+            pa.default_memory_pool().release_unused()
         self.samples_written = n
         return True
 
@@ -335,35 +384,37 @@ class FlightRecorder:
 
     def _build_metrics(self, extra: dict[str, Any]) -> dict[str, Any]:
         with self._lock:
-            n, cols = self._cols.snapshot()
+            n, snap = self._cols.snapshot()
         out: dict[str, Any] = dict(self.meta)
         rate = float(self.meta.get("rate_hz", 0) or 0)
+        table = _table(self._cols.arrow(snap))
         try:
-            if n and "phase" in cols and rate > 0:
-                out["metrics"] = compute_metrics(_table(cols), rate)
+            if n and "phase" in snap and rate > 0:
+                out["metrics"] = compute_metrics(table, rate)
             else:
                 out["metrics"] = {}
         except Exception as exc:
             self._fail(f"metrics: {exc}")
             out["metrics"] = {}
-        lat_col = cols.get("latency_ms")
-        latency = np.frombuffer(lat_col, dtype=np.float64) if isinstance(lat_col, array) and n else np.zeros(0)
+        latency = np.zeros(0)
+        if n and "latency_ms" in snap and not self._cols.is_string["latency_ms"]:
+            latency = table.column("latency_ms").to_numpy()
         loop = loop_stats(latency, 0, n)
         loop.update(extra.pop("loop", {}) or {})
         out["loop"] = loop
         if "duration_s" not in out:
-            out["duration_s"] = self._tracked_s(cols, rate)
+            out["duration_s"] = self._tracked_s(table, rate)
         out.update(extra)
         if self.errors:
             out.setdefault("recorder_errors", list(self.errors[:20]))
         return out
 
     @staticmethod
-    def _tracked_s(cols: Mapping[str, Any], rate_hz: float) -> float:
-        if "t" not in cols or "phase" not in cols or not len(cols["t"]):
+    def _tracked_s(table: pa.Table, rate_hz: float) -> float:
+        if "t" not in table.column_names or "phase" not in table.column_names or not table.num_rows:
             return 0.0
-        t = np.frombuffer(cols["t"], dtype=np.float64)
-        mask = np.array([p == "track" for p in cols["phase"]])
+        t = table.column("t").to_numpy().astype(np.float64)
+        mask = np.array([p == "track" for p in table.column("phase").to_pylist()])
         if not mask.any():
             return 0.0
         span = float(np.nanmax(t[mask]) - np.nanmin(t[mask]))

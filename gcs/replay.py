@@ -34,7 +34,7 @@ import typer
 from gcs import dashboard
 from gcs.cli import app
 from gcs.errors import UserFacingError
-from gcs.rerun_log import web_viewer_url
+from gcs.rerun_log import read_rrd, web_viewer_url
 
 RRD_FILE = "flight.rrd"
 BLUEPRINT_FILE = "dashboard.rbl"
@@ -63,8 +63,6 @@ def load_replay_run(path: Path) -> ReplayRun:
     """Check ``path`` is a flight folder with a readable ``flight.rrd`` (raises :class:`ReplayError`)."""
     import json
 
-    from rerun.chunk import RrdReader
-
     path = Path(path)
     if not path.is_dir():
         raise ReplayError(f"{path} is not a folder: give a flight's recording folder (see `gcs runs`)")
@@ -72,7 +70,7 @@ def load_replay_run(path: Path) -> ReplayRun:
     if not rrd.is_file():
         raise ReplayError(f"{path} has no {RRD_FILE}: not a flight recording, or one made without Rerun")
     try:
-        if not RrdReader(rrd).recordings():
+        if not read_rrd(rrd).recordings():
             raise ReplayError(f"{rrd} holds no recording")
     except ReplayError:
         raise
@@ -137,7 +135,6 @@ def overlay_path(entity: str, tag: str) -> str | None:
 def write_overlay(runs: Sequence[ReplayRun], out: Path, *, blueprint: Any) -> Path:
     """Write one recording holding every run (see the module docstring) to ``out``; returns it."""
     import rerun as rr
-    from rerun.chunk import RrdReader
 
     from gcs.rerun_log import log_health_styles, log_styles
 
@@ -154,7 +151,7 @@ def write_overlay(runs: Sequence[ReplayRun], out: Path, *, blueprint: Any) -> Pa
             label = f"{run.controller} {tag[0].upper()}"
             sources: list[str] = []
             chunks = []
-            for chunk in RrdReader(run.rrd).stream():
+            for chunk in read_rrd(run.rrd).stream():
                 if run is not runs[0] and chunk.entity_path == "/world":
                     continue
                 target = overlay_path(chunk.entity_path, tag)
@@ -180,11 +177,14 @@ def write_overlay(runs: Sequence[ReplayRun], out: Path, *, blueprint: Any) -> Pa
 
 
 def _sources(rrd: Path) -> list[str]:
-    from rerun.chunk import RrdReader
-
     try:
-        return dashboard.sources_in([str(p) for p in RrdReader(rrd).store().schema().entity_paths()])
-    except Exception:  # a recording without a footer still replays, on the generic health view
+        reader = read_rrd(rrd)
+        try:
+            paths = [str(p) for p in reader.store().schema().entity_paths()]
+        except RuntimeError:  # no footer (a flight killed before its end): read the chunks instead
+            paths = sorted({str(c.entity_path) for c in reader.stream()})
+        return dashboard.sources_in(paths)
+    except Exception:  # a damaged recording still replays, on the generic health view
         return []
 
 

@@ -78,6 +78,8 @@ CHANNELS: tuple[str, ...] = dashboard.CHANNELS
 SERIES: tuple[str, ...] = ("ref", "actual", "error", "cmd")
 DEFAULT_PORT = 9876
 MAX_FAILURES = 5
+#: ``serve``: history the gRPC server keeps for late-joining viewers (oldest dropped beyond it).
+SERVER_MEMORY_LIMIT = "128MiB"
 #: Items each queue may hold before new ones are dropped (about 80 s of ticks at 120 Hz).
 MAX_QUEUED = 10_000
 #: Event kinds shown as warnings / errors in the viewer's event log.
@@ -156,6 +158,29 @@ def _scalar_field(entity: str) -> Any:
 
 def _rgba(rgb: tuple[int, int, int]) -> int:
     return (rgb[0] << 24) | (rgb[1] << 16) | (rgb[2] << 8) | 0xFF
+
+
+def streaming_file_sink(path: Path) -> Any:
+    """The flight's ``rerun.FileSink``: without an RRD footer. Rerun keeps the footer's manifest (about
+    450 B of metadata per chunk, some 20 chunks per 0.1 s batch) in memory until the sink closes, which
+    grew a flight's memory by ~0.3 MiB per second without bound; :meth:`RerunLog.close` writes the
+    compacted file with its footer. (Rerun logs one warning line that the stream has no manifest.)"""
+    import rerun as rr
+
+    return rr.FileSink(str(path), write_footer=False)
+
+
+def read_rrd(path: Path) -> Any:
+    """A ``rerun.chunk.RrdReader`` of ``path`` without the warning Rerun gives for a file without a
+    footer (a flight still streaming, or killed: the footer is only written by the compaction at
+    ``close``). Read such a file with ``.stream()``; ``.store()`` needs the footer."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*no footer.*")
+        return RrdReader(path)
 
 
 def _host_port(url: str) -> tuple[str, int]:
@@ -293,7 +318,7 @@ class RerunLog:
 
             self.path.parent.mkdir(parents=True, exist_ok=True)
             rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
-            sinks: list[Any] = [rr.FileSink(str(self.path))]
+            sinks: list[Any] = [streaming_file_sink(self.path)]
             viewer_sink = self._viewer_sink(rr, rec)
             if viewer_sink is not None:
                 sinks.append(viewer_sink)
@@ -324,7 +349,9 @@ class RerunLog:
         try:
             if self.mode == "serve":
                 port = _port_of(self.url)
-                sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=port)
+                # The server keeps the stream for viewers that join late; bounded so that a long
+                # flight does not grow the station's memory by that history (Rerun's default is 1 GiB).
+                sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=port, server_memory_limit=SERVER_MEMORY_LIMIT)
                 self.viewer_url = str(sink.uri)
                 self._start_web_viewer(port)
                 return sink
@@ -415,9 +442,9 @@ class RerunLog:
         tmp = self.path.with_name(f".{self.path.name}.compact")
         try:
             import rerun as rr
-            from rerun.chunk import OptimizationProfile, RrdReader
+            from rerun.chunk import OptimizationProfile
 
-            store = RrdReader(self.path).store().stream().collect(optimize=OptimizationProfile.LIVE)
+            store = read_rrd(self.path).stream().collect(optimize=OptimizationProfile.LIVE)
             # send_properties=False: the merged store already holds the flight's own properties.
             out = rr.RecordingStream(self.application_id, recording_id=recording_id, send_properties=False)
             try:

@@ -374,3 +374,101 @@ def test_recorder_drives_the_rerun_log(tmp_path: Path, meta: dict[str, Any]) -> 
     assert counts["/events"] == 1 and counts["/channels/yaw/actual"] == 50
     assert sorted(p.name for p in out.iterdir()) == ["config.json", "config.toml", "events.jsonl", "flight.rrd",
                                                      "metrics.json", "samples.parquet"]
+
+
+# --- long flights: memory ------------------------------------------------------------------
+
+
+def test_rows_are_stored_in_chunks_a_rewrite_never_copies(tmp_path: Path, meta: dict[str, Any]) -> None:
+    """The once-a-second rewrite reads the full chunks in place (the same objects, their Arrow form
+    built once) and copies only the open chunk: its cost in memory does not grow with the flight."""
+    from gcs.recorder import CHUNK_ROWS
+
+    out = tmp_path / "run"
+    rec = FlightRecorder(out, meta=meta, config={}, flush_interval_s=3600.0)
+    rec.open()
+    try:
+        n = 2 * CHUNK_ROWS + 100
+        for k, r in enumerate(rows(n)):
+            if k == CHUNK_ROWS + 7:
+                r["late"] = 1.5  # a column first seen in the second chunk
+            rec.log_tick(r)
+        cols = rec._cols
+        snap1 = cols.snapshot()[1]
+        snap2 = cols.snapshot()[1]
+        for name in ("t", "x", "phase", "late"):
+            assert len(snap1[name]) == 3 and [len(c) for c in snap1[name]] == [CHUNK_ROWS, CHUNK_ROWS, 100]
+            assert snap1[name][0] is snap2[name][0] and snap1[name][1] is snap2[name][1]  # shared, not copied
+            assert snap1[name][2] is not cols.open[name]  # the open chunk is copied (it is still written)
+        a1, a2 = cols.arrow(snap1), cols.arrow(snap2)
+
+        def address(col: pa.ChunkedArray, j: int) -> int:
+            return int(col.chunk(j).buffers()[-1].address)
+
+        # Arrow reads the float chunk's own memory; string chunks are converted once.
+        assert address(a1["x"], 0) == address(a2["x"], 0) == snap1["x"][0].buffer_info()[0]
+        assert address(a1["phase"], 1) == address(a2["phase"], 1)
+        assert address(a1["x"], 2) != address(a2["x"], 2)  # the open chunk's copies
+        assert rec.flush()
+    finally:
+        rec.close()
+    table = pq.read_table(out / "samples.parquet")
+    assert table.num_rows == n
+    assert np.allclose(np.diff(table.column("t").to_numpy()), DT)
+    late = table.column("late").to_numpy()
+    assert np.isnan(late[: CHUNK_ROWS + 7]).all() and np.isnan(late[CHUNK_ROWS + 8:]).all()
+    assert late[CHUNK_ROWS + 7] == 1.5
+    assert set(table.column("phase").to_pylist()) == {"track"}
+
+
+def test_flight_rrd_streams_without_a_footer_and_closes_with_one(tmp_path: Path) -> None:
+    """While streaming, flight.rrd has no footer (Rerun's footer manifest keeps metadata of every chunk
+    in memory until the sink closes, ~0.3 MiB per flight second); the compacted file written at close has
+    one, and the streamed file reads back chunk by chunk, as after a crash."""
+    from rerun_bindings import check_for_rrd_footer
+
+    from gcs.rerun_log import read_rrd
+
+    path = tmp_path / "flight.rrd"
+    log = RerunLog(path, recording_id="footer", batch_s=0.02)
+    log.open()
+    try:
+        for t, pose, ref in fake_ticks(60):
+            log.log_tick(t, pose, ref, {})
+        wait_for(lambda: log.ticks_logged == 60, 10.0, "the writer to send the ticks")
+        log._rec.flush(timeout_sec=10.0)
+        assert not check_for_rrd_footer(path)
+        streamed = sum(c.num_rows for c in read_rrd(path).stream() if c.entity_path == "/channels/z/ref")
+        assert streamed == 60
+    finally:
+        log.close()
+    assert log.errors == []
+    assert check_for_rrd_footer(path)
+    assert entity_rows(path)["/channels/z/ref"] == 60
+
+
+def test_the_streaming_file_sink_keeps_no_memory_per_chunk(tmp_path: Path) -> None:
+    """20 000 chunks (a 17-minute flight's worth of one entity, or a minute and a half of all of them)
+    through the flight's file sink: RSS does not grow with them (with Rerun's footer it grew 6.4 MiB here)."""
+    import rerun as rr
+
+    from gcs.rerun_log import streaming_file_sink
+    from tests.test_fault_tools import rss_kib
+
+    rec = rr.RecordingStream("hodfc-gcs-test", recording_id="chunks")
+    rec.set_sinks(streaming_file_sink(tmp_path / "chunks.rrd"))
+    try:
+        def send(k0: int, n: int) -> None:
+            for k in range(k0, k0 + n):
+                rec.send_columns("/c", indexes=[rr.TimeColumn("flight_time", duration=[k * DT])],
+                                 columns=rr.Scalars.columns(scalars=[float(k)]))
+            rec.flush(timeout_sec=30.0)
+
+        send(0, 5000)  # warm-up: allocator pools, the encoder's buffers
+        before = rss_kib(os.getpid())
+        send(5000, 20000)
+        growth_mib = (rss_kib(os.getpid()) - before) / 1024.0
+    finally:
+        rec.disconnect()
+    print(f"\nRSS growth over 20 000 chunks: {growth_mib:.1f} MiB")
+    assert growth_mib < 3.0

@@ -32,6 +32,10 @@ Styles stay the same across flights: the reference is a thin grey line; a flight
 blue, ADRC green), so two recordings of different controllers open together are told apart at a
 glance. Series are named after the channel and the controller ("z hodfc"), units in view titles.
 
+A fleet (:func:`fleet_blueprint`) has every vehicle's entities of the list above under
+``/vehicles/<name>/`` (one recording for the whole fleet), one 3-D view of all of them, one tab of
+channel plots per vehicle, each vehicle in its own colour (:func:`vehicle_color`).
+
 ``gcs replay RUN_A RUN_B`` overlays flights by moving each run's series one level down
 (``channels/z/actual`` -> ``channels/z/actual/<run tag>``); the views select ``$origin/actual/**``
 etc., so the same blueprint shows one flight or several.
@@ -40,6 +44,7 @@ etc., so the same blueprint shows one flight or several.
 from __future__ import annotations
 
 import re
+import zlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -72,6 +77,19 @@ REFERENCE_COLOR: Rgb = (170, 170, 170)
 GEOFENCE_COLOR: Rgb = (230, 60, 60)
 REFERENCE_WIDTH = 1.5
 ACTUAL_WIDTH = 2.0
+
+
+#: A fleet's vehicles, by their number (drone1 the first colour, drone2 the second, ...).
+VEHICLE_COLORS: tuple[Rgb, ...] = ((255, 140, 30), (60, 150, 255), (70, 200, 90), (255, 90, 160),
+                                   (0, 210, 210), (230, 220, 60), (190, 120, 255), (240, 80, 60))
+
+
+def vehicle_color(name: str) -> Rgb:
+    """A fleet vehicle's colour, fixed by its name: the trailing number picks it (``drone1`` the first of
+    :data:`VEHICLE_COLORS`), other names a stable hash of the name."""
+    m = re.search(r"(\d+)$", name)
+    index = int(m.group(1)) - 1 if m else zlib.crc32(name.encode("utf-8"))
+    return VEHICLE_COLORS[index % len(VEHICLE_COLORS)]
 
 
 def controller_color(controller: str | None) -> Rgb:
@@ -155,6 +173,90 @@ def make_blueprint(sources: Sequence[str] = (), *, overlay: bool = False) -> Any
         rrb.SelectionPanel(state="collapsed"),
         auto_views=False,
     )
+
+
+FLEET_ROOT = "/vehicles"
+
+
+def vehicle_root(name: str) -> str:
+    """Where a fleet vehicle's entities go: ``/vehicles/<name>`` (its RerunLog's ``entity_prefix``)."""
+    return f"{FLEET_ROOT}/{entity_part(name)}"
+
+
+def fleet_blueprint(vehicles: Sequence[str]) -> Any:
+    """The layout of a fleet's one recording (every vehicle's RerunLog writes the single-vehicle layout
+    under :func:`vehicle_root`): on the left ONE 3-D view of the whole fleet (every vehicle's pose, body,
+    flown and planned path, the geofence; ENU, m), below it the events of every vehicle (the entity
+    column names the vehicle); on the right one tab per vehicle with its channel plots (z, yaw, x, y:
+    reference vs actual, error, command, time axes linked across every tab), its fusion health and its
+    loop latency. ``vehicles``: the fleet's names in order (at least one, each once).
+    """
+    import rerun.blueprint as rrb
+    import rerun.blueprint.encodings as rrbe
+
+    names = [str(v) for v in vehicles]
+    if not names:
+        raise ValueError("fleet_blueprint: give at least one vehicle name")
+    if len(set(names)) != len(names):
+        raise ValueError(f"fleet_blueprint: vehicle names must be unique, got {names}")
+    linked = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
+
+    def series_view(name: str, contents: list[str], *, legend: bool = False) -> Any:
+        return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=linked,
+                                  plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftTop, visible=legend))
+
+    tabs = []
+    for v in names:
+        root = vehicle_root(v)
+        rows = []
+        for ch, title, cmd_title in CHANNEL_TITLES:
+            base = f"{root}/channels/{ch}"
+            unit = UNITS[ch][0]
+            rows.append(rrb.Horizontal(
+                series_view(f"{v} {title}", [f"+ {base}/ref/**", f"+ {base}/actual/**"], legend=True),
+                series_view(f"{v} {ch} error [{unit}]", [f"+ {base}/error/**"]),
+                series_view(f"{v} {cmd_title}", [f"+ {base}/cmd/**"]),
+                column_shares=[2, 1, 1], name=f"{v} channel {ch}",
+            ))
+        rows.append(rrb.Horizontal(
+            series_view(f"{v} fusion health", [f"+ {root}/health/**"], legend=True),
+            series_view(f"{v} loop latency [ms]", [f"+ {root}/loop/latency_ms/**"]),
+            series_view(f"{v} overruns [count]", [f"+ {root}/loop/overruns/**"]),
+            name=f"{v} health and loop",
+        ))
+        tabs.append(rrb.Vertical(*rows, name=v))
+    world = rrb.Spatial3DView(
+        origin=FLEET_ROOT, name=f"fleet of {len(names)} (ENU, m)",
+        contents=[f"+ {vehicle_root(v)}/world/**" for v in names],
+        eye_controls=rrb.EyeControls3D(position=(4.5, -6.5, 4.8), look_target=(0.0, 0.0, 0.9),
+                                       eye_up=(0.0, 0.0, 1.0)),
+    )
+    events = rrb.TextLogView(origin=FLEET_ROOT, name="events (all vehicles)",
+                             contents=[f"+ {vehicle_root(v)}/events" for v in names],
+                             columns=rrb.TextLogColumns(text_log_columns=[
+                                 rrbe.TextLogColumn("EntityPath", visible=True), rrbe.TextLogColumn("LogLevel"),
+                                 rrbe.TextLogColumn("Body")]))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(world, events, row_shares=[3, 1], name="fleet"),
+            rrb.Tabs(*tabs, name="vehicles"),
+            column_shares=[2, 3],
+        ),
+        rrb.TimePanel(timeline="flight_time", state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        auto_views=False,
+    )
+
+
+def vehicles_in(entity_paths: Sequence[str]) -> list[str]:
+    """The vehicle names found under ``/vehicles/`` in a recording's entity paths, in first-seen order."""
+    out: list[str] = []
+    for p in entity_paths:
+        bits = str(p).strip("/").split("/")
+        if len(bits) >= 2 and "/" + bits[0] == FLEET_ROOT and bits[1] not in out:
+            out.append(bits[1])
+    return out
 
 
 def sources_in(entity_paths: Sequence[str]) -> list[str]:

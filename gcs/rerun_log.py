@@ -26,6 +26,18 @@ What the flight loop calls (all thread-safe, never raising, a few microseconds e
 Timelines: ``flight_time`` (duration, s since the trajectory started: the
 ``t_s`` passed in) and ``wall_time`` (timestamp, when the call was made).
 
+Fleets (issue 8): ``entity_prefix="vehicles/<name>"`` puts every entity this log writes under
+``/vehicles/<name>/...`` (the single-vehicle layout one level down; ``""`` is the layout at the root),
+names the series after the vehicle ("z drone1 hodfc") and colours them by
+:func:`gcs.dashboard.vehicle_color`. A fleet's logs share one ``recording_id`` (the fleet folder's
+name) and ``application_id`` and pass ``blueprint=gcs.dashboard.fleet_blueprint(names)`` (``None``:
+the single-vehicle :func:`gcs.dashboard.make_blueprint`), so a viewer opening all the vehicles'
+flight.rrd files, or receiving all their streams, shows ONE recording.
+
+Memory: the streamed flight.rrd has no RRD footer (:func:`streaming_file_sink`; Rerun would keep the
+footer's per-chunk manifest in memory for the whole flight); the compaction at ``close`` writes one.
+A file without a footer (a flight still running, or killed) reads with ``read_rrd(path).stream()``.
+
 Viewer modes: ``none`` (file only), ``spawn`` (start a native viewer on the
 URL's port, default 9876, and stream to it), ``serve`` (host a gRPC server
 bound to 127.0.0.1 only, ``viewer_url`` its address, plus the web viewer for a
@@ -89,6 +101,29 @@ ERROR_KINDS = frozenset({"error", "abort"})
 BODY_HALF_SIZE_M = (0.12, 0.12, 0.03)
 HEADING_ARROW_M = 0.35
 _PORT_RE = re.compile(r"^rerun(\+https?)?://[^/:]+:(\d+)(/.*)?$")
+_PREFIX_RE = re.compile(r"^[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*$")
+
+
+class _PrefixedStream:
+    """A ``rerun.RecordingStream`` whose ``log`` and ``send_columns`` put every entity under ``root``
+    (``/vehicles/<name>``): a fleet vehicle's RerunLog, and the style helpers it calls, write the
+    single-vehicle layout one level down. Everything else goes to the stream unchanged."""
+
+    def __init__(self, rec: Any, root: str) -> None:
+        self._rec = rec
+        self._root = root
+
+    def _path(self, entity: str) -> str:
+        return f"{self._root}/{entity.lstrip('/')}"
+
+    def log(self, entity: str, *args: Any, **kwargs: Any) -> None:
+        self._rec.log(self._path(entity), *args, **kwargs)
+
+    def send_columns(self, entity: str, *args: Any, **kwargs: Any) -> None:
+        self._rec.send_columns(self._path(entity), *args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._rec, name)
 
 
 class _Pose(Protocol):
@@ -250,6 +285,8 @@ class RerunLog:
         sources: Sequence[str] = (),
         recording_name: str | None = None,
         web_port: int | None = None,
+        entity_prefix: str = "",
+        blueprint: Any = None,
         batch_s: float = 0.1,
         path_rate_hz: float = 10.0,
         path_log_s: float = 0.5,
@@ -258,7 +295,22 @@ class RerunLog:
     ) -> None:
         if mode not in VIEWER_MODES:
             raise ValueError(f"viewer mode {mode!r} must be one of {', '.join(VIEWER_MODES)}")
+        prefix = str(entity_prefix).strip("/")
+        if prefix and not _PREFIX_RE.match(prefix):
+            raise ValueError(f"entity_prefix {entity_prefix!r} must be entity-path parts of letters, digits, "
+                             "'_' and '-' separated by '/' (e.g. 'vehicles/drone1')")
         self.path = Path(path)
+        #: Where this log's entities go: "" (the single-vehicle layout at the root) or e.g.
+        #: ``vehicles/drone1`` (a fleet: every entity under ``/vehicles/drone1/...``).
+        self.entity_prefix = prefix
+        self._root = f"/{prefix}" if prefix else ""
+        # A fleet vehicle's series are named and coloured for the vehicle (its last path part).
+        self.label: str | None = None
+        self.color: dashboard.Rgb | None = None
+        if prefix:
+            name = prefix.rsplit("/", 1)[-1]
+            self.label = f"{name} {controller}" if controller else name
+            self.color = dashboard.vehicle_color(name)
         self.mode = mode
         self.url = url
         self.application_id = application_id
@@ -285,7 +337,8 @@ class RerunLog:
         self.ticks_logged = 0
         self.enabled = False
         self._rec: Any = None
-        self._blueprint: Any = None
+        self._blueprint: Any = blueprint
+        self._out: Any = None  # the stream the writer logs to (prefixed in a fleet)
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._ticks: list[_Tick] = []
@@ -328,15 +381,17 @@ class RerunLog:
                 self._error(f"viewer sink ({self.mode}) failed, recording to the file only: {exc}")
                 rec.set_sinks(sinks[0])
             self._rec = rec
+            self._out = _PrefixedStream(rec, self._root) if self._root else rec
         except Exception as exc:
             self._error(f"cannot open the Rerun recording {self.path}: {exc}")
             return
         try:
-            self._blueprint = dashboard.make_blueprint(self.sources)
+            if self._blueprint is None:
+                self._blueprint = dashboard.make_blueprint(self.sources)
             self._rec.send_blueprint(self._blueprint)
             if self.recording_name:
                 self._rec.send_recording_name(self.recording_name)
-            log_styles(self._rec, self.controller)
+            log_styles(self._out, self.controller, self.color, label=self.label)
         except Exception as exc:  # the data still records without a layout
             self._error(f"the dashboard blueprint or styles could not be sent: {exc}")
         self.enabled = True
@@ -626,7 +681,7 @@ class RerunLog:
                final: bool = False) -> None:
         import rerun as rr
 
-        rec = self._rec
+        rec = self._out
         try:
             for entity, (kind, data) in static:
                 if kind == "strip":
@@ -640,7 +695,7 @@ class RerunLog:
                                                fill_mode="MajorWireframe"),
                             static=True)
                 elif kind == "health_style":
-                    log_health_styles(rec, entity, *data)
+                    log_health_styles(rec, entity, *data, label=self.label)
             if ticks:
                 self._write_ticks(rr, rec, ticks)
             if series:
@@ -688,13 +743,14 @@ class RerunLog:
         offsets = pa.array(np.arange(n + 1, dtype=np.int32))
         if self._base_fields is None:
             self._base_fields = [pa.field("flight_time", pa.duration("ns")), pa.field("wall_time", pa.timestamp("ns"))]
-            self._base_fields += [_scalar_field(f"/channels/{ch}/{s}") for ch in CHANNELS for s in SERIES]
+            self._base_fields += [_scalar_field(f"{self._root}/channels/{ch}/{s}") for ch in CHANNELS
+                                  for s in SERIES]
         fields = list(self._base_fields)
         arrays: list[Any] = [pa.array(t_ns, pa.duration("ns")), pa.array(wall, pa.timestamp("ns"))]
         arrays += [pa.ListArray.from_arrays(offsets, pa.array(row)) for row in vals]
         extra_names = sorted({name for k in ticks if k.scalars for name in k.scalars})
         for name in extra_names:
-            fields.append(_scalar_field(f"/telemetry/{name}"))
+            fields.append(_scalar_field(f"{self._root}/telemetry/{name}"))
             col = np.array([float(k.scalars.get(name, math.nan)) if k.scalars else math.nan for k in ticks])
             arrays.append(pa.ListArray.from_arrays(offsets, pa.array(col)))
         if not self._styled:
@@ -740,12 +796,12 @@ class RerunLog:
                     self._log_path(rr, rec)
 
     def _add_styles(self, pa: Any, fields: list[Any], arrays: list[Any], n: int) -> None:
-        rgb = dashboard.controller_color(self.controller)
+        rgb = self.color or dashboard.controller_color(self.controller)
         pad = [None] * (n - 1)
         for ch in CHANNELS:
-            names = dashboard.series_names(ch, self.controller)
+            names = dashboard.series_names(ch, self.label or self.controller)
             for s in SERIES:
-                entity = f"/channels/{ch}/{s}"
+                entity = f"{self._root}/channels/{ch}/{s}"
                 ref = s == "ref"
                 color = _rgba(dashboard.REFERENCE_COLOR if ref else rgb)
                 width = dashboard.REFERENCE_WIDTH if ref else dashboard.ACTUAL_WIDTH

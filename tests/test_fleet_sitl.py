@@ -7,17 +7,26 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from gcs.trajectories import in_formation, make_trajectory
-from tests.helpers import free_tcp_port, free_udp_port
-from tests.test_fly_e2e import FLY_TIMEOUT_S, assert_landed_and_disarmed, read_samples, read_truth, truth_at
+from tests.helpers import free_tcp_port, free_udp_port, wait_for
+from tests.test_fly_e2e import (
+    FLY_TIMEOUT_S,
+    assert_landed_and_disarmed,
+    events,
+    read_samples,
+    read_truth,
+    truth_at,
+)
 
 pytestmark = pytest.mark.e2e
 
@@ -180,3 +189,67 @@ sim = {{ sources = [] }}
     assert_landed_and_disarmed(read_truth(rec / "seeing" / "truth.csv"))
     blind = read_truth(rec / "blind" / "truth.csv")
     assert blind["armed"].max() == 0.0 and blind["z"].max() < 0.01, "the blind vehicle was armed"
+
+
+class _Background:
+    """``gcs fly`` in the background; always killed and reaped at the end."""
+
+    def __init__(self, *args: str) -> None:
+        env = {**os.environ, "COLUMNS": "200"}
+        self.proc = subprocess.Popen([sys.executable, "-m", "gcs", "fly", "--viewer", "none", "--quiet", *args],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, env=env)
+        self.out = self.err = ""
+
+    def finish(self, timeout_s: float) -> int:
+        out, err = self.proc.communicate(timeout=timeout_s)
+        self.out, self.err = " ".join(out.split()), " ".join(err.split())
+        return self.proc.returncode
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.communicate(timeout=30)
+
+
+@pytest.fixture
+def background() -> Iterator[list[_Background]]:
+    started: list[_Background] = []
+    try:
+        yield started
+    finally:
+        for b in started:
+            b.close()
+
+
+@pytest.mark.parametrize("presses", [1, 2])
+def test_ctrl_c_lands_every_vehicle_and_a_second_leaves_them_all_holding(
+        tmp_path: Path, background: list[_Background], presses: int) -> None:
+    port, zen = consecutive_udp_ports(2), free_tcp_port()
+    rec = tmp_path / "rec"
+    fly = _Background("--sim", "--lockstep", "--vehicles", "2", "--traj", "hover", "--duration", "60",
+                      "--mavlink", f"udpin:127.0.0.1:{port}", "--zenoh-connect", f"tcp/127.0.0.1:{zen}",
+                      "--record", str(rec))
+    background.append(fly)
+
+    def seen(text: str, *names: str) -> bool:
+        assert fly.proc.poll() is None, "gcs fly ended early"
+        return all(any(text in e["text"] for e in events(rec / n)) for n in names)
+
+    wait_for(lambda: seen("approach -> track", "drone1", "drone2"), 120.0, "both vehicles tracking", poll_s=0.05)
+    fly.proc.send_signal(signal.SIGINT)
+    if presses == 2:
+        wait_for(lambda: seen("landing under control", "drone1", "drone2"), 60.0, "both landing", poll_s=0.02)
+        fly.proc.send_signal(signal.SIGINT)
+    assert fly.finish(120.0) == 130, fly.err + fly.out
+    fleet = json.loads((rec / "fleet.json").read_text())
+    for name in ("drone1", "drone2"):
+        truth = read_truth(rec / name / "truth.csv")
+        if presses == 1:
+            assert fleet["results"][name]["outcome"] == "interrupted"
+            assert_landed_and_disarmed(truth)
+        else:
+            assert fleet["results"][name]["outcome"] == "held"
+            # Each was asked to hold in the autopilot's own mode and left in the air, armed.
+            assert any("asked the vehicle to hold position in AUTO.LOITER" in e["text"] for e in events(rec / name))
+            assert truth["armed"][-1] == 1.0 and truth["z"][-1] > 0.5

@@ -268,7 +268,7 @@ class FleetFlight:
         blueprint = None
         if "blueprint" in params:
             try:
-                from gcs.dashboard import fleet_blueprint  # type: ignore[attr-defined,unused-ignore]
+                from gcs.dashboard import fleet_blueprint
 
                 blueprint = fleet_blueprint(self.names)
             except ImportError:

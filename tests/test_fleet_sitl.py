@@ -109,6 +109,14 @@ sim = {{ seed = 5 }}
         metrics = json.loads((rec / name / "metrics.json").read_text())
         assert metrics["vehicle"] == name
         assert fleet["results"][name]["mae"]["xy"] == pytest.approx(metrics["metrics"]["xy"]["mae"])
+        # The dashboard: everything under /vehicles/<name>/, one recording id for the whole fleet.
+        from rerun.chunk import RrdReader
+
+        reader = RrdReader(str(rec / name / "flight.rrd"))
+        paths = {str(p) for p in reader.store().schema().entity_paths()}
+        assert paths and all(p.startswith(f"/vehicles/{name}/") for p in paths), sorted(paths)[:5]
+        assert f"/vehicles/{name}/channels/x/actual" in paths and f"/vehicles/{name}/world/vehicle" in paths
+        assert [(e.application_id, e.recording_id) for e in reader.recordings()] == [("hodfc-gcs", rec.name)]
         # Each vehicle's folder is an ordinary recording: gcs report reads it unchanged.
         rep = subprocess.run([sys.executable, "-m", "gcs", "report", str(rec / name)], capture_output=True,
                              text=True, timeout=120, stdin=subprocess.DEVNULL)

@@ -27,6 +27,7 @@ from __future__ import annotations
 import inspect
 import json
 import math
+import re
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -308,10 +309,8 @@ class FleetFlight:
             return None
 
         def progress(line: str) -> None:
-            # "phase  time  err ..." -> "name phase time": the first two fields.
-            fields = [f.strip() for f in line.split("  ") if f.strip()]
             with self._progress_lock:
-                self._lines[name] = " ".join(fields[:2])
+                self._lines[name] = compact_progress(line)
                 mono = time.monotonic()
                 if mono - self._last_progress < _PROGRESS_PERIOD_S:
                     return
@@ -399,6 +398,25 @@ class FleetFlight:
                                             for i, r in enumerate(results)])
         write_fleet_json(out)
         return out
+
+
+def compact_progress(line: str) -> str:
+    """A single flight's progress line (gcs.flight) in a few words for the fleet's one line:
+    ``"track 3.2 s left xy 1.0 cm"``, ``"approach t -1.5 s"``."""
+    words = line.split()
+    if not words:
+        return "starting"
+    out = [words[0]]
+    left = re.search(r"([\d.]+) s left", line)
+    clock = re.search(r"\bt\s+([+-]?[\d.]+) s", line)
+    if left:
+        out.append(f"{left.group(1)} s left")
+    elif clock:
+        out.append(f"t {clock.group(1)} s")
+    err = re.search(r"err xy\s+([\d.]+) cm", line)
+    if err:
+        out.append(f"xy {err.group(1)} cm")
+    return " ".join(out)
 
 
 def write_fleet_json(result: FleetResult) -> Path:

@@ -1,4 +1,5 @@
-"""Benchmark 5: Rerun logging cost per tick, and the ground station's CPU share of one core at 120 Hz.
+"""Benchmark 5: Rerun logging cost per tick, and the ground station's CPU share of one core at 120 Hz
+for 1 and 50 vehicles.
 
 * :class:`gcs.rerun_log.RerunLog` writing a file (viewer "none"), called as the flight loop calls it,
   paced at 120 Hz: ``log_tick`` every tick (the cost in the caller, per call), plus ``log_loop``
@@ -8,6 +9,10 @@
   system CPU time of the ground station process alone (all its threads; the plant is a separate
   child process) over its tracking phase (from the ``-> track`` event to ``track ->``), divided
   by the wall time of that phase.
+* CPU share for many vehicles: one ``gcs fly`` process with a ``[[vehicle]]`` configuration flying
+  1 and 50 stand-in vehicles (:func:`benchmarks.bench_pipeline.fleet_station_run`: scripted PX4-like
+  vehicles on real MAVLink UDP and their pose streams at 120 Hz, served by this process; quick
+  mode: 1 and 3), its CPU time over the window in which every vehicle tracks.
 """
 
 from __future__ import annotations
@@ -22,10 +27,11 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.bench_pipeline import FleetRun, fleet_sizes, fleet_station_run
 from benchmarks.common import BenchContext, BenchError, BenchResult, free_port, percentile, proc_cpu_s
 
 NAME = "logging"
-TITLE = "Rerun logging per tick and the station's CPU share at 120 Hz (1 vehicle)"
+TITLE = "Rerun logging per tick and the station's CPU share at 120 Hz (1 and 50 vehicles)"
 RATE_HZ = 120.0
 
 
@@ -82,7 +88,7 @@ def cpu_share(ctx: BenchContext, track_s: float, tag: str) -> dict[str, float]:
     cmd = [ctx.python, "-m", "gcs", "fly", "--sim", "--controller", "hodfc", "--traj", "hover",
            "--duration", f"{track_s:g}", "--mavlink", f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
            "--zenoh-connect", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}", "--viewer", "none",
-           "--record", str(record)]
+           "--record", str(record), "--disturb-endpoint", "none"]
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, env=ctx.env())
     marks: dict[str, tuple[float, float]] = {}
@@ -140,6 +146,29 @@ def run(ctx: BenchContext) -> BenchResult:
     res.notes.append(f"{ticks} ticks paced at 120 Hz per RerunLog run; the CPU share over {track_s:g} s of "
                      f"tracking (the ground station process only; the plant is its child, not counted); "
                      f"{ctx.repeats} repeats")
-    res.notes.append(f"gcs fly's CPU share, best run: {cpu.best:.1f} % of one core "
-                     "(issue 8 sets no target for it; 50 vehicles are out of this session's scope)")
+    res.notes.append(f"gcs fly --sim's CPU share, best run: {cpu.best:.1f} % of one core (issue 8 sets no target "
+                     "for it)")
+    fleet_cpu(ctx, res)
     return res
+
+
+def fleet_cpu(ctx: BenchContext, res: BenchResult) -> None:
+    """CPU share of one ``gcs fly`` process flying the stand-in fleets (the smallest and the largest size)."""
+    sizes = sorted({min(fleet_sizes(ctx.quick)), max(fleet_sizes(ctx.quick))})
+    track_s = 2.0 if ctx.quick else 10.0
+    for n in sizes:
+        try:
+            runs: list[FleetRun] = [fleet_station_run(ctx, n, track_s, f"cpu-{n}-{rep}") for rep in range(ctx.repeats)]
+        except BenchError as exc:
+            res.notes.append(f"CPU share with {n} stand-in vehicles: NOT MEASURED: {exc}")
+            continue
+        case = f"gcs fly, {n} stand-in vehicle{'s' if n > 1 else ''}, tracking phase"
+        share = res.add(case, "CPU share of one core", "%", [100 * r.cpu_share for r in runs])
+        res.add(case, "CPU per vehicle per tick", "µs", [1e6 * r.cpu_share / (n * RATE_HZ) for r in runs])
+        res.add(case, "slowest vehicle's setpoint rate", "Hz", [r.min_rate_hz for r in runs], better="higher")
+        res.notes.append(f"{n} stand-in vehicles: {share.best:.0f} % of one core over {runs[0].window_s:.1f} s of "
+                         "joint tracking (over 100 %: more than one core, the station's threads and Zenoh's)")
+    res.notes.append(f"stand-in fleets of {' and '.join(str(n) for n in sizes)} vehicles"
+                     + (" (quick mode: 3 instead of 50)" if ctx.quick else "")
+                     + f", a hover tracked {track_s:g} s; vehicles and poses served by this measuring process, "
+                     "which is not counted")

@@ -42,7 +42,7 @@ import struct
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -59,7 +59,12 @@ from benchmarks.common import (
     percentile,
     proc_cpu_s,
 )
-from benchmarks.peers import COMMAND_LONG, SET_POSITION_TARGET_LOCAL_NED, mavlink2_msgid
+from benchmarks.peers import (
+    COMMAND_LONG,
+    SET_POSITION_TARGET_LOCAL_NED,
+    mavlink2_msgid,
+    setpoint_time_boot_ms,
+)
 
 NAME = "pipeline"
 TITLE = "pose on Zenoh -> setpoint on the wire, 120 Hz real time, 1, 10 and 50 vehicles"
@@ -200,8 +205,9 @@ class StandInVehicle:
     :data:`STANDIN_TELEMETRY_HZ` to ``station_port`` on 127.0.0.1, accepts every COMMAND_LONG with
     a COMMAND_ACK (DO_SET_MODE sets the PX4 custom mode, ARM_DISARM arms, NAV_LAND switches to
     AUTO.LAND and disarms :data:`STANDIN_DISARM_AFTER_LAND_S` later) and stamps every
-    SET_POSITION_TARGET_LOCAL_NED it receives with the kernel's receive time (CLOCK_REALTIME ns),
-    read from the raw bytes (only COMMAND_LONG goes through pymavlink's parser).
+    SET_POSITION_TARGET_LOCAL_NED it receives with the kernel's receive time (CLOCK_REALTIME ns)
+    and its ``time_boot_ms``, read from the raw bytes (only COMMAND_LONG goes through pymavlink's
+    parser).
     ``pos_enu_m`` (ENU m) and ``quat_xyzw`` (ENU, order x, y, z, w) are the pose its mocap stream reports.
     """
 
@@ -218,8 +224,10 @@ class StandInVehicle:
         self.mode = _PX4_LOITER
         self.disarm_at_mono: float | None = None
         self.next_telemetry_mono = 0.0
-        self.put_ns: list[int] = []
-        self.setpoint_ns: list[int] = []
+        #: CLOCK_REALTIME ns just before the put of each pose, by pose tick (1, 2, ...).
+        self.put_ns: dict[int, int] = {}
+        #: Every SET_POSITION_TARGET_LOCAL_NED received: (kernel receive stamp, CLOCK_REALTIME ns; time_boot_ms).
+        self.setpoints: list[tuple[int, int]] = []
         self.commands: list[int] = []
         self.bad_datagrams = 0
         self._mav: Any = None
@@ -281,7 +289,11 @@ class StandInVehicle:
                 stamp_ns = time.time_ns()
             msgid = mavlink2_msgid(data)
             if msgid == SET_POSITION_TARGET_LOCAL_NED:
-                self.setpoint_ns.append(stamp_ns)
+                ms = setpoint_time_boot_ms(data)
+                if ms is None:
+                    self.bad_datagrams += 1
+                else:
+                    self.setpoints.append((stamp_ns, ms))
             elif msgid == COMMAND_LONG:
                 self._command(data, now_mono)
 
@@ -310,10 +322,11 @@ class StandInVehicle:
 class StandInFleet:
     """N stand-in vehicles and their N mocap streams, all served by one thread of the measuring process.
 
-    :meth:`run` paces the poses at ``rate_hz`` (``next += period`` on the monotonic clock; a tick
-    that falls a whole period behind is counted in ``late_ticks`` and skipped, never burst): each
-    tick puts one PoseStamped per vehicle on ``vrpn_mocap/<name>/pose`` (stamp: a mocap clock
-    from :data:`MOCAP_STAMP0_S`), noting CLOCK_REALTIME (ns) just before each put. Between ticks it
+    :meth:`run` paces the poses at ``rate_hz`` on a fixed grid of the monotonic clock (slot ``k``
+    due at the first run's start + (k - 1) / rate; slots that fall a whole period behind are
+    counted in ``late_ticks`` and skipped, never burst): slot ``k`` puts one PoseStamped per vehicle
+    on ``vrpn_mocap/<name>/pose`` stamped :func:`tick_stamp_s` (a mocap clock of its own that keeps
+    pace with the grid), noting CLOCK_REALTIME (ns) just before each put. Between ticks it
     reads the vehicles' sockets and sends their telemetry (if ``telemetry``). One thread, so that no
     lock or GIL hand-over sits between a pose and its time stamp; setpoints carry the kernel's
     receive stamp, so a late read here does not lengthen them.
@@ -327,6 +340,10 @@ class StandInFleet:
         self.telemetry = telemetry
         self.ticks = 0
         self.late_ticks = 0
+        #: Pose tick by its stamp in whole ms mod 2**32 (what the echo peer answers in time_boot_ms).
+        self.tick_of_ms: dict[int, int] = {}
+        self._origin: float | None = None
+        self._last_slot = 0
         self._session: Any = None
         self._pubs: list[Any] = []
         self._sel: selectors.BaseSelector | None = None
@@ -379,10 +396,12 @@ class StandInFleet:
         """Forget the stamps so far (after a warm-up)."""
         for v in self.vehicles:
             v.put_ns.clear()
-            v.setpoint_ns.clear()
+            v.setpoints.clear()
 
-    def run(self, done: Callable[[], bool], timeout_s: float) -> bool:
-        """Serve until ``done()`` (checked every loop) or ``timeout_s`` of wall time; whether ``done()``."""
+    def run(self, done: Callable[[], bool], timeout_s: float, *, every_100ms: Callable[[], None] | None = None
+            ) -> bool:
+        """Serve until ``done()`` (checked every loop) or ``timeout_s`` of wall time; whether ``done()``.
+        ``every_100ms`` is called about every 0.1 s between ticks (e.g. to sample a process's CPU time)."""
         from gcs.cdr import encode_pose_stamped
 
         assert self._sel is not None
@@ -392,24 +411,38 @@ class StandInFleet:
         start = time.monotonic()
         for i, v in enumerate(self.vehicles):  # spread the vehicles' telemetry over its period
             v.next_telemetry_mono = start + telemetry_period * i / n
-        next_pose = start
+        if self._origin is None:
+            self._origin = start
+        origin = self._origin
+        # Slot k is due at origin + (k - 1) * period and carries that time as its stamp (a camera's
+        # capture clock): a skipped slot leaves a gap in the stamps rather than slowing their clock.
+        next_slot = max(self._last_slot + 1, int((start - origin) / period) + 1)
+        next_pose = origin + (next_slot - 1) * period
+        next_hook = start
         deadline = start + timeout_s
         while not done():
             now = time.monotonic()
             if now > deadline:
                 return False
+            if every_100ms is not None and now >= next_hook:
+                every_100ms()
+                next_hook = now + 0.1
             if now >= next_pose:
                 self.ticks += 1
-                stamp_s = MOCAP_STAMP0_S + self.ticks * period
+                k = self._last_slot = next_slot
+                stamp_s = tick_stamp_s(k, self.rate_hz)
+                self.tick_of_ms[stamp_ms(stamp_s)] = k
                 for v, pub in zip(self.vehicles, self._pubs, strict=True):
                     payload = encode_pose_stamped(stamp_s, v.pos_enu_m, v.quat_xyzw)
-                    v.put_ns.append(time.time_ns())
+                    v.put_ns[k] = time.time_ns()
                     pub.put(payload)
-                next_pose += period
                 now = time.monotonic()
-                if next_pose <= now:  # a whole period behind: skip ahead rather than burst
-                    self.late_ticks += 1
-                    next_pose = now + period
+                next_slot = k + 1
+                current = int((now - origin) / period) + 1  # the latest slot that is due
+                if current > next_slot:  # a whole period behind: skip ahead rather than burst
+                    self.late_ticks += current - next_slot
+                    next_slot = current
+                next_pose = origin + (next_slot - 1) * period
             wake = next_pose
             if self.telemetry:
                 for v in self.vehicles:
@@ -451,29 +484,51 @@ def fleet_toml(ports: Sequence[int], endpoint: str, track_s: float, *, controlle
     return "\n".join(lines)
 
 
-def window_latencies(put_ns: Sequence[int], setpoint_ns: Sequence[int], window_ns: tuple[int, int]
-                     ) -> tuple[list[float], int, int]:
-    """Per vehicle: the latency (s) of each setpoint inside ``window_ns`` after the newest pose put
-    before it, the count of setpoints in the window left out (no new pose since the previous
-    setpoint) and the count of poses put inside the window. Times CLOCK_REALTIME ns, sorted."""
+def tick_stamp_s(k: int, rate_hz: float = RATE_HZ) -> float:
+    """The mocap stamp of the stand-in's pose tick ``k`` (s): :data:`MOCAP_STAMP0_S` + k / rate."""
+    return MOCAP_STAMP0_S + k / rate_hz
+
+
+def tick_of_stamp(stamp_s: float, rate_hz: float = RATE_HZ) -> int:
+    """The pose tick whose stamp is ``stamp_s`` (inverse of :func:`tick_stamp_s`)."""
+    return round((stamp_s - MOCAP_STAMP0_S) * rate_hz)
+
+
+def stamp_ms(stamp_s: float) -> int:
+    """A stamp in whole ms mod 2**32, as the echo peer packs it into ``time_boot_ms``."""
+    from gcs.cdr import stamp_from_seconds
+
+    sec, nsec = stamp_from_seconds(stamp_s)
+    return (sec * 1000 + nsec // 1_000_000) & 0xFFFFFFFF
+
+
+def window_latencies(put_ns: Mapping[int, int], answers: Sequence[tuple[int, int | None]],
+                     window_ns: tuple[int, int]) -> tuple[list[float], int, int, int]:
+    """Exact pose -> setpoint latencies of one vehicle over a window.
+
+    ``put_ns``: pose tick -> put time; ``answers``: (receive time, the pose tick the setpoint was
+    computed from, or None if unknown) in arrival order; times CLOCK_REALTIME ns. Each pose put
+    inside ``window_ns`` counts once, answered by the first setpoint computed from it (whenever it
+    arrives). Returns the latencies (s), the setpoints arriving in the window that reuse an answered
+    pose (ticks without a new pose), those whose pose is unknown, and the poses put in the window.
+    """
     lo, hi = window_ns
     out: list[float] = []
-    skipped = 0
-    last_j = -1
-    for t in setpoint_ns:
-        j = bisect.bisect_right(put_ns, t) - 1
-        if t < lo:
-            last_j = j
+    seen: set[int] = set()
+    reused = unknown = 0
+    for t, k in answers:
+        inside = lo <= t <= hi
+        if k is None or k not in put_ns:
+            unknown += inside
             continue
-        if t > hi:
-            break
-        if j < 0 or j == last_j:
-            skipped += 1
+        if k in seen:
+            reused += inside
             continue
-        last_j = j
-        out.append((t - put_ns[j]) * 1e-9)
-    poses = bisect.bisect_right(put_ns, hi) - bisect.bisect_left(put_ns, lo)
-    return out, skipped, poses
+        seen.add(k)
+        if lo <= put_ns[k] <= hi:
+            out.append((t - put_ns[k]) * 1e-9)
+    poses = sum(1 for ns in put_ns.values() if lo <= ns <= hi)
+    return out, reused, unknown, poses
 
 
 @dataclass
@@ -485,6 +540,7 @@ class FleetRun:
     latency_s: list[float]
     setpoints: int
     skipped: int
+    unknown: int
     poses: int
     window_s: float
     min_rate_hz: float
@@ -495,29 +551,34 @@ class FleetRun:
     inside_p99_ms: float = math.nan
     cpu_share: float = math.nan
     completed: int = 0
+    tracked: int = 0
 
     @property
     def matched_per_pose(self) -> float:
         return len(self.latency_s) / self.poses if self.poses else math.nan
 
 
-def _summarise(fleet: StandInFleet, window_ns: tuple[int, int], n: int) -> FleetRun:
+def _summarise(fleet: StandInFleet, window_ns: tuple[int, int], n: int,
+               tick_of: Callable[[StandInVehicle, int], int | None]) -> FleetRun:
+    """All vehicles over ``window_ns``; ``tick_of(vehicle, time_boot_ms)``: the pose tick a setpoint used."""
     lat: list[float] = []
-    skipped = poses = setpoints = 0
+    skipped = unknown = poses = setpoints = 0
     rates = []
-    window_s = (window_ns[1] - window_ns[0]) * 1e-9
+    lo, hi = window_ns
+    window_s = (hi - lo) * 1e-9
     if window_s <= 0:
         raise BenchError("the measurement window is empty")
     for v in fleet.vehicles:
-        sp = sorted(v.setpoint_ns)
-        got, sk, po = window_latencies(v.put_ns, sp, window_ns)
+        answers = [(t, tick_of(v, ms)) for t, ms in sorted(v.setpoints)]
+        got, sk, unk, po = window_latencies(v.put_ns, answers, window_ns)
         lat += got
         skipped += sk
+        unknown += unk
         poses += po
-        in_window = bisect.bisect_right(sp, window_ns[1]) - bisect.bisect_left(sp, window_ns[0])
+        in_window = sum(1 for t, _ in answers if lo <= t <= hi)
         setpoints += in_window
         rates.append(in_window / window_s)
-    return FleetRun(n, lat, setpoints, skipped, poses, window_s, min(rates), sum(rates) / len(rates),
+    return FleetRun(n, lat, setpoints, skipped, unknown, poses, window_s, min(rates), sum(rates) / len(rates),
                     fleet.late_ticks, fleet.kernel_stamps)
 
 
@@ -533,7 +594,7 @@ def fleet_floor_run(ctx: BenchContext, n: int, floor_s: float, tag: str) -> Flee
             cmd += ["--key", v.key, "--reply-port", str(v.port)]
         with Helper(cmd, "echo ready", ctx, name=f"echo-{tag}"):
             # The subscribers' declarations reach us a little after "ready": publish until all answer.
-            if not fleet.run(lambda: all(v.setpoint_ns for v in vehicles), 30.0):
+            if not fleet.run(lambda: all(v.setpoints for v in vehicles), 30.0):
                 raise BenchError(f"the echo peer did not answer all {n} streams within 30 s")
             fleet.run(lambda: False, 0.2)  # the warm-up answers in flight
             fleet.clear()
@@ -541,7 +602,8 @@ def fleet_floor_run(ctx: BenchContext, n: int, floor_s: float, tag: str) -> Flee
             fleet.run(lambda: False, floor_s)
             t1 = time.time_ns()
             fleet.run(lambda: False, 0.2)  # the last answers
-    return _summarise(fleet, (t0, t1), n)
+    # The echo answers with the pose's stamp in time_boot_ms: every answer names its pose exactly.
+    return _summarise(fleet, (t0, t1), n, lambda _v, ms: fleet.tick_of_ms.get(ms))
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -577,7 +639,7 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
     names = {v.name for v in vehicles}
     entered: dict[str, int] = {}
     left: dict[str, int] = {}
-    marks: dict[str, tuple[int, float]] = {}
+    cpu: list[tuple[int, float]] = []  # (CLOCK_REALTIME ns, the station's CPU time s), every 0.1 s
     err_path = ctx.work_dir / f"fleet-{tag}.stderr"
     with StandInFleet(vehicles, endpoint) as fleet, err_path.open("w", encoding="utf-8") as err_file, \
             (ctx.work_dir / f"fleet-{tag}.stdout").open("w", encoding="utf-8") as out_file:
@@ -591,20 +653,20 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
                 m = _PHASE_RE.match(line)
                 if m is None or m["name"] not in names:
                     continue
-                now_ns = time.time_ns()
                 if m["new"] == "track":
-                    entered.setdefault(m["name"], now_ns)
-                    if len(entered) == len(names) and "start" not in marks and not left:
-                        marks["start"] = (now_ns, _cpu_or_nan(proc.pid))
+                    entered.setdefault(m["name"], time.time_ns())
                 elif m["old"] == "track":
-                    left.setdefault(m["name"], now_ns)
-                    if "end" not in marks:
-                        marks["end"] = (now_ns, _cpu_or_nan(proc.pid))
+                    left.setdefault(m["name"], time.time_ns())
+
+        def sample_cpu() -> None:
+            c = _cpu_or_nan(proc.pid)
+            if math.isfinite(c):
+                cpu.append((time.time_ns(), c))
 
         reader = threading.Thread(target=watch, name=f"fleet-{tag}-stderr", daemon=True)
         reader.start()
         try:
-            finished = fleet.run(lambda: proc.poll() is not None, track_s + 120.0 + 2.0 * n)
+            finished = fleet.run(lambda: proc.poll() is not None, track_s + 120.0 + 2.0 * n, every_100ms=sample_cpu)
             if not finished:
                 raise BenchError(f"gcs fly with {n} vehicles did not finish in time")
         finally:
@@ -614,13 +676,22 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
             reader.join(5.0)
             if proc.stderr is not None:
                 proc.stderr.close()
-    if "start" not in marks or "end" not in marks:
+    # The window: every vehicle that reached the tracking phase is in it (one that failed before,
+    # e.g. by a failsafe, still counts in the figures: its poses go unanswered once it is down).
+    t0 = max(entered.values(), default=0)
+    t1 = min((left.get(name, time.time_ns()) for name in entered), default=0)
+    inside_cpu = [(t, c) for t, c in cpu if t0 <= t <= t1]
+    if not entered or t1 <= t0 or len(inside_cpu) < 2:
         tail = " | ".join(err_path.read_text(encoding="utf-8", errors="replace").strip().splitlines()[-6:])
         raise BenchError(f"gcs fly with {n} vehicles (exit {proc.returncode}): {len(entered)} of {n} vehicles "
-                         f"reached the tracking phase together; its stderr ends: {tail}")
-    (t0, c0), (t1, c1) = marks["start"], marks["end"]
-    run = _summarise(fleet, (t0, t1), n)
-    run.cpu_share = (c1 - c0) / ((t1 - t0) * 1e-9)
+                         f"reached the tracking phase, never all at once; its stderr ends: {tail}")
+    (c_t0, c0), (c_t1, c1) = inside_cpu[0], inside_cpu[-1]
+    # Which pose each setpoint was computed from: the station's own record of the tick that sent it
+    # (samples.parquet: clock_s, whose int(ms) is the setpoint's time_boot_ms, and the pose's stamp).
+    used = {v.name: pose_ticks_by_time_boot_ms(record / v.name / "samples.parquet") for v in vehicles}
+    run = _summarise(fleet, (t0, t1), n, lambda v, ms: used[v.name].get(ms))
+    run.cpu_share = (c1 - c0) / ((c_t1 - c_t0) * 1e-9)
+    run.tracked = len(entered)
     fleet_json = _read_json(record / "fleet.json")
     results = fleet_json.get("results") or {}
     run.completed = sum(1 for r in results.values() if isinstance(r, dict) and r.get("outcome") == "completed")
@@ -633,6 +704,22 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
             inside.append(float(p99))
     run.inside_p99_ms = max(inside) if inside else math.nan
     return run
+
+
+def pose_ticks_by_time_boot_ms(samples: Path) -> dict[int, int]:
+    """From a flight's samples.parquet: each tick's setpoint ``time_boot_ms`` (``int(clock_s * 1000)``,
+    as ``gcs.flight`` stamps it outside lockstep) -> the stand-in pose tick its pose came from."""
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(samples, columns=["clock_s", "stamp"])
+    except (OSError, ValueError, KeyError):
+        return {}
+    out: dict[int, int] = {}
+    for clock_s, stamp in zip(table.column("clock_s").to_pylist(), table.column("stamp").to_pylist(), strict=True):
+        if isinstance(clock_s, float) and isinstance(stamp, float) and math.isfinite(clock_s) and math.isfinite(stamp):
+            out[int(clock_s * 1000.0) & 0xFFFFFFFF] = tick_of_stamp(stamp)
+    return out
 
 
 def _cpu_or_nan(pid: int) -> float:
@@ -735,14 +822,17 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
         res.add(scase, "setpoints matched per pose", "ratio", [s.matched_per_pose for s in stations],
                 better="higher")
         res.add(scase, "setpoints without a new pose", "count", [s.skipped for s in stations])
+        res.add(scase, "setpoints whose pose is unknown", "count", [s.unknown for s in stations])
         res.add(scase, "slowest vehicle's setpoint rate", "Hz", [s.min_rate_hz for s in stations], better="higher")
         res.add(scase, "mean setpoint rate per vehicle", "Hz", [s.mean_rate_hz for s in stations], better="higher")
         res.add(scase, "loop overruns (all vehicles, whole flight)", "count", [s.overruns for s in stations])
         res.add(scase, "station's own view p99 (worst vehicle)", "ms", [s.inside_p99_ms for s in stations])
         res.add(scase, "CPU share of one core (tracking)", "%", [100 * s.cpu_share for s in stations])
+        res.add(scase, "vehicles that reached tracking", "count", [s.tracked for s in stations], better="higher")
         res.add(scase, "vehicles completed", "count", [s.completed for s in stations], better="higher")
-        res.add(f"stand-in, {n} vehicles", "pose ticks a period late (measurer)", "count",
-                [r.late_ticks for r in floors + stations])
+        # The measurer's own health: pose slots it fell a whole period behind on (skipped, not burst).
+        res.add(fcase, "pose slots skipped by the measurer", "count", [f.late_ticks for f in floors])
+        res.add(scase, "pose slots skipped by the measurer", "count", [s.late_ticks for s in stations])
         for label, q in qs:
             res.add(f"station overhead, {n} vehicles (station - floor)", label, "ms",
                     [(percentile(s.latency_s, q) - percentile(f.latency_s, q)) * 1e3
@@ -751,7 +841,7 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
         fl99 = res.find(fcase, "p99").best
         limit = 0.5 if n == 1 else 3.0 if n == biggest else None
         if limit is not None:
-            what = "" if ctx.quick or n in (1, 50) else " (quick mode: the target is for 50)"
+            what = " (quick mode: the target is for 50)" if n == biggest and n != 50 else ""
             res.targets.append(Target(f"station overhead p99, {n} vehicle{'s' if n > 1 else ''} (stand-in){what}",
                                       st99 - fl99, limit, "ms",
                                       note="best station p99 minus best floor p99 over the repeats"))

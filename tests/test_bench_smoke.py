@@ -40,7 +40,7 @@ def _number_or_none(v: Any) -> bool:
 
 
 def check_record(path: Path, name: str) -> dict[str, Any]:
-    rec = json.loads(path.read_text(encoding="utf-8"))
+    rec: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
     assert rec["schema"] == SCHEMA and rec["benchmark"] == name and rec["quick"] is True
     assert "error" not in rec, rec.get("traceback")
     assert isinstance(rec["machine"]["nproc"], int) and rec["machine"]["python"]
@@ -67,17 +67,37 @@ def test_each_benchmark_runs_quick_and_writes_json(name: str, tmp_path: Path) ->
     cases = {m["case"] for m in rec["measurements"]}
     expected = {
         "controllers": {"hodfc scalar, 4 laws", "hodfc batched N=50", "fusion, 1 vehicle 1 source"},
-        "pipeline": {"floor: Zenoh -> echo process -> UDP", "station: gcs fly (mocap mode, HODFC)"},
+        "pipeline": {"floor: Zenoh -> echo process -> UDP", "station: gcs fly (mocap mode, HODFC)",
+                     # quick mode: stand-in fleets of 1 and 3 instead of 1, 10 and 50
+                     *(f"floor, {n} vehicles: Zenoh -> echo process -> UDP" for n in (1, 3)),
+                     *(f"station, {n} vehicles: gcs fly [[vehicle]], stand-in vehicles" for n in (1, 3))},
         "jitter": {"idle", "other core loaded"},
         "lockstep": {"transport ceiling", "gcs fly --sim --lockstep (real transports)",
                      "in-process (plant_sim.inprocess, no transports)"},
-        "logging": {"RerunLog.log_tick (caller)", "gcs fly --sim, hover, tracking phase"},
+        "logging": {"RerunLog.log_tick (caller)", "gcs fly --sim, hover, tracking phase",
+                    "gcs fly, 1 stand-in vehicle, tracking phase", "gcs fly, 3 stand-in vehicles, tracking phase"},
     }[name]
-    assert expected <= cases
+    assert expected <= cases, rec["notes"]
+    assert not [n for n in rec["notes"] if "NOT MEASURED" in n]
     if name in ("pipeline", "lockstep"):
         counted = {m["metric"]: m["best"] for m in rec["measurements"]
                    if m["case"].startswith(("station:", "gcs fly --sim --lockstep"))}
         assert counted.get("setpoints matched", 1) > 0 and counted.get("sim time flown", 1) > 0
+    if name in ("pipeline", "logging"):
+        assert any("quick mode: 1 and 3 instead of 1, 10 and 50" in n or "quick mode: 3 instead of 50" in n
+                   for n in rec["notes"])
+        fleet = {(m["case"], m["metric"]): m["best"] for m in rec["measurements"] if "stand-in" in m["case"]}
+        rates = [v for (case, metric), v in fleet.items() if metric == "slowest vehicle's setpoint rate"]
+        assert rates and all(v > 0 for v in rates)  # every stand-in vehicle got setpoints while tracking
+    if name == "pipeline":
+        for n in (1, 3):
+            case = f"station, {n} vehicles: gcs fly [[vehicle]], stand-in vehicles"
+            assert fleet[(case, "vehicles that reached tracking")] == n
+            assert fleet[(case, "setpoints matched per pose")] > 0
+            assert fleet[(case, "CPU share of one core (tracking)")] > 0
+        targets = {t["name"] for t in rec["targets"]}
+        assert "station overhead p99, 3 vehicles (stand-in) (quick mode: the target is for 50)" in targets
+        assert "holds 120 Hz with 3 vehicles (slowest vehicle's setpoint rate)" in targets
 
 
 def test_unknown_benchmark_is_one_sentence_and_nonzero(tmp_path: Path) -> None:

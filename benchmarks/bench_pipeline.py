@@ -507,7 +507,8 @@ def window_latencies(put_ns: Mapping[int, int], answers: Sequence[tuple[int, int
     """Exact pose -> setpoint latencies of one vehicle over a window.
 
     ``put_ns``: pose tick -> put time; ``answers``: (receive time, the pose tick the setpoint was
-    computed from, or None if unknown) in arrival order; times CLOCK_REALTIME ns. Each pose put
+    computed from, or None if unknown) in arrival order; times CLOCK_REALTIME ns. Answers to poses
+    missing from ``put_ns`` (put before the record began) are ignored. Each pose put
     inside ``window_ns`` counts once, answered by the first setpoint computed from it (whenever it
     arrives). Returns the latencies (s), the setpoints arriving in the window that reuse an answered
     pose (ticks without a new pose), those whose pose is unknown, and the poses put in the window.
@@ -518,8 +519,10 @@ def window_latencies(put_ns: Mapping[int, int], answers: Sequence[tuple[int, int
     reused = unknown = 0
     for t, k in answers:
         inside = lo <= t <= hi
-        if k is None or k not in put_ns:
+        if k is None:
             unknown += inside
+            continue
+        if k not in put_ns:  # a pose put before the record started (a warm-up's): not ours to count
             continue
         if k in seen:
             reused += inside

@@ -65,10 +65,11 @@ def test_fleet_toml_is_a_valid_fleet_with_one_port_per_vehicle(tmp_path: Path) -
 def test_window_latencies_count_each_pose_once_from_its_first_setpoint() -> None:
     ms = 1_000_000
     puts = {1: 0, 2: 10 * ms, 3: 20 * ms, 4: 30 * ms}
-    # (arrival, pose tick used): pose 1 is before the window; pose 2 is answered twice (the second a
+    # (arrival, pose tick used): poses 0 and 99 were never put here (a warm-up's: ignored); pose 1
+    # is before the window; pose 2 is answered twice (the second a
     # tick without a new pose); one setpoint names no known pose; pose 3's answer is 12 ms late,
     # after pose 4 was put (exact matching does not shorten it); pose 4 is never answered.
-    answers = [(2 * ms, 1), (12 * ms, 2), (13 * ms, 2), (14 * ms, None), (32 * ms, 3)]
+    answers = [(1 * ms, 0), (2 * ms, 1), (12 * ms, 2), (13 * ms, 2), (14 * ms, None), (32 * ms, 3), (33 * ms, 99)]
     lat, reused, unknown, poses = window_latencies(puts, answers, (5 * ms, 35 * ms))
     assert lat == pytest.approx([0.002, 0.012]) and reused == 1 and unknown == 1 and poses == 3
     lat, reused, unknown, poses = window_latencies(puts, [], (0, 40 * ms))

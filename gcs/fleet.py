@@ -227,6 +227,7 @@ class FleetFlight:
         self._last_progress = -math.inf
         self.plant_config: dict[str, Any] | None = None
         flavours: list[Flavour | None] = [None] * len(self.configs)
+        sim_meta: list[dict[str, Any]] = [{} for _ in self.configs]
         if sim:
             from gcs.sim_child import TRUTH_FILE, plant_config_for_fleet
 
@@ -238,6 +239,9 @@ class FleetFlight:
             for i in range(len(self.configs)):
                 entry = entries[i] if isinstance(entries, list) and i < len(entries) else {}
                 flavours[i] = Flavour(entry.get("autopilot", self.plant_config.get("autopilot", "px4")))
+                # As a single --sim flight records it: which plant this vehicle flew against.
+                sim_meta[i] = {"sim": {k: entry.get(k, self.plant_config.get(k))
+                                       for k in ("autopilot", "airframe", "seed", "lockstep")}}
         self.blueprint, prefixes = self._dashboard()
         self.recording_id = self.record_dir.name
         self.flights: list[Flight] = []
@@ -250,7 +254,8 @@ class FleetFlight:
             try:
                 flight = Flight(cfg, record_dir=self.vehicle_dir(name), expected_flavour=flavours[i],
                                 log=self._vehicle_log(name), progress=self._vehicle_progress(name),
-                                meta={**dict(meta or {}), "fleet": {"vehicles": self.names, "index": i}},
+                                meta={**dict(meta or {}), **sim_meta[i],
+                                      "fleet": {"vehicles": self.names, "index": i}},
                                 allow_command_disturb=allow_command_disturb, command_disturb_endpoint=None,
                                 entity_prefix=prefixes[i], recording_id=self.recording_id if prefixes[i] else None,
                                 blueprint=self.blueprint, claim_owner=claim_owner)

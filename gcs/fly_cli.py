@@ -265,7 +265,6 @@ def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, loc
 
     flight = FleetFlight(fleet, record_dir=record_dir, sim=sim, lockstep=lockstep, sim_overrides=sim_overrides,
                          log=log, progress=progress if show_progress else None,
-                         meta={"sim": {"lockstep": lockstep}} if sim else None,
                          allow_command_disturb=allow_command_disturb)
     if not quiet:
         where = f"one SITL plant{' (lockstep)' if lockstep else ''}" if sim else "their own MAVLink links"

@@ -108,6 +108,8 @@ sim = {{ seed = 5 }}
         assert tracking_error_m(rec, name, in_formation(hover, off)) < 0.05
         metrics = json.loads((rec / name / "metrics.json").read_text())
         assert metrics["vehicle"] == name
+        assert metrics["fleet"] == {"vehicles": ["left", "right"], "index": ["left", "right"].index(name)}
+        assert metrics["sim"]["lockstep"] is True and metrics["sim"]["seed"] == (5 if name == "right" else 0)
         assert fleet["results"][name]["mae"]["xy"] == pytest.approx(metrics["metrics"]["xy"]["mae"])
         # The dashboard: everything under /vehicles/<name>/, one recording id for the whole fleet.
         from rerun.chunk import RrdReader

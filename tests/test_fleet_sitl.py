@@ -263,3 +263,41 @@ def test_ctrl_c_lands_every_vehicle_and_a_second_leaves_them_all_holding(
             # Each was asked to hold in the autopilot's own mode and left in the air, armed.
             assert any("asked the vehicle to hold position in AUTO.LOITER" in e["text"] for e in events(rec / name))
             assert truth["armed"][-1] == 1.0 and truth["z"][-1] > 0.5
+
+
+def test_a_vehicle_losing_its_mocap_mid_flight_lands_by_its_failsafe_while_the_other_completes(
+        tmp_path: Path) -> None:
+    p1, p2, zen = free_udp_port(), free_udp_port(), free_tcp_port()
+    cfg = tmp_path / "fleet.toml"
+    # "cut"'s mocap stops for good at sim time 10 s, during its tracking phase (about 9.2..13.2 s).
+    cfg.write_text(f"""
+[trajectory]
+name = "hover"
+duration_s = 4.0
+[zenoh]
+connect = ["tcp/127.0.0.1:{zen}"]
+[[vehicle]]
+name = "steady"
+offset_enu_m = [-0.6, 0.0, 0.0]
+mavlink = {{ connection = "udpin:127.0.0.1:{p1}" }}
+[[vehicle]]
+name = "cut"
+offset_enu_m = [0.6, 0.0, 0.0]
+mavlink = {{ connection = "udpin:127.0.0.1:{p2}" }}
+sim = {{ sources = [{{ key = "vrpn_mocap/cut/pose", dropouts = [[10.0, 1000.0]] }}] }}
+""")
+    rec = tmp_path / "rec"
+    r = gcs_fly("--config", str(cfg), "--sim", "--lockstep", "--record", str(rec))
+    assert r.returncode != 0
+    fleet = json.loads((rec / "fleet.json").read_text())
+    assert fleet["results"]["steady"]["outcome"] == "completed"
+    assert fleet["results"]["cut"]["outcome"] == "failsafe", fleet["results"]["cut"]
+    assert "1 of 2 vehicles did not complete: cut failsafe (mocap lost for more than 1 s" in r.stderr + r.stdout
+    phases = [e["text"] for e in events(rec / "cut") if e["kind"] == "phase"]
+    assert any(p.startswith("track -> hold") for p in phases) and any("failsafe_land" in p for p in phases), phases
+    for name in ("steady", "cut"):
+        assert_landed_and_disarmed(read_truth(rec / name / "truth.csv"))
+    # The steady vehicle's flight did not notice: no hold, no failsafe, no warning.
+    steady = events(rec / "steady")
+    assert not {e["kind"] for e in steady} & {"error", "abort", "failsafe", "warning"}
+    assert not any("hold" in e["text"] for e in steady if e["kind"] == "phase")

@@ -71,7 +71,7 @@ def test_the_verdict_names_every_vehicle_that_did_not_complete(tmp_path: Path) -
         _result(tmp_path, "completed", "aborted", "completed").raise_if_not_completed()
     assert not isinstance(info.value, FlightInterrupted) and info.value.exit_code == 3
     with pytest.raises(FlightInterrupted) as intr:
-        _result(tmp_path, "interrupted", "failsafe_landed").raise_if_not_completed()
+        _result(tmp_path, "interrupted", "failsafe").raise_if_not_completed()
     assert intr.value.exit_code == 130 and "2 of 2 vehicles" in str(intr.value)
 
 

@@ -378,6 +378,8 @@ class FleetFlight:
             if child is not None:
                 gate.wait_all()
                 try:
+                    if not any(t.is_alive() for t in threads):
+                        raise FlightAborted("no vehicle's flight got as far as starting the plant")
                     child.start()
                     for f in self.flights:
                         f.plant_alive = lambda: bool(child.alive)

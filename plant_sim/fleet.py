@@ -35,6 +35,10 @@ _JOIN_POLL_S = 0.1
 _STOP_JOIN_S = 30.0
 
 
+class FleetOpenError(UserFacingError, RuntimeError):
+    """One vehicle's plant could not be opened (MAVLink link, truth log, ...); nothing was left open."""
+
+
 class FleetVehicleFailed(UserFacingError, RuntimeError):
     """One vehicle's plant loop raised; the fleet stopped every vehicle. ``vehicle`` names it."""
 
@@ -83,13 +87,21 @@ class Fleet:
     # --- lifecycle ----------------------------------------------------------------------
 
     def open(self) -> None:
-        """Open the shared Zenoh session and every vehicle's plant on it (all or none)."""
+        """Open the shared Zenoh session and every vehicle's plant on it (all or none).
+
+        A vehicle that cannot open is :class:`FleetOpenError` naming it (the others are closed).
+        """
         cfg = self.cfg
         try:
             self._session = open_session(as_options(connect=cfg.zenoh_connect, listen=cfg.zenoh_listen,
                                                     extra=cfg.zenoh_extra))
-            for plant in self.plants.values():
-                plant.open(self._session)
+            for name, plant in self.plants.items():
+                try:
+                    plant.open(self._session)
+                except (UserFacingError, OSError) as exc:
+                    detail = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+                    where = f" ({exc.filename})" if isinstance(exc, OSError) and exc.filename else ""
+                    raise FleetOpenError(f"plant: vehicle {name} cannot open: {detail}{where}") from exc
         except BaseException:
             self.close()
             raise

@@ -28,7 +28,7 @@ from gcs import simproto
 from gcs.sim_child import SimChild
 from gcs.zenoh_conf import as_options, open_session
 from plant_sim.config import FleetConfig, fleet_to_toml, make_fleet_config
-from plant_sim.fleet import Fleet, FleetVehicleFailed
+from plant_sim.fleet import Fleet, FleetOpenError, FleetVehicleFailed
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
 from tests.plant_driver import LockstepDriver, Setpoint, mavlink, px4_offboard_takeoff, read_truth
 
@@ -275,6 +275,19 @@ def test_a_vehicle_that_raises_stops_the_fleet_in_process() -> None:
     # The healthy vehicles ran and were stopped (not left running); the failed one has no stats.
     assert set(fleet.stats.vehicles) == {"drone1", "drone3"}
     assert all(st.steps > 0 for st in fleet.stats.vehicles.values())
+
+
+def test_a_vehicle_that_cannot_open_is_named_and_nothing_stays_open(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    data = _fleet_data(3, ep, [free_udp_port() for _ in range(3)], None)
+    (tmp_path / "a_file").write_text("", encoding="utf-8")
+    data["vehicle"][1]["truth_log"] = str(tmp_path / "a_file" / "truth.csv")  # under a file: cannot be made
+    fleet = Fleet(make_fleet_config(data))
+    with pytest.raises(FleetOpenError, match=r"^plant: vehicle drone2 cannot open: .*a_file"):
+        fleet.open()
+    assert fleet._session is None and all(p.endpoint._conn is None for p in fleet.plants.values())
+    wait_for(lambda: _port_free(port), 10, "the shared session's listen port released")
 
 
 def _start(args: list[str]) -> subprocess.Popen[str]:

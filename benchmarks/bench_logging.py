@@ -27,7 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.bench_pipeline import FleetRun, fleet_sizes, fleet_station_run
+from benchmarks.bench_pipeline import (
+    FLEET_TRACK_S,
+    QUICK_FLEET_TRACK_S,
+    FleetRun,
+    fleet_sizes,
+    fleet_station_run,
+    measurable_sizes,
+)
 from benchmarks.common import BenchContext, BenchError, BenchResult, free_port, percentile, proc_cpu_s
 
 NAME = "logging"
@@ -154,8 +161,11 @@ def run(ctx: BenchContext) -> BenchResult:
 
 def fleet_cpu(ctx: BenchContext, res: BenchResult) -> None:
     """CPU share of one ``gcs fly`` process flying the stand-in fleets (the smallest and the largest size)."""
-    sizes = sorted({min(fleet_sizes(ctx.quick)), max(fleet_sizes(ctx.quick))})
-    track_s = 2.0 if ctx.quick else 10.0
+    asked = fleet_sizes(ctx.quick)
+    sizes, refused = measurable_sizes(sorted({min(asked), max(asked)}))
+    for n, why in refused.items():
+        res.notes.append(f"CPU share with {n} stand-in vehicles: NOT MEASURED: {why}")
+    track_s = QUICK_FLEET_TRACK_S if ctx.quick else FLEET_TRACK_S
     for n in sizes:
         try:
             runs: list[FleetRun] = [fleet_station_run(ctx, n, track_s, f"cpu-{n}-{rep}") for rep in range(ctx.repeats)]
@@ -166,8 +176,10 @@ def fleet_cpu(ctx: BenchContext, res: BenchResult) -> None:
         share = res.add(case, "CPU share of one core", "%", [100 * r.cpu_share for r in runs])
         res.add(case, "CPU per vehicle per tick", "µs", [1e6 * r.cpu_share / (n * RATE_HZ) for r in runs])
         res.add(case, "slowest vehicle's setpoint rate", "Hz", [r.min_rate_hz for r in runs], better="higher")
-        res.notes.append(f"{n} stand-in vehicles: {share.best:.0f} % of one core over {runs[0].window_s:.1f} s of "
-                         "joint tracking (over 100 %: more than one core, the station's threads and Zenoh's)")
+        windows = "; ".join(f"{r.window_s:.1f} s of {r.window}" for r in runs)
+        res.notes.append(f"{n} stand-in vehicles: {share.best:.0f} % of one core (over 100 %: more than one core, "
+                         f"the station's threads and Zenoh's); windows: {windows}; vehicles completed "
+                         f"{', '.join(str(r.completed) for r in runs)} of {n}")
     res.notes.append(f"stand-in fleets of {' and '.join(str(n) for n in sizes)} vehicles"
                      + (" (quick mode: 3 instead of 50)" if ctx.quick else "")
                      + f", a hover tracked {track_s:g} s; vehicles and poses served by this measuring process, "

@@ -555,6 +555,10 @@ class FleetRun:
     cpu_share: float = math.nan
     completed: int = 0
     tracked: int = 0
+    holds: int = 0
+    window: str = "all"
+    #: The longest gap between two pose slots put inside the window, ms (the measurer's own health).
+    max_put_gap_ms: float = math.nan
 
     @property
     def matched_per_pose(self) -> float:
@@ -581,8 +585,10 @@ def _summarise(fleet: StandInFleet, window_ns: tuple[int, int], n: int,
         in_window = sum(1 for t, _ in answers if lo <= t <= hi)
         setpoints += in_window
         rates.append(in_window / window_s)
+    puts = sorted(t for t in fleet.vehicles[0].put_ns.values() if lo <= t <= hi)
+    gap_ms = max((b - a for a, b in zip(puts, puts[1:], strict=False)), default=0) * 1e-6
     return FleetRun(n, lat, setpoints, skipped, unknown, poses, window_s, min(rates), sum(rates) / len(rates),
-                    fleet.late_ticks, fleet.kernel_stamps)
+                    fleet.late_ticks, fleet.kernel_stamps, max_put_gap_ms=gap_ms)
 
 
 def fleet_floor_run(ctx: BenchContext, n: int, floor_s: float, tag: str) -> FleetRun:
@@ -643,6 +649,7 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
     entered: dict[str, int] = {}
     left: dict[str, int] = {}
     cpu: list[tuple[int, float]] = []  # (CLOCK_REALTIME ns, the station's CPU time s), every 0.1 s
+    holds = [0]
     err_path = ctx.work_dir / f"fleet-{tag}.stderr"
     with StandInFleet(vehicles, endpoint) as fleet, err_path.open("w", encoding="utf-8") as err_file, \
             (ctx.work_dir / f"fleet-{tag}.stdout").open("w", encoding="utf-8") as out_file:
@@ -659,7 +666,10 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
                 if m["new"] == "track":
                     entered.setdefault(m["name"], time.time_ns())
                 elif m["old"] == "track":
-                    left.setdefault(m["name"], time.time_ns())
+                    # The last exit counts: a vehicle that drops to hold (mocap late) and resumes is
+                    # still flown, and those ticks belong in the figures.
+                    left[m["name"]] = time.time_ns()
+                    holds[0] += m["new"] == "hold"
 
         def sample_cpu() -> None:
             c = _cpu_or_nan(proc.pid)
@@ -679,15 +689,26 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
             reader.join(5.0)
             if proc.stderr is not None:
                 proc.stderr.close()
-    # The window: every vehicle that reached the tracking phase is in it (one that failed before,
-    # e.g. by a failsafe, still counts in the figures: its poses go unanswered once it is down).
+    # The window: from the last vehicle's first entry into tracking to the first vehicle's last exit
+    # from it; a vehicle that failed before (a failsafe) still counts in the figures: its poses go
+    # unanswered once it is down.
     t0 = max(entered.values(), default=0)
     t1 = min((left.get(name, time.time_ns()) for name in entered), default=0)
+    window = "joint tracking"
+    if not entered or t1 - t0 < 200_000_000:
+        # No joint tracking (vehicles failed, or reached tracking too far apart): the span in which
+        # the station commanded every vehicle, from this side's record, so that a station which
+        # cannot fly the fleet still shows what it did.
+        firsts = [min(t for t, _ in v.setpoints) for v in vehicles if v.setpoints]
+        lasts = [max(t for t, _ in v.setpoints) for v in vehicles if v.setpoints]
+        t0, t1 = (max(firsts), min(lasts)) if len(firsts) == n else (0, 0)
+        window = "every vehicle commanded (no joint tracking)"
     inside_cpu = [(t, c) for t, c in cpu if t0 <= t <= t1]
-    if not entered or t1 <= t0 or len(inside_cpu) < 2:
+    if t1 <= t0 or len(inside_cpu) < 2:
         tail = " | ".join(err_path.read_text(encoding="utf-8", errors="replace").strip().splitlines()[-6:])
         raise BenchError(f"gcs fly with {n} vehicles (exit {proc.returncode}): {len(entered)} of {n} vehicles "
-                         f"reached the tracking phase, never all at once; its stderr ends: {tail}")
+                         f"reached the tracking phase, never all at once, and the station never commanded all "
+                         f"at once; its stderr ends: {tail}")
     (c_t0, c0), (c_t1, c1) = inside_cpu[0], inside_cpu[-1]
     # Which pose each setpoint was computed from: the station's own record of the tick that sent it
     # (samples.parquet: clock_s, whose int(ms) is the setpoint's time_boot_ms, and the pose's stamp).
@@ -695,6 +716,8 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
     run = _summarise(fleet, (t0, t1), n, lambda v, ms: used[v.name].get(ms))
     run.cpu_share = (c1 - c0) / ((c_t1 - c_t0) * 1e-9)
     run.tracked = len(entered)
+    run.holds = holds[0]
+    run.window = window
     fleet_json = _read_json(record / "fleet.json")
     results = fleet_json.get("results") or {}
     run.completed = sum(1 for r in results.values() if isinstance(r, dict) and r.get("outcome") == "completed")
@@ -791,17 +814,46 @@ def fleet_sizes(quick: bool) -> tuple[int, ...]:
     return (1, 3) if quick else (1, 10, 50)
 
 
+def measurable_sizes(sizes: Sequence[int]) -> tuple[list[int], dict[int, str]]:
+    """The sizes one ``gcs fly`` accepts, plus its own maximum in place of any it refuses, and why
+    each refused size was refused (``gcs.config.MAX_FLEET``)."""
+    from gcs.config import MAX_FLEET
+
+    out: list[int] = []
+    refused: dict[int, str] = {}
+    for n in sizes:
+        m = n
+        if n > MAX_FLEET:
+            refused[n] = (f"gcs.config takes at most {MAX_FLEET} vehicles per ground station (MAX_FLEET): "
+                          f"{MAX_FLEET} measured instead")
+            m = MAX_FLEET
+        if m not in out:
+            out.append(m)
+    return out, refused
+
+
+#: Tracking time of the stand-in fleets, s: long enough that every vehicle tracks together for a
+#: while although a fleet's vehicles reach tracking some seconds apart.
+FLEET_TRACK_S = 20.0
+QUICK_FLEET_TRACK_S = 2.0
+
+
 #: A fleet "holds 120 Hz" when its slowest vehicle's setpoint rate is at least this share of it.
 HOLD_RATE_SHARE = 0.95
 
 
 def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
     """The stand-in runs for every fleet size: floor, station, overhead, rate, targets."""
-    sizes = fleet_sizes(ctx.quick)
-    track_s = 2.0 if ctx.quick else 10.0
+    asked = fleet_sizes(ctx.quick)
+    sizes, refused = measurable_sizes(asked)
+    track_s = QUICK_FLEET_TRACK_S if ctx.quick else FLEET_TRACK_S
     floor_s = 2.0 if ctx.quick else 10.0
     qs = (("p50", 50.0), ("p99", 99.0), ("max", 100.0))
     biggest = max(sizes)
+    for n, why in refused.items():
+        res.notes.append(f"{n} vehicles (stand-in): NOT MEASURED: {why}")
+        res.targets.append(Target(f"station overhead p99, {n} vehicles (stand-in)", math.nan, 3.0, "ms",
+                                  note=f"not measured: {why}"))
     for n in sizes:
         floors: list[FleetRun] = []
         stations: list[FleetRun] = []
@@ -811,9 +863,9 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
                 stations.append(fleet_station_run(ctx, n, track_s, f"{n}-{rep}"))
         except BenchError as exc:
             res.notes.append(f"{n} vehicles (stand-in): NOT MEASURED: {exc}")
-            if n == biggest:
-                res.targets.append(Target(f"station overhead p99, {n} vehicles (stand-in)", math.nan, 3.0, "ms",
-                                          note=f"could not run: {exc}"))
+            if n == biggest or n == 1:
+                res.targets.append(Target(f"station overhead p99, {n} vehicle{'s' if n > 1 else ''} (stand-in)",
+                                          math.nan, 0.5 if n == 1 else 3.0, "ms", note=f"could not run: {exc}"))
             continue
         fcase = f"floor, {n} vehicles: Zenoh -> echo process -> UDP"
         scase = f"station, {n} vehicles: gcs fly [[vehicle]], stand-in vehicles"
@@ -825,7 +877,7 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
         res.add(scase, "setpoints matched per pose", "ratio", [s.matched_per_pose for s in stations],
                 better="higher")
         res.add(scase, "setpoints without a new pose", "count", [s.skipped for s in stations])
-        res.add(scase, "setpoints whose pose is unknown", "count", [s.unknown for s in stations])
+        res.add(scase, "setpoints from no known pose (none fresh in the station)", "count", [s.unknown for s in stations])
         res.add(scase, "slowest vehicle's setpoint rate", "Hz", [s.min_rate_hz for s in stations], better="higher")
         res.add(scase, "mean setpoint rate per vehicle", "Hz", [s.mean_rate_hz for s in stations], better="higher")
         res.add(scase, "loop overruns (all vehicles, whole flight)", "count", [s.overruns for s in stations])
@@ -836,6 +888,9 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
         # The measurer's own health: pose slots it fell a whole period behind on (skipped, not burst).
         res.add(fcase, "pose slots skipped by the measurer", "count", [f.late_ticks for f in floors])
         res.add(scase, "pose slots skipped by the measurer", "count", [s.late_ticks for s in stations])
+        res.add(fcase, "longest gap between poses put (measurer)", "ms", [f.max_put_gap_ms for f in floors])
+        res.add(scase, "longest gap between poses put (measurer)", "ms", [s.max_put_gap_ms for s in stations])
+        res.add(scase, "track -> hold episodes (mocap late in the station)", "count", [s.holds for s in stations])
         for label, q in qs:
             res.add(f"station overhead, {n} vehicles (station - floor)", label, "ms",
                     [(percentile(s.latency_s, q) - percentile(f.latency_s, q)) * 1e3
@@ -844,7 +899,9 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
         fl99 = res.find(fcase, "p99").best
         limit = 0.5 if n == 1 else 3.0 if n == biggest else None
         if limit is not None:
-            what = " (quick mode: the target is for 50)" if n == biggest and n != 50 else ""
+            what = ""
+            if n == biggest and n != 50:
+                what = " (quick mode: the target is for 50)" if ctx.quick else " (the target is for 50)"
             res.targets.append(Target(f"station overhead p99, {n} vehicle{'s' if n > 1 else ''} (stand-in){what}",
                                       st99 - fl99, limit, "ms",
                                       note="best station p99 minus best floor p99 over the repeats"))
@@ -854,10 +911,11 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
                                   note=f"at least {100 * HOLD_RATE_SHARE:.0f} % of {RATE_HZ:g} Hz while all track"))
         stamps = "kernel receive stamps (SO_TIMESTAMPNS)" if all(s.kernel_stamps for s in stations) \
             else "stamps on reading (no kernel stamps here)"
+        windows = "; ".join(f"{s.window_s:.1f} s of {s.window}" for s in stations)
         res.notes.append(
             f"{n} vehicles (stand-in): p99 {st99:.2f} ms vs floor {fl99:.2f} ms (+{st99 - fl99:.2f} ms); "
-            f"slowest vehicle {slowest:.1f} Hz; {stations[0].setpoints} setpoints over {stations[0].window_s:.1f} s "
-            f"of joint tracking in the first repeat; {stamps}")
+            f"slowest vehicle {slowest:.1f} Hz; windows: {windows}; "
+            f"vehicles completed {', '.join(str(s.completed) for s in stations)} of {n}; {stamps}")
     res.notes.append(
         f"stand-in fleets of {', '.join(str(n) for n in sizes)} vehicles"
         + (" (quick mode: 1 and 3 instead of 1, 10 and 50)" if ctx.quick else "")

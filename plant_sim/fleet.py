@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -142,8 +143,6 @@ class Fleet:
         The calling thread only watches (so it keeps handling signals). Raises
         :class:`FleetVehicleFailed` when a vehicle's loop raised, after stopping the others.
         """
-        import time
-
         stop = stop if stop is not None else threading.Event()
         inner = threading.Event()  # the plants' stop: set on ``stop`` or on a failure
         errors: dict[str, BaseException] = {}

@@ -48,8 +48,9 @@ viewer that cannot be reached (``connect`` probes the port first, 0.5 s) leaves
 the file sink working; the problem is in ``errors``.
 
 ``close`` flushes (waiting at most ``timeout_s`` for a slow viewer), then
-rewrites flight.rrd with its chunks merged (about 4x smaller; through a
-temporary file, so the streamed file survives if that fails), blueprint included.
+rewrites flight.rrd with its chunks merged (about 4x smaller; ``rerun rrd optimize`` in a child
+process, so the recording's passage through memory does not stay in the station's heap; through a
+temporary file, so the streamed file survives if that fails), blueprint and footer included.
 
 Cost, measured on the 2-core CI machine at 120 Hz: in a lockstep circle flight (``gcs fly`` writes
 the figures to metrics.json, ``rerun``) ~20 us per tick in the loop and ~0.09 ms per tick amortised
@@ -92,6 +93,8 @@ DEFAULT_PORT = 9876
 MAX_FAILURES = 5
 #: ``serve``: history the gRPC server keeps for late-joining viewers (oldest dropped beyond it).
 SERVER_MEMORY_LIMIT = "128MiB"
+#: The compaction child's deadline, s, plus 1 s per MB of the streamed file.
+COMPACT_TIMEOUT_S = 60.0
 #: Items each queue may hold before new ones are dropped (about 80 s of ticks at 120 Hz).
 MAX_QUEUED = 10_000
 #: Event kinds shown as warnings / errors in the viewer's event log.
@@ -489,32 +492,52 @@ class RerunLog:
                 self._compact(recording_id)
 
     def _compact(self, recording_id: str) -> None:
-        """Merge the many small per-batch chunks (about 4x smaller file, faster to open).
+        """Merge the many small per-batch chunks (about 4x smaller file, faster to open) and give the file
+        its RRD footer.
 
-        Written to a temporary file (the blueprint first, then the merged recording) and moved over
-        flight.rrd, so the streamed file stays intact if this fails.
+        Done by ``rerun rrd optimize`` in a child process (the rerun-sdk's binary): the whole recording
+        passes through memory, ~100 MiB after ten minutes of flight, which would otherwise stay in the
+        station's own heap after the flight. Without the binary, in this process. Written to a temporary
+        file and moved over flight.rrd, so the streamed file stays intact if this fails.
         """
         tmp = self.path.with_name(f".{self.path.name}.compact")
         try:
-            import rerun as rr
-            from rerun.chunk import OptimizationProfile
-
-            store = read_rrd(self.path).stream().collect(optimize=OptimizationProfile.LIVE)
-            # send_properties=False: the merged store already holds the flight's own properties.
-            out = rr.RecordingStream(self.application_id, recording_id=recording_id, send_properties=False)
-            try:
-                out.set_sinks(rr.FileSink(str(tmp)))
-                if self._blueprint is not None:
-                    out.send_blueprint(self._blueprint)
-                out.send_chunks(store)
-                out.flush(timeout_sec=10.0)
-            finally:
-                out.disconnect()
+            exe = viewer_executable()
+            if exe is not None:
+                self._compact_in_child(exe, tmp)
+            else:
+                self._compact_here(recording_id, tmp)
             os.replace(tmp, self.path)
         except Exception as exc:
             self._error(f"compacting {self.path} failed (the streamed file is kept): {exc}")
             with contextlib.suppress(OSError):
                 tmp.unlink()
+
+    def _compact_in_child(self, exe: str, tmp: Path) -> None:
+        # A deadline that grows with the file (about 1 s per MB streamed on a busy 2-core machine).
+        timeout_s = COMPACT_TIMEOUT_S + self.path.stat().st_size / 1e6
+        proc = subprocess.run([exe, "rrd", "optimize", "--profile", "live", str(self.path), "-o", str(tmp)],
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              timeout=timeout_s, check=False)
+        if proc.returncode != 0 or not tmp.is_file():
+            last = (proc.stderr or b"").decode("utf-8", "replace").strip().splitlines()[-1:]
+            raise RuntimeError(f"rerun rrd optimize exited with {proc.returncode}: {' '.join(last)}")
+
+    def _compact_here(self, recording_id: str, tmp: Path) -> None:
+        import rerun as rr
+        from rerun.chunk import OptimizationProfile
+
+        store = read_rrd(self.path).stream().collect(optimize=OptimizationProfile.LIVE)
+        # send_properties=False: the merged store already holds the flight's own properties.
+        out = rr.RecordingStream(self.application_id, recording_id=recording_id, send_properties=False)
+        try:
+            out.set_sinks(rr.FileSink(str(tmp)))
+            if self._blueprint is not None:
+                out.send_blueprint(self._blueprint)
+            out.send_chunks(store)
+            out.flush(timeout_sec=10.0)
+        finally:
+            out.disconnect()
 
     def __enter__(self) -> RerunLog:
         self.open()

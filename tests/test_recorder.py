@@ -447,28 +447,43 @@ def test_flight_rrd_streams_without_a_footer_and_closes_with_one(tmp_path: Path)
     assert entity_rows(path)["/channels/z/ref"] == 60
 
 
-def test_the_streaming_file_sink_keeps_no_memory_per_chunk(tmp_path: Path) -> None:
-    """20 000 chunks (a 17-minute flight's worth of one entity, or a minute and a half of all of them)
-    through the flight's file sink: RSS does not grow with them (with Rerun's footer it grew 6.4 MiB here)."""
+_CHUNKS_CHILD = textwrap.dedent("""
+    import os, sys
     import rerun as rr
-
     from gcs.rerun_log import streaming_file_sink
     from tests.test_fault_tools import rss_kib
 
     rec = rr.RecordingStream("hodfc-gcs-test", recording_id="chunks")
-    rec.set_sinks(streaming_file_sink(tmp_path / "chunks.rrd"))
-    try:
-        def send(k0: int, n: int) -> None:
-            for k in range(k0, k0 + n):
-                rec.send_columns("/c", indexes=[rr.TimeColumn("flight_time", duration=[k * DT])],
-                                 columns=rr.Scalars.columns(scalars=[float(k)]))
-            rec.flush(timeout_sec=30.0)
+    sink = streaming_file_sink(sys.argv[1]) if sys.argv[2] == "flight" else rr.FileSink(sys.argv[1])
+    rec.set_sinks(sink)
 
-        send(0, 5000)  # warm-up: allocator pools, the encoder's buffers
-        before = rss_kib(os.getpid())
-        send(5000, 20000)
-        growth_mib = (rss_kib(os.getpid()) - before) / 1024.0
-    finally:
-        rec.disconnect()
-    print(f"\nRSS growth over 20 000 chunks: {growth_mib:.1f} MiB")
-    assert growth_mib < 3.0
+    def send(k0, n):
+        for k in range(k0, k0 + n):
+            rec.send_columns("/c", indexes=[rr.TimeColumn("flight_time", duration=[k / 120.0])],
+                             columns=rr.Scalars.columns(scalars=[float(k)]))
+            if k % 200 == 0:  # as a flight does (a batch at a time): no backlog, only what is kept
+                rec.flush(timeout_sec=60.0)
+        rec.flush(timeout_sec=60.0)
+
+    send(0, 5000)  # warm-up: allocator pools, the encoder's buffers
+    before = rss_kib(os.getpid())
+    send(5000, 40000)
+    print((rss_kib(os.getpid()) - before) / 1024.0)
+    rec.disconnect()
+""")
+
+
+def test_the_streaming_file_sink_keeps_no_memory_per_chunk(tmp_path: Path) -> None:
+    """40 000 chunks (three minutes of a flight's ~20 chunks per 0.1 s batch) through the flight's file
+    sink, in a fresh process: its RSS does not grow with them. The control, Rerun's default sink with a
+    footer, grows by the manifest it keeps (~13 MiB here), so the measurement can tell."""
+    growth: dict[str, float] = {}
+    for kind in ("flight", "footer"):
+        proc = subprocess.run([sys.executable, "-c", _CHUNKS_CHILD, str(tmp_path / f"{kind}.rrd"), kind],
+                              capture_output=True, text=True, timeout=240, cwd=Path(__file__).parents[1])
+        assert proc.returncode == 0, proc.stderr
+        growth[kind] = float(proc.stdout.split()[-1])
+    print(f"\nRSS growth over 40 000 chunks: {growth['flight']:.1f} MiB without a footer, "
+          f"{growth['footer']:.1f} MiB with one")
+    assert growth["flight"] < 3.0
+    assert growth["footer"] > 6.0

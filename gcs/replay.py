@@ -14,6 +14,12 @@ web viewer on 127.0.0.1 only and prints the URL to open in a browser; ``--print-
 would be launched (after writing the blueprint and overlay files) and exits, for scripts and tests.
 Generated files go to ``RUN_A/replay/`` (``--out`` to choose; a temporary folder when that is not
 writable).
+
+``gcs replay FLEET`` (a fleet recording's folder: fleet.json and one recording per vehicle) opens every
+vehicle's flight.rrd together as ONE recording on :func:`gcs.dashboard.fleet_blueprint`: the vehicles'
+files already share a recording id with their entities under ``/vehicles/<name>/`` and are opened as
+they are; files that do not (recorded one vehicle per recording) are first merged into
+``FLEET/replay/fleet.rrd`` with each vehicle's entities moved under ``/vehicles/<name>/``.
 """
 
 from __future__ import annotations
@@ -188,6 +194,107 @@ def _sources(rrd: Path) -> list[str]:
         return []
 
 
+def _entity_paths(rrd: Path) -> list[str]:
+    reader = read_rrd(rrd)
+    try:
+        return [str(p) for p in reader.store().schema().entity_paths()]
+    except RuntimeError:  # no footer (a killed flight): read the chunks instead
+        return sorted({str(c.entity_path) for c in reader.stream()})
+
+
+def _is_fleet_laid_out(runs: Sequence[ReplayRun], names: Sequence[str]) -> bool:
+    """Whether the vehicles' files already form one recording: one recording id, each vehicle's entities
+    under ``/vehicles/<name>/`` (what a fleet flight's RerunLogs write)."""
+    ids = set()
+    for run, name in zip(runs, names, strict=True):
+        ids |= {(e.application_id, e.recording_id) for e in read_rrd(run.rrd).recordings()}
+        root = dashboard.vehicle_root(name)
+        own = [p for p in _entity_paths(run.rrd) if not p.startswith("/__properties")]
+        if not own or not all(p == root or p.startswith(root + "/") for p in own):
+            return False
+    return len(ids) == 1
+
+
+def write_fleet_recording(runs: Sequence[ReplayRun], names: Sequence[str], out: Path, *, recording_id: str,
+                          blueprint: Any) -> Path:
+    """One recording of a fleet whose vehicles were recorded separately: each vehicle's chunks moved under
+    ``/vehicles/<name>/`` (already-prefixed chunks kept where they are)."""
+    import rerun as rr
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+    try:
+        rec.set_sinks(rr.FileSink(str(tmp)))
+        rec.send_blueprint(blueprint)
+        rec.send_recording_name(f"fleet {recording_id}: {', '.join(names)}")
+        for run, name in zip(runs, names, strict=True):
+            root = dashboard.vehicle_root(name)
+            chunks = []
+            for chunk in read_rrd(run.rrd).stream():
+                e = "/" + str(chunk.entity_path).strip("/")
+                if e.startswith("/__properties"):
+                    continue
+                chunks.append(chunk if e == root or e.startswith(root + "/") else chunk.with_entity_path(root + e))
+            rec.send_chunks(chunks)
+        rec.flush(timeout_sec=30.0)
+    except Exception as exc:
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise ReplayError(f"cannot write the fleet recording {out}: {exc}") from None
+    rec.disconnect()
+    os.replace(tmp, out)
+    return out
+
+
+def plan_fleet_replay(path: Path, *, serve: bool = False, out: Path | None = None, web_port: int | None = None,
+                      grpc_port: int | None = None) -> ReplayPlan:
+    """The viewer command for a fleet recording's folder (see the module docstring). Vehicles without a
+    flight.rrd (a vehicle whose flight never started) are left out; none at all is a :class:`ReplayError`."""
+    from gcs.report import ReportError, fleet_members
+
+    try:
+        members = fleet_members(path)
+    except ReportError as exc:
+        raise ReplayError(str(exc)) from None
+    if members is None:
+        raise ReplayError(f"{path} is not a fleet recording")
+    runs: list[ReplayRun] = []
+    names: list[str] = []
+    for m in members:
+        if (m.path / RRD_FILE).is_file():
+            runs.append(load_replay_run(m.path))
+            names.append(m.name)
+    if not runs:
+        raise ReplayError(f"{path} is a fleet recording but none of its vehicles has a {RRD_FILE}")
+    exe = viewer_executable()
+    folder = _writable_dir(out if out is not None else Path(path) / "replay")
+    blueprint = dashboard.fleet_blueprint(names)
+    rbl = folder / BLUEPRINT_FILE
+    try:
+        blueprint.save(APPLICATION_ID, str(rbl))
+    except Exception as exc:
+        raise ReplayError(f"cannot write the blueprint {rbl}: {exc}") from None
+    if _is_fleet_laid_out(runs, names):
+        files = [r.rrd for r in runs]
+    else:
+        files = [write_fleet_recording(runs, names, folder / "fleet.rrd", recording_id=Path(path).resolve().name,
+                                       blueprint=blueprint)]
+    files.append(rbl)
+    return _viewer_plan(exe, files, serve=serve, web_port=web_port, grpc_port=grpc_port)
+
+
+def _viewer_plan(exe: str, files: list[Path], *, serve: bool, web_port: int | None,
+                 grpc_port: int | None) -> ReplayPlan:
+    if not serve:
+        return ReplayPlan([exe, *map(str, files)], files)
+    wp = web_port if web_port else _free_port()
+    gp = grpc_port if grpc_port else _free_port()
+    cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(wp), "--port", str(gp),
+           *map(str, files)]
+    return ReplayPlan(cmd, files, web_viewer_url(wp, gp))
+
+
 def _writable_dir(preferred: Path) -> Path:
     try:
         preferred.mkdir(parents=True, exist_ok=True)
@@ -216,7 +323,17 @@ class ReplayPlan:
 
 def plan_replay(paths: Sequence[Path], *, serve: bool = False, separate: bool = False, out: Path | None = None,
                 web_port: int | None = None, grpc_port: int | None = None) -> ReplayPlan:
-    """Check the runs, write the blueprint (and the overlay), and build the viewer command."""
+    """Check the runs, write the blueprint (and the overlay), and build the viewer command. One fleet
+    recording's folder: :func:`plan_fleet_replay`."""
+    if len(paths) == 1 and Path(paths[0]).is_dir() and not (Path(paths[0]) / RRD_FILE).exists():
+        from gcs.report import fleet_members
+
+        try:
+            is_fleet = fleet_members(Path(paths[0])) is not None
+        except Exception:  # an unreadable fleet.json: plan_fleet_replay says so
+            is_fleet = True
+        if is_fleet:
+            return plan_fleet_replay(Path(paths[0]), serve=serve, out=out, web_port=web_port, grpc_port=grpc_port)
     if not 1 <= len(paths) <= 2:
         raise ReplayError(f"give one or two flight folders, not {len(paths)}")
     runs = [load_replay_run(p) for p in paths]
@@ -239,18 +356,13 @@ def plan_replay(paths: Sequence[Path], *, serve: bool = False, separate: bool = 
     else:
         files = [r.rrd for r in runs]
     files.append(rbl)
-    if not serve:
-        return ReplayPlan([exe, *map(str, files)], files)
-    wp = web_port if web_port else _free_port()
-    gp = grpc_port if grpc_port else _free_port()
-    cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(wp), "--port", str(gp),
-           *map(str, files)]
-    return ReplayPlan(cmd, files, web_viewer_url(wp, gp))
+    return _viewer_plan(exe, files, serve=serve, web_port=web_port, grpc_port=grpc_port)
 
 
 @app.command()
 def replay(
-    runs: Annotated[list[Path], typer.Argument(help="One flight folder, or two to overlay (e.g. HODFC vs PID).")],
+    runs: Annotated[list[Path], typer.Argument(help="One flight folder, or two to overlay (e.g. HODFC vs PID), "
+                                                    "or one fleet folder (all its vehicles together).")],
     serve: Annotated[bool, typer.Option("--serve", help="Host the web viewer on 127.0.0.1 and print its URL "
                                                         "instead of opening the native viewer.")] = False,
     separate: Annotated[bool, typer.Option("--separate", help="With two runs: open them as two recordings "

@@ -4,12 +4,18 @@ Metrics are recomputed from ``samples.parquet`` (never copied from metrics.json)
 so a report is also a check of the recording. With several runs the first is the
 baseline and each other run gets the improvement ratio ``run / baseline`` per
 metric, the paper's "PID / HODFC" when the baseline is the HODFC flight.
+
+A fleet recording (``gcs fly --vehicles N`` or a ``[[vehicle]]`` config: ``fleet.json`` plus one
+ordinary recording per vehicle in ``<fleet>/<vehicle>/``) is reported vehicle by vehicle, then in
+one fleet table (outcome, xy / z / yaw MAE per vehicle). The vehicles are those fleet.json lists, or,
+without it, the sub-folders holding a recording (:func:`fleet_members`).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,27 +53,39 @@ class Run:
         return float(self.meta.get("rate_hz", 120.0))
 
 
+#: The samples columns a report needs (INTERFACES.md).
+REQUIRED_COLUMNS: tuple[str, ...] = ("t", "x", "y", "z", "yaw", "x_ref", "y_ref", "z_ref", "yaw_ref",
+                                     "u_x", "u_y", "u_z", "u_yaw", "phase")
+FLEET_FILE = "fleet.json"
+
+
 def load_run(path: Path) -> Run:
     """Read a flight folder (samples.parquet required, metrics.json optional: a killed flight has none)."""
     import pyarrow.parquet as pq
 
     if not path.is_dir():
-        raise ReportError(f"{path} is not a flight folder")
+        raise ReportError(f"{path} is not a folder: give a flight's (or a fleet's) recording folder")
     samples = path / "samples.parquet"
     if not samples.exists():
-        raise ReportError(f"{path} has no samples.parquet: not a flight recording")
+        raise ReportError(f"{path} has no samples.parquet: not a flight recording (nor a fleet recording: "
+                          f"no {FLEET_FILE} and no vehicle folders with recordings)")
     try:
         table = pq.read_table(samples)
     except Exception as exc:  # pyarrow raises several types for damaged files
-        raise ReportError(f"{samples} cannot be read: {exc}") from exc
+        raise ReportError(f"{samples} cannot be read: {exc}") from None
+    missing = [c for c in REQUIRED_COLUMNS if c not in table.column_names]
+    if missing:
+        raise ReportError(f"{samples} lacks the column(s) {', '.join(missing)}: not a gcs flight's samples")
     columns = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
     meta: dict[str, Any] = {}
     mpath = path / "metrics.json"
     if mpath.exists():
         try:
             meta = json.loads(mpath.read_text())
-        except json.JSONDecodeError as exc:
-            raise ReportError(f"{mpath} is not valid JSON: {exc}") from exc
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ReportError(f"{mpath} is not valid JSON: {exc}") from None
+        if not isinstance(meta, dict):
+            raise ReportError(f"{mpath} does not hold a JSON object: not a gcs flight's metrics")
     else:
         meta = {"controller": "?", "trajectory": "?", "incomplete": True}
         cfg = path / "config.json"
@@ -80,6 +98,129 @@ def load_run(path: Path) -> Run:
             except (json.JSONDecodeError, AttributeError):
                 pass
     return Run(path, meta, columns)
+
+
+# --- fleets --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FleetMember:
+    """One vehicle of a fleet recording: its name, its recording folder and (from fleet.json) how it ended."""
+
+    name: str
+    path: Path
+    outcome: str | None = None
+
+
+def _natural_key(name: str) -> list[Any]:
+    """drone2 before drone10."""
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
+
+
+def _is_recording(path: Path) -> bool:
+    return (path / "samples.parquet").is_file() or (path / "metrics.json").is_file()
+
+
+def fleet_members(path: Path) -> list[FleetMember] | None:
+    """The vehicles of the fleet recording at ``path``, in fleet order, or ``None`` if ``path`` is not one.
+
+    With ``fleet.json`` (written by the fleet flight: ``{"vehicles": [names], "results": {name:
+    {"outcome", "record_dir", ...}}}``) its vehicles in its order; without it (a fleet station killed
+    before writing it), the sub-folders holding a recording, in natural order. A folder that is itself
+    a flight recording is not a fleet. Raises :class:`ReportError` for an unreadable fleet.json."""
+    path = Path(path)
+    if not path.is_dir() or _is_recording(path):
+        return None
+    fj = path / FLEET_FILE
+    if fj.is_file():
+        try:
+            data = json.loads(fj.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ReportError(f"{fj} cannot be read as JSON: {exc}") from None
+        names = data.get("vehicles") if isinstance(data, dict) else None
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
+            raise ReportError(f"{fj} has no \"vehicles\" list of names: not a gcs fleet recording")
+        raw = data.get("results")
+        results: dict[str, Any] = raw if isinstance(raw, dict) else {}
+        members = []
+        for name in names:
+            entry = results.get(name)
+            res: dict[str, Any] = entry if isinstance(entry, dict) else {}
+            folder = str(res["record_dir"]) if isinstance(res.get("record_dir"), str) else name
+            outcome = str(res["outcome"]) if isinstance(res.get("outcome"), str) else None
+            members.append(FleetMember(name, path / Path(folder).name, outcome))
+        return members
+    subs = sorted((d for d in path.iterdir() if d.is_dir() and _is_recording(d)), key=lambda d: _natural_key(d.name))
+    return [FleetMember(d.name, d) for d in subs] or None
+
+
+def _outcome(member: FleetMember, run: Run | None) -> str:
+    if member.outcome:
+        return member.outcome
+    if run is None:
+        return "no samples"
+    if run.meta.get("incomplete"):
+        return "incomplete"
+    return str(run.meta.get("outcome", "?"))
+
+
+def fleet_table(members: Sequence[FleetMember], runs: Sequence[Run | None],
+                results: Sequence[dict[str, dict[str, float | None]] | None]) -> Table:
+    """One row per vehicle: outcome and the xy / z / yaw MAE (recomputed from its samples; m, m, rad)."""
+    table = Table(title=f"Fleet of {len(members)} (track phase only; MAE, paper eq. 26)")
+    for col in ("vehicle", "controller", "outcome", "xy MAE m", "z MAE m", "yaw MAE rad", "ticks"):
+        table.add_column(col, justify="right" if "MAE" in col or col == "ticks" else "left")
+    for member, run, res in zip(members, runs, results, strict=True):
+        def mae(ch: str, res: dict[str, dict[str, float | None]] | None = res) -> str:
+            return _fmt((res or {}).get(ch, {}).get("mae"))
+
+        ticks = str(len(run.columns["t"])) if run is not None else "-"
+        controller = str(run.meta.get("controller", "?")) if run is not None else "?"
+        table.add_row(member.name, controller, _outcome(member, run), mae("xy"), mae("z"), mae("yaw"), ticks)
+    return table
+
+
+def report_fleet(path: Path, members: Sequence[FleetMember], *, console: Console, plots: Path | None,
+                 no_plots: bool, json_out: Path | None) -> None:
+    """``gcs report FLEET``: each vehicle's table (and plots in ``<vehicle>/report``, or ``plots/<vehicle>``),
+    then the fleet table. A vehicle without a readable recording is a row that says so, not an error."""
+    runs: list[Run | None] = []
+    results: list[dict[str, dict[str, float | None]] | None] = []
+    problems: list[str] = []
+    for m in members:
+        try:
+            run = load_run(m.path)
+            res = recompute(run)
+        except ReportError as exc:
+            problems.append(f"{m.name}: {exc}")
+            runs.append(None)
+            results.append(None)
+            continue
+        runs.append(run)
+        results.append(res)
+        console.rule(f"{m.name}", style="dim")
+        table = metrics_table([run], [res])
+        table.title = f"{m.name}: tracking metrics (track phase only; paper eqs. 26-28)"
+        console.print(table)
+        if run.meta.get("incomplete"):
+            console.print(f"[yellow]note:[/] {run.path} has no metrics.json (the flight did not finish); "
+                          "metrics are from the samples that were saved")
+        for tm, text in disturbance_marks(run):
+            console.print(f"disturbance at t = {tm:.3f} s in {m.name}: {text}", soft_wrap=True, markup=False,
+                          highlight=False)
+        if not no_plots:
+            for p in plot_runs([run], (plots / m.name) if plots else (run.path / "report")):
+                console.print(f"wrote {p}")
+    if all(r is None for r in runs):
+        raise ReportError(f"{path} is a fleet recording but none of its vehicles has readable samples: "
+                          + "; ".join(problems))
+    console.rule(f"fleet {path.name}", style="dim")
+    console.print(fleet_table(members, runs, results))
+    for problem in problems:
+        console.print(f"[yellow]note:[/] {problem}", soft_wrap=True, highlight=False)
+    if json_out is not None:
+        json_out.write_text(json.dumps({m.name: {"path": str(m.path), "outcome": _outcome(m, r), "metrics": res}
+                                        for m, r, res in zip(members, runs, results, strict=True)}, indent=2))
 
 
 def disturbance_marks(run: Run) -> list[tuple[float, str]]:
@@ -205,7 +346,16 @@ def report(
     no_plots: Annotated[bool, typer.Option("--no-plots", help="Only print the table.")] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="Also write the recomputed metrics here.")] = None,
 ) -> None:
-    """Recompute MAE/IAE/ITAE per channel from samples.parquet, print the paper-style table, write plots."""
+    """Recompute MAE/IAE/ITAE per channel from samples.parquet, print the paper-style table, write plots.
+    A fleet's folder gets each vehicle's table and a fleet table."""
+    fleets = [fleet_members(p) for p in runs]
+    if any(f is not None for f in fleets):
+        if len(runs) != 1:
+            raise ReportError("a fleet recording is reported on its own: give its folder alone")
+        members = fleets[0]
+        assert members is not None
+        report_fleet(runs[0], members, console=Console(), plots=plots, no_plots=no_plots, json_out=json_out)
+        return
     loaded = [load_run(p) for p in runs]
     results = [recompute(r) for r in loaded]
     console = Console()

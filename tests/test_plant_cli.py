@@ -19,7 +19,17 @@ from pymavlink import mavutil
 from gcs import simproto
 from gcs.cdr import decode_pose_stamped
 from gcs.zenoh_conf import as_options, open_session
-from plant_sim.config import PlantConfig, PlantConfigError, load_config, make_config, to_toml
+from plant_sim.config import (
+    PlantConfig,
+    PlantConfigError,
+    fleet_to_toml,
+    is_fleet,
+    load_config,
+    load_fleet_config,
+    make_config,
+    make_fleet_config,
+    to_toml,
+)
 from plant_sim.runner import TRUTH_HEADER
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
 
@@ -95,9 +105,16 @@ def test_bad_config_file_key_and_nested_key(tmp_path: Path) -> None:
 
 
 def test_config_round_trip_and_examples() -> None:
+    fleets = 0
     for path in sorted(DATA.glob("*.toml")):
+        if is_fleet(tomllib.loads(path.read_text(encoding="utf-8"))):
+            fleet = load_fleet_config(path)
+            assert make_fleet_config(tomllib.loads(fleet_to_toml(fleet))) == fleet, path
+            fleets += 1
+            continue
         cfg = load_config(path)
         assert make_config(tomllib.loads(to_toml(cfg))) == cfg, path
+    assert fleets >= 1, "no fleet example in plant_sim/data"
     cfg = make_config({"vehicle": "v7", "sources": [], "duration_s": 3.5, "px4": {"com_of_loss_t_s": 0.5}})
     back = make_config(tomllib.loads(to_toml(cfg)))
     assert back == cfg and back.sources == [] and back.px4.com_of_loss_t_s == 0.5
@@ -109,7 +126,7 @@ def test_config_round_trip_and_examples() -> None:
     # The field names the ground station writes are the documented ones.
     assert {"vehicle", "autopilot", "airframe", "seed", "rate_hz", "physics_rate_hz", "lockstep",
             "lockstep_timeout_s", "mavlink", "zenoh_listen", "zenoh_connect", "zenoh_extra", "sources", "initial_pos_enu_m",
-            "initial_yaw_rad", "duration_s", "truth_log", "signing_key", "px4", "ardupilot"} == set(
+            "initial_yaw_rad", "duration_s", "truth_log", "signing_key", "px4", "ardupilot", "system_id"} == set(
         PlantConfig.model_fields)
 
 

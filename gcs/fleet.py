@@ -251,6 +251,8 @@ class FleetFlight:
                 # One viewer for the fleet: the first vehicle's log spawns or serves it, the others join.
                 cfg = cfg.model_copy(update={"viewer": "connect", "viewer_url": viewer_url})
             name = cfg.vehicle
+            # Its recorded config.toml says where its own recording is, as a single flight's does.
+            cfg = cfg.model_copy(update={"record": cfg.record.model_copy(update={"dir": self.vehicle_dir(name)})})
             try:
                 flight = Flight(cfg, record_dir=self.vehicle_dir(name), expected_flavour=flavours[i],
                                 log=self._vehicle_log(name), progress=self._vehicle_progress(name),

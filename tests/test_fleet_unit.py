@@ -28,6 +28,7 @@ def test_one_viewer_for_the_fleet_every_vehicle_under_its_own_entity_root(tmp_pa
     assert {f.recording_id for f in ff.flights} == {"myfleet"}
     assert ff.blueprint is not None and all(f.blueprint is ff.blueprint for f in ff.flights)
     assert [f.record_dir for f in ff.flights] == [tmp_path / "myfleet" / f"drone{i}" for i in (1, 2, 3)]
+    assert [f.cfg.record.dir for f in ff.flights] == [f.record_dir for f in ff.flights]
     # Each flight flies its own place: the formation offset is in its trajectory.
     starts = [tuple(round(float(c), 6) for c in f.traj.start_pose()[0]) for f in ff.flights]
     assert starts == [(-1.0, 0.0, 1.0), (0.0, 0.0, 1.0), (1.0, 0.0, 1.0)]

@@ -809,6 +809,18 @@ def run(ctx: BenchContext) -> BenchResult:
     return res
 
 
+def vehicles_text(n: int) -> str:
+    """"1 vehicle", "3 vehicles"."""
+    return f"{n} vehicle{'s' if n != 1 else ''}"
+
+
+def fleet_case(kind: str, n: int) -> str:
+    """The table's case name of a stand-in fleet figure: ``kind`` "floor" or "station"."""
+    if kind == "floor":
+        return f"floor, {vehicles_text(n)}: Zenoh -> echo process -> UDP"
+    return f"station, {vehicles_text(n)}: one gcs fly (fleet config), stand-in vehicles"
+
+
 def fleet_sizes(quick: bool) -> tuple[int, ...]:
     """The stand-in fleet sizes: 1, 10 and 50 vehicles (quick mode: 1 and 3)."""
     return (1, 3) if quick else (1, 10, 50)
@@ -851,8 +863,8 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
     qs = (("p50", 50.0), ("p99", 99.0), ("max", 100.0))
     biggest = max(sizes)
     for n, why in refused.items():
-        res.notes.append(f"{n} vehicles (stand-in): NOT MEASURED: {why}")
-        res.targets.append(Target(f"station overhead p99, {n} vehicles (stand-in)", math.nan, 3.0, "ms",
+        res.notes.append(f"{vehicles_text(n)} (stand-in): NOT MEASURED: {why}")
+        res.targets.append(Target(f"station overhead p99, {vehicles_text(n)} (stand-in)", math.nan, 3.0, "ms",
                                   note=f"not measured: {why}"))
     for n in sizes:
         floors: list[FleetRun] = []
@@ -862,13 +874,12 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
                 floors.append(fleet_floor_run(ctx, n, floor_s, f"{n}-{rep}"))
                 stations.append(fleet_station_run(ctx, n, track_s, f"{n}-{rep}"))
         except BenchError as exc:
-            res.notes.append(f"{n} vehicles (stand-in): NOT MEASURED: {exc}")
+            res.notes.append(f"{vehicles_text(n)} (stand-in): NOT MEASURED: {exc}")
             if n == biggest or n == 1:
-                res.targets.append(Target(f"station overhead p99, {n} vehicle{'s' if n > 1 else ''} (stand-in)",
+                res.targets.append(Target(f"station overhead p99, {vehicles_text(n)} (stand-in)",
                                           math.nan, 0.5 if n == 1 else 3.0, "ms", note=f"could not run: {exc}"))
             continue
-        fcase = f"floor, {n} vehicles: Zenoh -> echo process -> UDP"
-        scase = f"station, {n} vehicles: gcs fly [[vehicle]], stand-in vehicles"
+        fcase, scase = fleet_case("floor", n), fleet_case("station", n)
         for label, q in qs:
             res.add(fcase, label, "ms", [percentile(f.latency_s, q) * 1e3 for f in floors])
         res.add(fcase, "answers per pose", "ratio", [f.matched_per_pose for f in floors], better="higher")
@@ -892,7 +903,7 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
         res.add(scase, "longest gap between poses put (measurer)", "ms", [s.max_put_gap_ms for s in stations])
         res.add(scase, "track -> hold episodes (mocap late in the station)", "count", [s.holds for s in stations])
         for label, q in qs:
-            res.add(f"station overhead, {n} vehicles (station - floor)", label, "ms",
+            res.add(f"station overhead, {vehicles_text(n)} (station - floor)", label, "ms",
                     [(percentile(s.latency_s, q) - percentile(f.latency_s, q)) * 1e3
                      for f, s in zip(floors, stations, strict=True)])
         st99 = res.find(scase, "p99").best
@@ -902,18 +913,18 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
             what = ""
             if n == biggest and n != 50:
                 what = " (quick mode: the target is for 50)" if ctx.quick else " (the target is for 50)"
-            res.targets.append(Target(f"station overhead p99, {n} vehicle{'s' if n > 1 else ''} (stand-in){what}",
+            res.targets.append(Target(f"station overhead p99, {vehicles_text(n)} (stand-in){what}",
                                       st99 - fl99, limit, "ms",
                                       note="best station p99 minus best floor p99 over the repeats"))
         slowest = res.find(scase, "slowest vehicle's setpoint rate").best
-        res.targets.append(Target(f"holds {RATE_HZ:g} Hz with {n} vehicles (slowest vehicle's setpoint rate)",
+        res.targets.append(Target(f"holds {RATE_HZ:g} Hz with {vehicles_text(n)} (slowest vehicle's setpoint rate)",
                                   slowest, HOLD_RATE_SHARE * RATE_HZ, "Hz", kind="min",
                                   note=f"at least {100 * HOLD_RATE_SHARE:.0f} % of {RATE_HZ:g} Hz while all track"))
         stamps = "kernel receive stamps (SO_TIMESTAMPNS)" if all(s.kernel_stamps for s in stations) \
             else "stamps on reading (no kernel stamps here)"
         windows = "; ".join(f"{s.window_s:.1f} s of {s.window}" for s in stations)
         res.notes.append(
-            f"{n} vehicles (stand-in): p99 {st99:.2f} ms vs floor {fl99:.2f} ms (+{st99 - fl99:.2f} ms); "
+            f"{vehicles_text(n)} (stand-in): p99 {st99:.2f} ms vs floor {fl99:.2f} ms (+{st99 - fl99:.2f} ms); "
             f"slowest vehicle {slowest:.1f} Hz; windows: {windows}; "
             f"vehicles completed {', '.join(str(s.completed) for s in stations)} of {n}; {stamps}")
     res.notes.append(

@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 
 from benchmarks import NAMES
-from benchmarks.bench_pipeline import match_latencies
+from benchmarks.bench_pipeline import fleet_case, match_latencies
 from benchmarks.common import SCHEMA
 from benchmarks.peers import (
     SET_POSITION_TARGET_LOCAL_NED,
@@ -69,8 +69,7 @@ def test_each_benchmark_runs_quick_and_writes_json(name: str, tmp_path: Path) ->
         "controllers": {"hodfc scalar, 4 laws", "hodfc batched N=50", "fusion, 1 vehicle 1 source"},
         "pipeline": {"floor: Zenoh -> echo process -> UDP", "station: gcs fly (mocap mode, HODFC)",
                      # quick mode: stand-in fleets of 1 and 3 instead of 1, 10 and 50
-                     *(f"floor, {n} vehicles: Zenoh -> echo process -> UDP" for n in (1, 3)),
-                     *(f"station, {n} vehicles: gcs fly [[vehicle]], stand-in vehicles" for n in (1, 3))},
+                     *(fleet_case(kind, n) for kind in ("floor", "station") for n in (1, 3))},
         "jitter": {"idle", "other core loaded"},
         "lockstep": {"transport ceiling", "gcs fly --sim --lockstep (real transports)",
                      "in-process (plant_sim.inprocess, no transports)"},
@@ -91,7 +90,7 @@ def test_each_benchmark_runs_quick_and_writes_json(name: str, tmp_path: Path) ->
         assert rates and all(v > 0 for v in rates)  # every stand-in vehicle got setpoints while tracking
     if name == "pipeline":
         for n in (1, 3):
-            case = f"station, {n} vehicles: gcs fly [[vehicle]], stand-in vehicles"
+            case = fleet_case("station", n)
             assert fleet[(case, "vehicles that reached tracking")] == n
             assert fleet[(case, "setpoints matched per pose")] > 0
             assert fleet[(case, "CPU share of one core (tracking)")] > 0

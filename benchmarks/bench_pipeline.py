@@ -557,6 +557,8 @@ class FleetRun:
     tracked: int = 0
     holds: int = 0
     window: str = "all"
+    #: This (the measuring) process's CPU share of one core over the window: what the stand-in cost.
+    measurer_cpu_share: float = math.nan
     #: The longest gap between two pose slots put inside the window, ms (the measurer's own health).
     max_put_gap_ms: float = math.nan
 
@@ -648,7 +650,8 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
     names = {v.name for v in vehicles}
     entered: dict[str, int] = {}
     left: dict[str, int] = {}
-    cpu: list[tuple[int, float]] = []  # (CLOCK_REALTIME ns, the station's CPU time s), every 0.1 s
+    # (CLOCK_REALTIME ns, the station's CPU time s, this process's CPU time s), every 0.1 s
+    cpu: list[tuple[int, float, float]] = []
     holds = [0]
     err_path = ctx.work_dir / f"fleet-{tag}.stderr"
     with StandInFleet(vehicles, endpoint) as fleet, err_path.open("w", encoding="utf-8") as err_file, \
@@ -674,7 +677,7 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
         def sample_cpu() -> None:
             c = _cpu_or_nan(proc.pid)
             if math.isfinite(c):
-                cpu.append((time.time_ns(), c))
+                cpu.append((time.time_ns(), c, time.process_time()))
 
         reader = threading.Thread(target=watch, name=f"fleet-{tag}-stderr", daemon=True)
         reader.start()
@@ -703,18 +706,19 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
         lasts = [max(t for t, _ in v.setpoints) for v in vehicles if v.setpoints]
         t0, t1 = (max(firsts), min(lasts)) if len(firsts) == n else (0, 0)
         window = "every vehicle commanded (no joint tracking)"
-    inside_cpu = [(t, c) for t, c in cpu if t0 <= t <= t1]
+    inside_cpu = [sample for sample in cpu if t0 <= sample[0] <= t1]
     if t1 <= t0 or len(inside_cpu) < 2:
         tail = " | ".join(err_path.read_text(encoding="utf-8", errors="replace").strip().splitlines()[-6:])
         raise BenchError(f"gcs fly with {n} vehicles (exit {proc.returncode}): {len(entered)} of {n} vehicles "
                          f"reached the tracking phase, never all at once, and the station never commanded all "
                          f"at once; its stderr ends: {tail}")
-    (c_t0, c0), (c_t1, c1) = inside_cpu[0], inside_cpu[-1]
+    (c_t0, c0, m0), (c_t1, c1, m1) = inside_cpu[0], inside_cpu[-1]
     # Which pose each setpoint was computed from: the station's own record of the tick that sent it
     # (samples.parquet: clock_s, whose int(ms) is the setpoint's time_boot_ms, and the pose's stamp).
     used = {v.name: pose_ticks_by_time_boot_ms(record / v.name / "samples.parquet") for v in vehicles}
     run = _summarise(fleet, (t0, t1), n, lambda v, ms: used[v.name].get(ms))
     run.cpu_share = (c1 - c0) / ((c_t1 - c_t0) * 1e-9)
+    run.measurer_cpu_share = (m1 - m0) / ((c_t1 - c_t0) * 1e-9)
     run.tracked = len(entered)
     run.holds = holds[0]
     run.window = window
@@ -902,6 +906,8 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
         res.add(fcase, "longest gap between poses put (measurer)", "ms", [f.max_put_gap_ms for f in floors])
         res.add(scase, "longest gap between poses put (measurer)", "ms", [s.max_put_gap_ms for s in stations])
         res.add(scase, "track -> hold episodes (mocap late in the station)", "count", [s.holds for s in stations])
+        res.add(scase, "the measurer's own CPU share (stand-in, this process)", "%",
+                [100 * s.measurer_cpu_share for s in stations])
         for label, q in qs:
             res.add(f"station overhead, {vehicles_text(n)} (station - floor)", label, "ms",
                     [(percentile(s.latency_s, q) - percentile(f.latency_s, q)) * 1e3

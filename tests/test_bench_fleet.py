@@ -25,6 +25,7 @@ from benchmarks.bench_pipeline import (
     fleet_floor_run,
     fleet_toml,
     grid_offsets,
+    measurable_sizes,
     stamp_ms,
     tick_of_stamp,
     tick_stamp_s,
@@ -220,3 +221,16 @@ def test_the_floor_for_n_vehicles_answers_every_pose_of_every_stream(tmp_path: P
     assert run.matched_per_pose > 0.95 and run.skipped == 0 and run.unknown == 0
     assert all(0.0 < x < 1.0 and math.isfinite(x) for x in run.latency_s)
     assert run.kernel_stamps and run.min_rate_hz > 0.0
+
+
+def test_sizes_beyond_the_configs_maximum_are_reported_and_the_maximum_measured_instead(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import gcs.config
+
+    monkeypatch.setattr(gcs.config, "MAX_FLEET", 16)
+    sizes, refused = measurable_sizes((1, 10, 50))
+    assert sizes == [1, 10, 16] and list(refused) == [50] and "at most 16" in refused[50]
+    sizes, refused = measurable_sizes((1, 16, 50))
+    assert sizes == [1, 16] and list(refused) == [50]
+    monkeypatch.setattr(gcs.config, "MAX_FLEET", 64)
+    assert measurable_sizes((1, 10, 50)) == ([1, 10, 50], {})

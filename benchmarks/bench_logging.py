@@ -34,6 +34,7 @@ from benchmarks.bench_pipeline import (
     fleet_sizes,
     fleet_station_run,
     measurable_sizes,
+    vehicles_text,
 )
 from benchmarks.common import BenchContext, BenchError, BenchResult, free_port, percentile, proc_cpu_s
 
@@ -164,20 +165,20 @@ def fleet_cpu(ctx: BenchContext, res: BenchResult) -> None:
     asked = fleet_sizes(ctx.quick)
     sizes, refused = measurable_sizes(sorted({min(asked), max(asked)}))
     for n, why in refused.items():
-        res.notes.append(f"CPU share with {n} stand-in vehicles: NOT MEASURED: {why}")
+        res.notes.append(f"CPU share with {vehicles_text(n)} (stand-in): NOT MEASURED: {why}")
     track_s = QUICK_FLEET_TRACK_S if ctx.quick else FLEET_TRACK_S
     for n in sizes:
         try:
             runs: list[FleetRun] = [fleet_station_run(ctx, n, track_s, f"cpu-{n}-{rep}") for rep in range(ctx.repeats)]
         except BenchError as exc:
-            res.notes.append(f"CPU share with {n} stand-in vehicles: NOT MEASURED: {exc}")
+            res.notes.append(f"CPU share with {vehicles_text(n)} (stand-in): NOT MEASURED: {exc}")
             continue
         case = f"gcs fly, {n} stand-in vehicle{'s' if n > 1 else ''}, tracking phase"
         share = res.add(case, "CPU share of one core", "%", [100 * r.cpu_share for r in runs])
         res.add(case, "CPU per vehicle per tick", "µs", [1e6 * r.cpu_share / (n * RATE_HZ) for r in runs])
         res.add(case, "slowest vehicle's setpoint rate", "Hz", [r.min_rate_hz for r in runs], better="higher")
         windows = "; ".join(f"{r.window_s:.1f} s of {r.window}" for r in runs)
-        res.notes.append(f"{n} stand-in vehicles: {share.best:.0f} % of one core (over 100 %: more than one core, "
+        res.notes.append(f"{vehicles_text(n)} (stand-in): {share.best:.0f} % of one core (over 100 %: more than one core, "
                          f"the station's threads and Zenoh's); windows: {windows}; vehicles completed "
                          f"{', '.join(str(r.completed) for r in runs)} of {n}")
     res.notes.append(f"stand-in fleets of {' and '.join(str(n) for n in sizes)} vehicles"

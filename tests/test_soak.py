@@ -9,8 +9,15 @@
 * a 2-minute real-time flight with the same faults: completes, overruns (ticks longer than a period)
   stay under 5 % (1.6 % measured on 2 cores), same memory bound.
 
-Both are expected failures (strict xfail) while the ground station's RSS grows with flight time
-(see :data:`MEMORY_GROWTH`); every other check of them passes."""
+Measured RSS growth after the first minute (2 cores, shared with other test runs): lockstep 37.4 MiB
+(74 522 ticks at 3.6x real time, RSS 166 -> 214 MiB: ~19 MiB during the flight, the rows themselves,
+and a step at its end, while the recording closes); real time 8.9 MiB (16 918 ticks,
+0 overruns, RSS 168 -> 180 MiB). Before the fixes: 292 MiB and 155 MiB, ~0.5 MiB per flight second,
+from two causes found by measuring in-process: Rerun's file sink kept the RRD footer's manifest
+(~450 B per chunk, some 200 chunks a second) in memory for the whole flight — the stream is now
+written without a footer and compacted at the end, in a child process (``rerun rrd optimize``), with
+one — and the recorder copied every column once a second for its rewrite of samples.parquet — the
+rows are now immutable chunks read in place (gcs/rerun_log.py, gcs/recorder.py)."""
 
 from __future__ import annotations
 
@@ -27,12 +34,6 @@ from tests.test_flight_failsafes import Flying, flying  # noqa: F401  (fixture)
 from tests.test_fly_e2e import events, read_samples, read_truth
 
 RSS_GROWTH_BOUND_MIB = 64.0
-# Measured (2 cores): the 10-minute lockstep soak grew by 292 MiB after its first minute, the
-# 2-minute real-time one by 155 MiB. In-process runs split it: RerunLog.log_tick about 60 %,
-# FlightRecorder's once-a-second rewrite of samples.parquet about 30 %, the rest (the rows
-# themselves, ~200 B per tick) is within the bound.
-MEMORY_GROWTH = pytest.mark.xfail(strict=True, reason="RSS grows ~0.5 MiB per flight second (gcs/rerun_log.py "
-                                  "log_tick, gcs/recorder.py rewrites); rerun_log.py is dashboard-owned")
 SAMPLE_EVERY_S = 2.0
 
 
@@ -108,7 +109,6 @@ def _check_faults_were_there(rec: Path, metrics: dict[str, Any], n_disturbances:
 
 
 @pytest.mark.soak
-@MEMORY_GROWTH
 @pytest.mark.timeout(3600)
 def test_ten_minute_lockstep_soak(tmp_path: Path, flying: list[Flying]) -> None:  # noqa: F811
     duration = 600.0
@@ -128,7 +128,6 @@ def test_ten_minute_lockstep_soak(tmp_path: Path, flying: list[Flying]) -> None:
 
 
 @pytest.mark.soak
-@MEMORY_GROWTH
 @pytest.mark.timeout(1800)
 def test_two_minute_real_time_soak(tmp_path: Path, flying: list[Flying]) -> None:  # noqa: F811
     duration = 120.0

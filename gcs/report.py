@@ -387,10 +387,19 @@ def list_runs(
     for col in ("folder", "controller", "trajectory", "duration s", "xy MAE m", "z MAE m", "yaw MAE rad", "status"):
         table.add_column(col)
     count = 0
+    folders: list[tuple[str, Path]] = []
     for d in sorted(p for p in root.iterdir() if p.is_dir()):
-        mpath = d / "metrics.json"
-        if not (d / "samples.parquet").exists() and not mpath.exists():
+        if _is_recording(d):
+            folders.append((d.name, d))
             continue
+        try:
+            members = fleet_members(d)
+        except ReportError:
+            members = None
+        # A fleet's vehicles are listed as <fleet>/<vehicle>, each one a flight of its own.
+        folders += [(f"{d.name}/{m.name}", m.path) for m in members or () if _is_recording(m.path)]
+    for label, d in folders:
+        mpath = d / "metrics.json"
         count += 1
         try:
             m = json.loads(mpath.read_text()) if mpath.exists() else {}
@@ -401,7 +410,7 @@ def list_runs(
         def mae(ch: str, mm: dict[str, Any] = mm) -> str:
             return _fmt(float(mm[ch]["mae"])) if ch in mm else "-"
 
-        table.add_row(d.name, str(m.get("controller", "?")), str(m.get("trajectory", "?")),
+        table.add_row(label, str(m.get("controller", "?")), str(m.get("trajectory", "?")),
                       _fmt(float(m.get("duration_s", float("nan")))), mae("xy"), mae("z"), mae("yaw"),
                       str(m.get("status", "complete" if m else "incomplete")))
     Console().print(table if count else f"no flights in {root}")

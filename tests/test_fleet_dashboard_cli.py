@@ -201,3 +201,11 @@ def test_replay_fleet_refuses_a_fleet_without_rerun_files(fleet: dict[str, Any],
     proc = gcs("replay", str(root), "--print-command")
     assert proc.returncode == 2 and "none of its vehicles has a flight.rrd" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_runs_lists_each_vehicle_of_a_fleet(fleet: dict[str, Any]) -> None:
+    proc = gcs("runs", str(fleet["root"].parent))
+    assert proc.returncode == 0, proc.stderr
+    for name in ("drone1", "drone2"):
+        assert f"{FLEET}/{name}" in proc.stdout
+        assert f"{fleet['metrics'][name]['metrics']['xy']['mae']:.4g}" in proc.stdout

@@ -136,28 +136,56 @@ class PlantProc:
         self.config_path = tmp / "plant.toml"
         self.config_path.write_text(to_toml(make_config(data)))
         self.stderr_path = tmp / "plant.stderr"
+        self.stdout = ""  # what the plant printed after "plant ready" (its summary and counters), once stopped
+        self._stopped = False
         self._stderr = self.stderr_path.open("w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "plant_sim", "--config", str(self.config_path)],
-                                     stdout=subprocess.PIPE, stderr=self._stderr, stdin=subprocess.DEVNULL,
-                                     text=True)
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            if "plant ready" in line:
-                break
-        else:
-            raise AssertionError(f"the plant exited before it was ready: {self.stderr_path.read_text()}")
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-m", "plant_sim", "--config", str(self.config_path)],
+                                         stdout=subprocess.PIPE, stderr=self._stderr, stdin=subprocess.DEVNULL,
+                                         text=True)
+        except BaseException:
+            self._stderr.close()
+            raise
+        try:
+            assert self.proc.stdout is not None
+            for line in self.proc.stdout:
+                if "plant ready" in line:
+                    break
+            else:
+                raise AssertionError(f"the plant exited before it was ready: {self.stderr_path.read_text()}")
+        except BaseException:
+            # Not handed to the ``plants`` fixture yet: stop it here, or its pipe leaks.
+            self.stop()
+            raise
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
+        """SIGTERM (the plant prints its summary and stops), SIGKILL after 10 s; reads what it printed
+        into :attr:`stdout`. Idempotent."""
+        if self._stopped:
+            return
+        self._stopped = True
+        try:
+            if self.proc.poll() is None:
+                self.proc.send_signal(signal.SIGTERM)
             try:
-                self.proc.wait(10)
+                out, _ = self.proc.communicate(timeout=10)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
-                self.proc.wait(10)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-        self._stderr.close()
+                out, _ = self.proc.communicate(timeout=10)
+            self.stdout = out or ""
+        finally:
+            if self.proc.stdout is not None:
+                self.proc.stdout.close()
+            self._stderr.close()
+
+    def counters(self) -> dict[str, int]:
+        """The plant's ``counters:`` line (non-zero counters, e.g. ``disturb.applied``), once stopped."""
+        assert self._stopped, "the plant prints its counters when it stops"
+        for line in self.stdout.splitlines():
+            if line.startswith("counters:"):
+                items = [kv.split("=") for kv in line[len("counters:"):].split(",") if "=" in kv]
+                return {k.strip(): int(v) for k, v in items}
+        return {}
 
 
 @pytest.fixture
@@ -190,3 +218,6 @@ def test_plant_proc_starts_and_stops(tmp_path: Path, plants: list[PlantProc]) ->
     plants.append(p)
     wait_for(lambda: p.proc.poll() is not None, 30.0, "the plant to end after its duration")
     assert p.proc.returncode == 0 and p.truth.read_text().startswith("t,x,y,z")
+    p.stop()
+    assert "plant stopped: 60 steps" in p.stdout  # 0.5 s at 120 Hz
+    assert p.counters().get("disturb.received", 0) == 0

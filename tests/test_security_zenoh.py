@@ -178,8 +178,8 @@ def test_poses_from_a_session_without_credentials_never_reach_the_fusion(
 # --- the plant's side: disturbances ----------------------------------------------------------------------
 
 
-def _disturb(session: Any, timeout_s: float = 2.0) -> list[dict[str, Any]]:
-    req = simproto.Disturbance(kind="impulse", axis="z", value=-0.4, source="test").to_json()
+def _disturb(session: Any, timeout_s: float = 2.0, source: str = "test") -> list[dict[str, Any]]:
+    req = simproto.Disturbance(kind="impulse", axis="z", value=-0.4, source=source).to_json()
     replies = session.get(simproto.disturb_key("drone1"), payload=req, timeout=timeout_s)
     out = []
     for reply in replies:
@@ -202,17 +202,32 @@ def test_disturbances_from_a_session_without_credentials_never_reach_the_plant(
         good, bad = tls_client(pki), [tls_client(pki, None), tls_client(pki, "rogue")]
     plant = PlantProc(tmp_path, {"zenoh_listen": [ep], "zenoh_extra": plant_extra})
     plants.append(plant)
-    for extra in bad:
-        rogue = sessions.open(as_options(connect=[ep], extra=extra))
-        assert _refused(rogue)
-        assert _disturb(rogue) == []
-    ok = sessions.open(as_options(connect=[ep], extra=good))
-    _connected(ok)
-    acks = _disturb(ok, timeout_s=5.0)
-    assert len(acks) == 1 and acks[0]["ok"] is True and acks[0]["source"] == "test"
-    # Only the authenticated request was applied: the plant's event stream saw one impulse.
+    # An authenticated observer of the plant's event stream (every disturbance it applies or refuses
+    # is published there), connected before any rogue tries.
+    observer = sessions.open(as_options(connect=[ep], extra=good))
+    _connected(observer)
+    heard: list[dict[str, Any]] = []
+    sub = observer.declare_subscriber(simproto.events_key("drone1"),
+                                      lambda s: heard.append(json.loads(s.payload.to_bytes())))
+    try:
+        for extra in bad:
+            rogue = sessions.open(as_options(connect=[ep], extra=extra))
+            assert _refused(rogue)
+            assert _disturb(rogue, source="rogue") == []
+        ok = sessions.open(as_options(connect=[ep], extra=good))
+        _connected(ok)
+        acks = _disturb(ok, timeout_s=5.0)
+        assert len(acks) == 1 and acks[0]["ok"] is True and acks[0]["source"] == "test"
+        wait_for(lambda: len(heard) >= 1, 5.0, "the plant's event for the authenticated disturbance")
+    finally:
+        sub.undeclare()
     plant.stop()
     assert "Traceback" not in plant.stderr_path.read_text()
+    # Only the authenticated request reached the plant's queryable and was applied: its own counters
+    # (printed when it stops) and its event stream say one, from "test"; nothing from "rogue".
+    counters = plant.counters()
+    assert counters.get("disturb.received") == 1 and counters.get("disturb.applied") == 1, counters
+    assert [e.get("source") for e in heard] == ["test"], heard
 
 
 # --- end to end ------------------------------------------------------------------------------------------

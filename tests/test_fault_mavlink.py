@@ -46,42 +46,52 @@ class Qgc:
         self.conn.close()
 
 
+# The pilot's mode per flavour: PX4 Position (POSCTL), ArduPilot LOITER; (custom_mode, DO_SET_MODE
+# param2, param3, name in truth.csv, what the ground station had asked for).
+PILOT_MODES = {
+    "px4": (POSCTL, 3.0, 0.0, "POSCTL", "OFFBOARD"),
+    "ardupilot": (5, 5.0, 0.0, "LOITER", "GUIDED"),
+}
+
+
 @pytest.mark.e2e
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 @pytest.mark.parametrize("how", ["DO_SET_MODE", "SET_MODE"])
 def test_pilot_takes_over_in_qgc_and_the_ground_station_stops_commanding(
-        tmp_path: Path, flying: list[Flying], how: str) -> None:  # noqa: F811
+        tmp_path: Path, flying: list[Flying], how: str, autopilot: str) -> None:  # noqa: F811
+    custom_mode, param2, param3, pilot_mode, ours = PILOT_MODES[autopilot]
     rec = tmp_path / "rec"
-    f = Flying(rec, "--sim", "--lockstep", "--traj", "circle", "--duration", "30")
+    f = Flying(rec, "--sim", "--lockstep", "--autopilot", autopilot, "--traj", "circle", "--duration", "30")
     flying.append(f)
     f.wait_event("approach -> track", 120.0)
     (plant,) = children_of(f.proc.pid)
     qgc = Qgc(mavlink_udp_port(plant))
     try:
-        # The pilot switches to Position mode (PX4 POSCTL): the ground station must let go at once.
+        # The pilot switches to a mode of their own: the ground station must let go at once.
         if how == "DO_SET_MODE":
             qgc.conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                           3, 0, 0, 0, 0, 0)
+                                           param2, param3, 0, 0, 0, 0)
         else:
-            qgc.conn.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, POSCTL)
+            qgc.conn.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode)
         code = f.finish(120.0)
     finally:
         qgc.close()
     assert code == 3, f.stderr
-    assert ("the vehicle left OFFBOARD for POSCTL without being asked (a pilot or the autopilot's failsafe took "
-            "over); the ground station stopped commanding") in f.stderr
+    assert (f"the vehicle left {ours} for {pilot_mode} without being asked (a pilot or the autopilot's failsafe "
+            "took over); the ground station stopped commanding") in f.stderr
     assert "Traceback" not in f.stderr
     texts = [e["text"] for e in events(rec)]
-    took_over = next(i for i, t in enumerate(texts) if "left OFFBOARD for POSCTL" in t)
+    took_over = next(i for i, t in enumerate(texts) if f"left {ours} for {pilot_mode}" in t)
     # Nothing was commanded after the takeover: no land, no mode change of ours, no disarm.
     assert not [t for t in texts[took_over:] if t.startswith("sent:")], texts[took_over:]
     s = read_samples(rec / "samples.parquet")
     assert s["phase"][-1] == "done" and s["output"][-1] == "none"
     truth = read_truth(rec / "truth.csv")
-    after = truth["mode"] == "POSCTL"
-    assert after.any() and np.all(after[np.argmax(after):]), "the plant left POSCTL again"
-    # The pilot has it: still armed and flying when the plant was stopped, held by POSCTL.
+    after = truth["mode"] == pilot_mode
+    assert after.any() and np.all(after[np.argmax(after):]), f"the plant left {pilot_mode} again"
+    # The pilot has it: still armed and flying when the plant was stopped, held by the pilot's mode.
     assert truth["armed"][-1] == 1.0 and truth["z"][-1] > 0.7
-    assert "AUTO.LAND" not in set(truth["mode"])
+    assert not {"AUTO.LAND", "LAND"} & set(truth["mode"])
 
 
 @pytest.mark.e2e
@@ -191,13 +201,16 @@ def test_garbage_datagrams_do_not_swallow_setpoints_at_the_plant() -> None:
 
 
 class StubbornPx4:
-    """A PX4-like vehicle on pymavlink UDP that takes OFFBOARD but handles the arm command its own way:
-    ``accept`` (acknowledged, never armed), ``deny`` (MAV_RESULT_DENIED with a STATUSTEXT reason),
-    or ``silent`` (no acknowledgement at all)."""
+    """A PX4-like vehicle on pymavlink UDP that handles the arm command its own way: ``accept``
+    (acknowledged, never armed), ``deny`` (MAV_RESULT_DENIED with a STATUSTEXT reason), or ``silent``
+    (no acknowledgement at all); and the OFFBOARD mode command: ``accept``, ``deny`` (DENIED) or
+    ``busy`` (TEMPORARILY_REJECTED the first time, as PX4 before it has seen a setpoint stream)."""
 
-    def __init__(self, port: int, arm: str) -> None:
+    def __init__(self, port: int, arm: str, mode: str = "accept") -> None:
         self.conn: Any = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
         self.arm = arm
+        self.mode_answer = mode  # "accept", "deny" or "busy" (TEMPORARILY_REJECTED once, then accepted)
+        self.mode_requests = 0
         self.mode = 4 << 16 | 3 << 24
         self.arm_requests = 0
         self.moving_setpoints = 0
@@ -224,7 +237,13 @@ class StubbornPx4:
                 self.commands.append(int(msg.command))
                 result = mav.MAV_RESULT_ACCEPTED
                 if msg.command == mav.MAV_CMD_DO_SET_MODE:
-                    self.mode = int(msg.param2) << 16 | int(msg.param3) << 24
+                    self.mode_requests += 1
+                    if self.mode_answer == "deny":
+                        result = mav.MAV_RESULT_DENIED
+                    elif self.mode_answer == "busy" and self.mode_requests == 1:
+                        result = mav.MAV_RESULT_TEMPORARILY_REJECTED
+                    else:
+                        self.mode = int(msg.param2) << 16 | int(msg.param3) << 24
                 elif msg.command == mav.MAV_CMD_COMPONENT_ARM_DISARM and msg.param1 == 1.0:
                     self.arm_requests += 1
                     if self.arm == "silent":
@@ -276,6 +295,40 @@ def test_a_vehicle_that_never_arms_ends_the_flight_before_anything_moves(
     assert result.message == message
     assert veh.arm_requests == attempts
     # Zero-velocity stream only (PX4 needs it before OFFBOARD): nothing that would move a vehicle.
+    assert veh.moving_setpoints == 0
+    assert mav.MAV_CMD_NAV_TAKEOFF not in veh.commands
+    assert any(message in e["text"] for e in events(tmp_path / "rec"))
+
+
+@pytest.mark.parametrize(("mode", "arm", "message", "mode_requests", "arm_requests"), [
+    # A refused mode change ends the flight before the arm command is ever sent.
+    ("deny", "accept", "the vehicle refused to switch to OFFBOARD: MAV_RESULT_DENIED", 1, 0),
+    # TEMPORARILY_REJECTED is retried (PX4 wants a setpoint stream first); the retry is taken and
+    # the sequence goes on to arm (refused here, so that nothing flies).
+    ("busy", "deny", "the vehicle refused to arm: MAV_RESULT_DENIED (vehicle says: Arming denied: throttle not low)",
+     2, 1),
+])
+def test_command_ack_refusals_end_the_flight_in_words_before_anything_moves(
+        tmp_path: Path, stubborn: list[Any], mode: str, arm: str, message: str, mode_requests: int,
+        arm_requests: int) -> None:
+    from gcs.config import load_config
+    from gcs.flight import Flight
+    from gcs.sequencer import Outcome
+    from tests.test_flight_frames import FixedMocap
+
+    udp, tcp = free_udp_port(), free_tcp_port()
+    ep, key = f"tcp/127.0.0.1:{tcp}", "vrpn_mocap/drone1/pose"
+    mocap = FixedMocap(ep, key, "enu", (0.0, 0.0, 0.0), 0.0).start()
+    stubborn.append(mocap)
+    veh = StubbornPx4(udp, arm, mode)
+    stubborn.append(veh)
+    cfg = load_config(None, {"trajectory.name": "hover", "trajectory.duration_s": 5.0,
+                             "mavlink.connection": f"udpin:127.0.0.1:{udp}", "zenoh.connect": [ep],
+                             "mavlink.command_timeout_s": 0.3, "mavlink.command_retries": 2})
+    result = Flight(cfg, record_dir=tmp_path / "rec").run()
+    assert result.outcome is Outcome.ABORTED
+    assert result.message == message
+    assert veh.mode_requests == mode_requests and veh.arm_requests == arm_requests
     assert veh.moving_setpoints == 0
     assert mav.MAV_CMD_NAV_TAKEOFF not in veh.commands
     assert any(message in e["text"] for e in events(tmp_path / "rec"))

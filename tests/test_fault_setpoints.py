@@ -72,8 +72,15 @@ def test_ground_station_killed_mid_flight(tmp_path: Path, plants: list[PlantProc
     cmd = [sys.executable, "-m", "gcs", "fly", "--mavlink", plant.gcs_mavlink, "--zenoh-connect", plant.zenoh_endpoint,
            "--viewer", "none", "--record", str(rec), "--quiet", "--traj", "circle", "--duration", "60"]
     gcs = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def tracking() -> bool:
+        if gcs.poll() is not None:  # fail now, with its reason, rather than at the deadline
+            assert gcs.stderr is not None
+            raise AssertionError(f"gcs fly exited ({gcs.returncode}) before tracking: {gcs.stderr.read()}")
+        return _tracking(rec)
+
     try:
-        wait_for(lambda: gcs.poll() is None and _tracking(rec), 120.0, "the tracking phase", poll_s=0.1)
+        wait_for(tracking, 120.0, "the tracking phase", poll_s=0.1)
         at_track = _samples_rows(rec)
         # Recorded for a while in the tracking phase (two rewrites of samples.parquet), then killed.
         wait_for(lambda: _samples_rows(rec) > at_track + 150, 30.0, "samples being recorded", poll_s=0.05)
@@ -155,3 +162,64 @@ def test_ground_station_frozen_mid_flight(tmp_path: Path, flying: list[Flying]) 
     assert "without being asked" in f.stderr or "heartbeat" in f.stderr or "lockstep" in f.stderr, f.stderr
     landed_at = float(truth["t"][np.argmax((truth["t"] > t_stop) & (truth["landed"] == 1.0) & (truth["armed"] == 0.0))])
     assert np.all(truth["armed"][truth["t"] > landed_at] == 0.0), "armed again after the failsafe landing"
+
+
+# Found by this test (package code, not fixed here): see the reason.
+FROZEN_BACKLOG = pytest.mark.xfail(strict=True, reason=(
+    "gcs/flight.py lockstep: thawed after a freeze shorter than its watchdogs, the ground station answers the "
+    "ticks queued while it was frozen one by one and flies ~4 s behind the plant, which free-ran meanwhile "
+    "(plant_sim applies the stale answers as setpoints): the vehicle oscillates with growing amplitude "
+    "(z 0.66-1.12 m, 0.9 m/s sideways after 8 s) and the flight crawls; after an 8 s freeze the same flew it "
+    "into the ground at 1 m/s. It should skip the backlog to the newest tick or stop commanding."))
+
+
+@pytest.mark.e2e
+@FROZEN_BACKLOG
+def test_ground_station_frozen_mid_flight_ardupilot(tmp_path: Path, flying: list[Flying]) -> None:  # noqa: F811
+    # ArduPilot's failsafe for a silent GUIDED velocity stream: GUID_TIMEOUT (1.5 s here), then it
+    # stops and holds where it is, still flying in GUIDED (it does not land by itself). The freeze
+    # stays under the ground station's 5 s lockstep watchdog and heartbeat timeout, so on the thaw
+    # it carries on: it must then fly the vehicle it finds, not the one it last saw.
+    cfg = tmp_path / "frozen.toml"
+    cfg.write_text("[sim]\nlockstep_timeout_s = 0.3\n[sim.ardupilot]\nguid_timeout_s = 1.5\n")
+    rec = tmp_path / "rec"
+    f = Flying(rec, "--sim", "--lockstep", "--autopilot", "ardupilot", "--config", str(cfg), "--traj", "circle",
+               "--duration", "20")
+    flying.append(f)
+    f.wait_event("approach -> track", 120.0)
+    truth_path = rec / "truth.csv"
+
+    def on_the_circle() -> bool:  # about 0.4-0.6 m/s on the circle, 0 before it
+        t = _truth_rows(truth_path)
+        return t is not None and float(np.hypot(t["vx"][-1], t["vy"][-1])) > 0.3
+
+    wait_for(on_the_circle, 60.0, "the vehicle flying the circle", poll_s=0.05)
+    os.kill(f.proc.pid, signal.SIGSTOP)
+    try:
+        before = _truth_rows(truth_path)
+        assert before is not None
+        t_stop = float(before["t"][-1])  # flushed every sim second: the freeze is at most 1 s later
+        # The plant free-runs at real time 0.3 s after the freeze: ~4 s of wall time in all.
+        wait_for(lambda: (t := _truth_rows(truth_path)) is not None and t["t"][-1] > t_stop + 3.7, 60.0,
+                 "3.7 s of free-running sim time after the freeze", poll_s=0.05)
+    finally:
+        os.kill(f.proc.pid, signal.SIGCONT)
+    # The rest of the 20 s circle and the landing take a few seconds of wall time in lockstep.
+    wait_for(lambda: f.proc.poll() is not None, 60.0, "the flight to end after the thaw", poll_s=0.1)
+    code = f.finish(30.0)
+    truth = read_truth(truth_path)
+    assert float(np.hypot(before["vx"][-1], before["vy"][-1])) > 0.3, "not moving when frozen"
+    # GUID_TIMEOUT after the last setpoint (+ at most 1 s to the freeze, + the stop) it held still,
+    # in the air, in GUIDED.
+    held = (truth["t"] > t_stop + 3.0) & (truth["t"] <= t_stop + 3.7)
+    assert held.any()
+    assert np.all(np.hypot(truth["vx"][held], truth["vy"][held]) < 0.05), "still moving after GUID_TIMEOUT"
+    assert np.all(truth["armed"][held] == 1.0) and np.all(np.abs(truth["z"][held] - 1.0) < 0.2)
+    assert set(truth["mode"][held]) == {"GUIDED"}
+    assert "Traceback" not in f.stderr
+    # After the thaw: never driven into the ground. Until the vehicle is landed (LAND, or our
+    # landing at the end) it stays in the air near the 1 m reference.
+    after = truth["t"] > t_stop + 3.7
+    flying_on = after & (truth["armed"] == 1.0) & (truth["mode"] == "GUIDED")
+    assert float(np.min(truth["z"][flying_on])) > 0.5 or not flying_on.any(), (code, f.stderr)
+    assert float(np.max(truth["z"][after])) < 1.5, (code, f.stderr)

@@ -76,9 +76,15 @@ def assert_landed_and_disarmed(truth: dict[str, np.ndarray]) -> None:
     assert truth["armed"].max() == 1.0 and truth["z"].max() > 0.5, "the vehicle never flew"
 
 
-def check_recording(rec: Path) -> dict[str, Any]:
+def check_recording(rec: Path, *, real_time: bool = False) -> dict[str, Any]:
     """The files exist; metrics.json's numbers are what samples.parquet gives (recomputed twice:
-    with the project's function and independently here); returns metrics.json."""
+    with the project's function and independently here); returns metrics.json.
+
+    Lockstep (default): a tick for every step of the tracking phase, each with a pose. ``real_time``:
+    the loop ticks on mocap arrivals, so a busy machine coalesces late samples into fewer ticks and
+    a tick can find no fresh pose (its row has NaN position; the metrics leave such rows out, as
+    :func:`gcs.flight_metrics.compute_metrics` documents). Then the tracking phase must still cover
+    the whole trajectory, and the independent recomputation uses the rows with a pose."""
     for name in ("metrics.json", "samples.parquet", "flight.rrd", "config.toml", "events.jsonl"):
         assert (rec / name).is_file(), f"{name} missing in {rec}"
     metrics: dict[str, Any] = json.loads((rec / "metrics.json").read_text())
@@ -90,10 +96,18 @@ def check_recording(rec: Path) -> dict[str, Any]:
         assert vals == pytest.approx(metrics["metrics"][ch], rel=1e-12), ch
     s = read_samples(rec / "samples.parquet")
     track = s["phase"] == "track"
-    assert track.sum() > 0.9 * metrics["duration_s"] * rate
-    t = s["t"][track]
-    assert t[0] == pytest.approx(0.0, abs=1e-9) and np.all(np.diff(t) > 0)
     dt = 1.0 / rate
+    t_all = s["t"][track]
+    assert t_all[0] == pytest.approx(0.0, abs=1e-9) and np.all(np.diff(t_all) > 0)
+    if real_time:
+        # The whole trajectory was tracked (to its last period), and most ticks had a pose.
+        assert t_all[-1] > metrics["duration_s"] - 2 * dt, f"tracking ended at t = {t_all[-1]:.3f} s"
+        posed = track & np.isfinite(s["x"]) & np.isfinite(s["y"]) & np.isfinite(s["z"]) & np.isfinite(s["yaw"])
+        assert posed.sum() > 0.5 * track.sum(), f"{posed.sum()} of {track.sum()} tracking ticks had a pose"
+        track = posed
+    else:
+        assert track.sum() > 0.9 * metrics["duration_s"] * rate
+    t = s["t"][track]
     for ch in ("x", "y", "z"):
         e = np.abs(s[f"{ch}_ref"][track] - s[ch][track])
         m = metrics["metrics"][ch]
@@ -181,9 +195,23 @@ def test_lockstep_is_deterministic(tmp_path: Path) -> None:
 def test_real_time_sim_flight(tmp_path: Path) -> None:
     """The README's main command, shortened: `gcs fly --sim --controller hodfc --traj circle`."""
     rec = tmp_path / "rec"
-    metrics, truth, _ = fly_ok(rec, "--sim", "--controller", "hodfc", "--traj", "circle", "--duration", "4")
-    assert metrics["loop"]["mode"] == "mocap"
+    proc = run_fly(rec, "--sim", "--controller", "hodfc", "--traj", "circle", "--duration", "4")
+    assert proc.returncode == 0, f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+    assert "Traceback" not in proc.stderr
+    # Real time on a shared machine: ticks follow mocap arrivals, so their number depends on the load
+    # (not asserted); what the flight did is asserted from the plant's truth.
+    metrics = check_recording(rec, real_time=True)
+    truth = read_truth(rec / "truth.csv")
+    assert_landed_and_disarmed(truth)
+    assert metrics["loop"]["mode"] == "mocap" and metrics["outcome"] == "completed"
     assert metrics["metrics"]["xy"]["mae"] < 0.8
+    # The recorded error is the true one: the planar error of the plant's own position (at the
+    # pose's stamp, the plant's clock) to the reference, over the ticks with a pose, is the metric.
+    s = read_samples(rec / "samples.parquet")
+    posed = (s["phase"] == "track") & np.isfinite(s["x"]) & np.isfinite(s["stamp"])
+    stamp = s["stamp"][posed]
+    err = np.hypot(truth_at(truth, stamp, "x") - s["x_ref"][posed], truth_at(truth, stamp, "y") - s["y_ref"][posed])
+    assert abs(float(np.mean(err)) - metrics["metrics"]["xy"]["mae"]) < 0.05
 
 
 def _write_config(path: Path, text: str) -> Path:

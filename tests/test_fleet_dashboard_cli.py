@@ -39,26 +39,35 @@ def gcs(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def fly_vehicle(fleet: Path, name: str, lag_s: float, n_track: int, *, prefixed: bool = True,
-                finish: bool = True) -> Path:
-    """One vehicle's recording as a fleet flight writes it: ``n_track`` ticks of a circle followed
-    ``lag_s`` late. ``prefixed``: under ``/vehicles/<name>`` with the fleet's recording id (else the
-    single-vehicle layout and its own id); ``finish=False``: killed before the end (no metrics.json)."""
+                finish: bool = True, offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                vehicles: tuple[str, ...] = ("drone1", "drone2")) -> Path:
+    """One vehicle's recording as a fleet flight writes it: ``n_track`` ticks of a circle shifted by
+    ``offset_enu_m`` (its place in the formation), followed ``lag_s`` late. ``prefixed``: under
+    ``/vehicles/<name>`` with the fleet's recording id (else the single-vehicle layout and its own id);
+    ``finish=False``: killed before the end (no metrics.json)."""
+    from types import SimpleNamespace
+
     folder = fleet / name
     traj = make_trajectory("circle")
     meta = {"controller": "hodfc", "trajectory": "circle", "rate_hz": RATE_HZ, "vehicle": name,
             "outcome": "completed"}
     kw: dict[str, Any] = ({"entity_prefix": f"vehicles/{name}", "recording_id": fleet.name,
-                           "blueprint": dashboard.fleet_blueprint(["drone1", "drone2"])} if prefixed
+                           "blueprint": dashboard.fleet_blueprint(vehicles)} if prefixed
                           else {"recording_id": f"{fleet.name}-{name}"})
     log = RerunLog(folder / "flight.rrd", controller="hodfc", sources=("vrpn",), **kw)
     rec = FlightRecorder(folder, meta=meta, config={"controller": "hodfc", "vehicle": name}, rerun=log,
                          flush_interval_s=0.05)
     rec.open()
+    off = np.asarray(offset_enu_m, dtype=float)
+    log.log_reference_path(traj.path(n_track * DT) + off)
+    log.log_geofence((-3.0, -3.0, 0.0), (3.0, 3.0, 2.5))
     log.log_event(0.0, "phase", "approach -> track")
     for k in range(n_track):
         t = k * DT
-        ref, seen = traj.sample(t), traj.sample(max(0.0, t - lag_s))
-        p, yaw = np.asarray(seen.pos_enu_m, dtype=float), float(seen.yaw_rad)
+        planned, seen = traj.sample(t), traj.sample(max(0.0, t - lag_s))
+        ref = SimpleNamespace(pos_enu_m=planned.pos_enu_m + off, yaw_rad=planned.yaw_rad,
+                              vel_enu_mps=planned.vel_enu_mps)
+        p, yaw = np.asarray(seen.pos_enu_m, dtype=float) + off, float(seen.yaw_rad)
         pose = FusedPose(t_s=t, stamp_s=t, pos_enu_m=p,
                          quat_enu_xyzw=np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]),
                          yaw_rad=yaw, age_s=0.0, sources_used=(0,), seq=k)

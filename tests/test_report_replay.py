@@ -124,7 +124,8 @@ def test_report_marks_the_disturbances(runs: dict[str, Path], tmp_path: Path) ->
     from gcs.report import disturbance_marks, load_run
 
     run = load_run(runs["hodfc2"])
-    assert disturbance_marks(run) == [(pytest.approx(2.0), "impulse z -0.4 [cli]")]
+    marks = disturbance_marks(run)
+    assert [text for _, text in marks] == ["impulse z -0.4 [cli]"] and marks[0][0] == pytest.approx(2.0)
     assert disturbance_marks(load_run(runs["hodfc"])) == []
     proc = gcs("report", str(runs["hodfc"]), str(runs["hodfc2"]), "--plots", str(tmp_path))
     assert proc.returncode == 0, proc.stderr

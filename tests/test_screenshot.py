@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -22,11 +23,14 @@ import pytest
 from gcs import dashboard
 from tests.helpers import free_tcp_port, wait_for
 
+if TYPE_CHECKING:
+    from playwright.sync_api import ViewportSize
+
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--disable-quic", "--no-first-run"]
-VIEWPORT = {"width": 1600, "height": 1000}
+VIEWPORT: ViewportSize = {"width": 1600, "height": 1000}
 #: Software rendering on 2 cores takes 20-40 s to draw the first frame; this bounds the wait.
 RENDER_DEADLINE_S = 200.0
 #: Pixels of the flight's colour a drawn dashboard shows at least (the 3D path, 4 channels' lines).
@@ -133,6 +137,26 @@ def test_dashboard_renders_a_flight(tmp_path: Path) -> None:
     assert colour_pixels(img, dashboard.controller_color("hodfc")) >= MIN_FLIGHT_PIXELS
     # The geofence box is drawn in the 3D view (left 40 % of the window).
     assert colour_pixels(img[:, : VIEWPORT["width"] * 2 // 5], dashboard.GEOFENCE_COLOR) > 500
+
+
+@pytest.mark.display
+@pytest.mark.skipif(_display_stack_missing() is not None, reason=str(_display_stack_missing()))
+def test_fleet_dashboard_renders_every_vehicle(tmp_path: Path) -> None:
+    """``gcs replay FLEET`` draws the three vehicles of a fleet in one 3-D view, each in its own colour
+    (drone1's channel plots in the first tab)."""
+    from tests.test_fleet_dashboard_cli import fly_vehicle
+
+    fleet = tmp_path / "20260101T000000Z_hodfc_circle"
+    names = ("drone1", "drone2", "drone3")
+    for name, x in zip(names, (-1.0, 0.0, 1.0), strict=True):
+        fly_vehicle(fleet, name, 0.2, 900, offset_enu_m=(x, 0.0, 0.3 * x), vehicles=names)
+    img = render_dashboard([fleet], tmp_path / "fleet.png", work_dir=tmp_path / "replay")
+    assert float(img.std()) > 25.0, float(img.std())
+    world = img[:, : VIEWPORT["width"] * 2 // 5]
+    for name in names:
+        # Each vehicle's flown path, body and heading in the 3-D view (a few hundred pixels each).
+        assert colour_pixels(world, dashboard.vehicle_color(name)) > 200, name
+    assert colour_pixels(world, dashboard.GEOFENCE_COLOR) > 500
 
 
 def main(argv: list[str]) -> int:

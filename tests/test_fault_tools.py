@@ -213,6 +213,40 @@ def test_sockets_of_sees_a_listener_and_a_bound_udp_socket() -> None:
         assert ("udp", "0.0.0.0", u.getsockname()[1]) in listeners
 
 
+def test_the_suites_leak_check_names_a_file_left_open_in_a_reference_cycle(tmp_path: Path) -> None:
+    from tests.conftest import collect_leaked_files
+
+    assert collect_leaked_files() == []
+    path = tmp_path / "left-open.txt"
+    cycle: dict[str, Any] = {"file": path.open("w")}
+    cycle["self"] = cycle  # only the garbage collector frees it, some time later
+    del cycle
+    leaks = collect_leaked_files()  # closes it: nothing is left for a later test
+    assert len(leaks) == 1 and "unclosed file" in leaks[0] and str(path) in leaks[0], leaks
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "tests/test_flight_failsafes.py Flying.close() reaps gcs fly only while it runs: when it has exited and "
+    "finish() was not called (a test failing in wait_event, e.g. 'gcs fly exited early'), its stdout/stderr "
+    "pipes stay open and the garbage collector closes them during a later test (the ResourceWarning that "
+    "pyproject.toml used to ignore). Fix: communicate() whenever the pipes are still open."))
+def test_flying_close_leaves_no_pipe_open_when_gcs_fly_ended_on_its_own(tmp_path: Path) -> None:
+    import warnings
+
+    from tests.conftest import collect_leaked_files
+    from tests.test_flight_failsafes import Flying
+
+    f = Flying(tmp_path / "rec", "--traj", "hover", "--duration", "-3")  # refused at once, exit 2
+    assert f.proc.wait(60) == 2
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        f.close()
+        del f  # the last reference: a pipe still open is closed (and warned about) here
+        leaks = [str(w.message) for w in caught if issubclass(w.category, ResourceWarning)]
+        leaks += collect_leaked_files()
+    assert leaks == []
+
+
 def test_plant_proc_starts_and_stops(tmp_path: Path, plants: list[PlantProc]) -> None:
     p = PlantProc(tmp_path, {"duration_s": 0.5})
     plants.append(p)

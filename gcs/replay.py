@@ -20,6 +20,8 @@ vehicle's flight.rrd together as ONE recording on :func:`gcs.dashboard.fleet_blu
 files already share a recording id with their entities under ``/vehicles/<name>/`` and are opened as
 they are; files that do not (recorded one vehicle per recording) are first merged into
 ``FLEET/replay/fleet.rrd`` with each vehicle's entities moved under ``/vehicles/<name>/``.
+``gcs replay FLEET/drone1`` opens one vehicle's file on the fleet layout for it; two fleet vehicles
+(``gcs replay FLEET/drone1 FLEET/drone2``) overlay like any two flights (their prefix taken off).
 """
 
 from __future__ import annotations
@@ -138,8 +140,31 @@ def overlay_path(entity: str, tag: str) -> str | None:
     return f"{e}/{tag}"
 
 
-def write_overlay(runs: Sequence[ReplayRun], out: Path, *, blueprint: Any) -> Path:
-    """Write one recording holding every run (see the module docstring) to ``out``; returns it."""
+def vehicle_of(entity_paths: Sequence[str]) -> str | None:
+    """The fleet vehicle a recording belongs to, when all its entities sit under ``/vehicles/<name>/``
+    (a fleet flight's per-vehicle flight.rrd), else ``None`` (the single-vehicle layout)."""
+    own = [str(p) for p in entity_paths if not str(p).startswith("/__properties")]
+    names = dashboard.vehicles_in(own)
+    if len(names) != 1:
+        return None
+    root = dashboard.vehicle_root(names[0])
+    return names[0] if all(p == root or p.startswith(root + "/") for p in own) else None
+
+
+def _unprefixed(entity: str, vehicle: str | None) -> str:
+    """``/vehicles/<vehicle>/channels/z/ref`` -> ``/channels/z/ref`` (unchanged without a vehicle)."""
+    e = "/" + str(entity).strip("/")
+    if vehicle is None:
+        return e
+    root = dashboard.vehicle_root(vehicle)
+    return (e[len(root):] or "/") if e == root or e.startswith(root + "/") else e
+
+
+def write_overlay(runs: Sequence[ReplayRun], out: Path, *, blueprint: Any,
+                  vehicles: Sequence[str | None] | None = None) -> Path:
+    """Write one recording holding every run (see the module docstring) to ``out``; returns it.
+    ``vehicles``: per run, the fleet vehicle whose ``/vehicles/<name>/`` prefix its entities carry
+    (:func:`vehicle_of`; taken off so that the runs overlay in the single-vehicle layout)."""
     import rerun as rr
 
     from gcs.rerun_log import log_health_styles, log_styles
@@ -153,18 +178,20 @@ def write_overlay(runs: Sequence[ReplayRun], out: Path, *, blueprint: Any) -> Pa
         rec.send_blueprint(blueprint)
         rec.send_recording_name(" vs ".join(f"{r.controller} {r.trajectory} ({t[0].upper()})"
                                             for r, t in zip(runs, tags, strict=True)))
-        for run, tag, color in zip(runs, tags, colors, strict=True):
+        prefixes = list(vehicles) if vehicles is not None else [None] * len(runs)
+        for run, tag, color, vehicle in zip(runs, tags, colors, prefixes, strict=True):
             label = f"{run.controller} {tag[0].upper()}"
             sources: list[str] = []
             chunks = []
             for chunk in read_rrd(run.rrd).stream():
-                if run is not runs[0] and chunk.entity_path == "/world":
+                entity = _unprefixed(chunk.entity_path, vehicle)
+                if run is not runs[0] and entity == "/world":
                     continue
-                target = overlay_path(chunk.entity_path, tag)
+                target = overlay_path(entity, tag)
                 if target is None:
                     continue
                 chunks.append(chunk.with_entity_path(target))
-                bits = chunk.entity_path.strip("/").split("/")
+                bits = entity.strip("/").split("/")
                 if len(bits) == 3 and bits[0] == "health" and bits[1] not in sources:
                     sources.append(bits[1])
             rec.send_chunks(chunks)
@@ -184,14 +211,18 @@ def write_overlay(runs: Sequence[ReplayRun], out: Path, *, blueprint: Any) -> Pa
 
 def _sources(rrd: Path) -> list[str]:
     try:
-        reader = read_rrd(rrd)
-        try:
-            paths = [str(p) for p in reader.store().schema().entity_paths()]
-        except RuntimeError:  # no footer (a flight killed before its end): read the chunks instead
-            paths = sorted({str(c.entity_path) for c in reader.stream()})
-        return dashboard.sources_in(paths)
+        paths = _entity_paths(rrd)
+        vehicle = vehicle_of(paths)
+        return dashboard.sources_in([_unprefixed(p, vehicle) for p in paths])
     except Exception:  # a damaged recording still replays, on the generic health view
         return []
+
+
+def _vehicle(rrd: Path) -> str | None:
+    try:
+        return vehicle_of(_entity_paths(rrd))
+    except Exception:
+        return None
 
 
 def _entity_paths(rrd: Path) -> list[str]:
@@ -345,14 +376,21 @@ def plan_replay(paths: Sequence[Path], *, serve: bool = False, separate: bool = 
     for r in runs:
         sources += [s for s in _sources(r.rrd) if s not in sources]
     overlay = len(runs) == 2 and not separate
-    blueprint = dashboard.make_blueprint(sources, overlay=overlay)
+    vehicles = [_vehicle(r.rrd) for r in runs]
+    if not overlay and all(vehicles):
+        # One vehicle of a fleet (its entities under /vehicles/<name>/): the fleet layout for it.
+        names = list(dict.fromkeys(v for v in vehicles if v))
+        blueprint = dashboard.fleet_blueprint(names)
+    else:
+        blueprint = dashboard.make_blueprint(sources, overlay=overlay)
     rbl = folder / BLUEPRINT_FILE
     try:
         blueprint.save(APPLICATION_ID, str(rbl))
     except Exception as exc:
         raise ReplayError(f"cannot write the blueprint {rbl}: {exc}") from None
     if overlay:
-        files = [write_overlay(runs, folder / f"overlay_{runs[0].name}_vs_{runs[1].name}.rrd", blueprint=blueprint)]
+        files = [write_overlay(runs, folder / f"overlay_{runs[0].name}_vs_{runs[1].name}.rrd", blueprint=blueprint,
+                               vehicles=vehicles)]
     else:
         files = [r.rrd for r in runs]
     files.append(rbl)

@@ -218,3 +218,34 @@ def test_runs_lists_each_vehicle_of_a_fleet(fleet: dict[str, Any]) -> None:
     for name in ("drone1", "drone2"):
         assert f"{FLEET}/{name}" in proc.stdout
         assert f"{fleet['metrics'][name]['metrics']['xy']['mae']:.4g}" in proc.stdout
+
+
+def _blueprint_text(rbl: Path) -> str:
+    """Every string column of a saved blueprint (view names, origins, contents queries), joined."""
+    reader = RrdReader(rbl)
+    out = []
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        rb = chunk.to_record_batch()
+        for i, field in enumerate(rb.schema):
+            if "string" in str(field.type) or "utf8" in str(field.type):
+                out.append(str(rb.column(i).to_pylist()))
+    return " ".join(out)
+
+
+def test_replay_of_one_fleet_vehicle_and_an_overlay_of_two(fleet: dict[str, Any], tmp_path: Path) -> None:
+    """``gcs replay FLEET/drone1``: its file as it is, on the fleet layout for that vehicle (its entities
+    are under /vehicles/drone1/); two fleet vehicles overlaid: the prefix taken off, the runs one level
+    down in the single-vehicle layout, as for any two flights."""
+    root = fleet["root"]
+    proc = gcs("replay", str(root / "drone1"), "--print-command", "--out", str(tmp_path / "one"))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split()[1:] == [str(root / "drone1" / "flight.rrd"), str(tmp_path / "one" / "dashboard.rbl")]
+    text = _blueprint_text(tmp_path / "one" / "dashboard.rbl")
+    assert "/vehicles/drone1/channels/z" in text and "/vehicles/drone2" not in text
+    proc = gcs("replay", str(root / "drone1"), str(root / "drone2"), "--print-command", "--out", str(tmp_path / "two"))
+    assert proc.returncode == 0, proc.stderr
+    overlay = Path(proc.stdout.split()[1])
+    paths = {str(c.entity_path) for c in RrdReader(overlay).stream()}
+    assert {"/channels/z/actual/a_hodfc", "/channels/z/actual/b_hodfc", "/world/a_hodfc/vehicle",
+            "/world/b_hodfc/vehicle", "/events/a_hodfc", "/events/b_hodfc"} <= paths
+    assert not [p for p in paths if p.startswith("/vehicles")]

@@ -160,7 +160,9 @@ def test_static_world_and_styles(tmp_path: Path) -> None:
     assert columns(path, "/world/vehicle/axes", "TransformAxes3D:axis_length", static=True)
     assert columns(path, "/world/vehicle/body", "Boxes3D:half_sizes", static=True)
     # Series styles: grey reference, the controller's colour for the flight's own series; names fixed.
-    rgba = lambda rgb: (rgb[0] << 24) | (rgb[1] << 16) | (rgb[2] << 8) | 0xFF  # noqa: E731
+    def rgba(rgb: tuple[int, int, int]) -> int:
+        return (rgb[0] << 24) | (rgb[1] << 16) | (rgb[2] << 8) | 0xFF
+
     ref_colors = [c for c in columns(path, "/channels/z/ref", "SeriesLines:colors") if c is not None]
     act_colors = [c for c in columns(path, "/channels/z/actual", "SeriesLines:colors") if c is not None]
     assert ref_colors == [[rgba(dashboard.REFERENCE_COLOR)]]

@@ -204,8 +204,8 @@ def test_ground_station_frozen_mid_flight_ardupilot(tmp_path: Path, flying: list
                  "3.7 s of free-running sim time after the freeze", poll_s=0.05)
     finally:
         os.kill(f.proc.pid, signal.SIGCONT)
-    # The rest of the 20 s circle and the landing take a few seconds of wall time in lockstep.
-    wait_for(lambda: f.proc.poll() is not None, 60.0, "the flight to end after the thaw", poll_s=0.1)
+    # The rest of the 20 s circle and the landing: seconds of wall time in lockstep (faster than real time).
+    wait_for(lambda: f.proc.poll() is not None, 40.0, "the flight to end after the thaw", poll_s=0.1)
     code = f.finish(30.0)
     truth = read_truth(truth_path)
     assert float(np.hypot(before["vx"][-1], before["vy"][-1])) > 0.3, "not moving when frozen"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
 import typer
@@ -39,7 +40,15 @@ def _register() -> None:
     from plant_sim import cli as _sim_cli  # noqa: F401  (gcs sim)
 
 
+#: Rerun's log filter unless the user sets RUST_LOG: its warnings stay on, but not the file sink's
+#: one per flight about flight.rrd being streamed without a footer (gcs.rerun_log does that on
+#: purpose, to keep memory flat, and writes the footer when the flight closes).
+RUST_LOG_DEFAULT = "warn,re_log_encoding::rrd::file_sink=error"
+
+
 def main() -> None:
+    # Before anything imports rerun: its logger reads RUST_LOG once.
+    os.environ.setdefault("RUST_LOG", RUST_LOG_DEFAULT)
     _register()
     err = Console(stderr=True)
     try:

@@ -24,7 +24,6 @@ Liveliness tokens vanish with their session, so a crashed station releases its v
 
 from __future__ import annotations
 
-import inspect
 import json
 import math
 import re
@@ -267,21 +266,13 @@ class FleetFlight:
         self._ran = False
 
     def _dashboard(self) -> tuple[Any, list[str]]:
-        """The fleet blueprint and per-vehicle entity prefixes, if the Rerun log supports them yet."""
-        from gcs.rerun_log import RerunLog
+        """The fleet blueprint and per-vehicle entity prefixes (none for a fleet of one: the
+        single-vehicle layout)."""
+        from gcs.dashboard import fleet_blueprint
 
-        params = inspect.signature(RerunLog).parameters
-        if len(self.names) == 1 or "entity_prefix" not in params:
-            return None, [""] * len(self.names)
-        blueprint = None
-        if "blueprint" in params:
-            try:
-                from gcs.dashboard import fleet_blueprint
-
-                blueprint = fleet_blueprint(self.names)
-            except ImportError:
-                blueprint = None
-        return blueprint, [f"vehicles/{n}" for n in self.names]
+        if len(self.names) == 1:
+            return None, [""]
+        return fleet_blueprint(self.names), [f"vehicles/{n}" for n in self.names]
 
     def vehicle_dir(self, name: str) -> Path:
         return self.record_dir / name

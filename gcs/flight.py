@@ -476,7 +476,10 @@ class Flight:
             self._rerun = RerunLog(self.record_dir / "flight.rrd", mode=cfg.viewer, url=cfg.viewer_url,
                                    recording_id=self.recording_id or self.record_dir.name,
                                    controller=cfg.controller, sources=[s.label for s in cfg.sources],
-                                   recording_name=f"{cfg.controller} {cfg.trajectory.name} ({self.record_dir.name})",
+                                   # A fleet's vehicles share one recording: one name for all of them.
+                                   recording_name=(f"{cfg.controller} {cfg.trajectory.name} fleet ({self.recording_id})"
+                                                   if self.recording_id else
+                                                   f"{cfg.controller} {cfg.trajectory.name} ({self.record_dir.name})"),
                                    **fleet_kw)
             meta = {"controller": cfg.controller, "trajectory": cfg.trajectory.name, "duration_s": self.duration_s,
                     "rate_hz": cfg.loop.rate_hz, "vehicle": cfg.vehicle, "loop_mode": self.mode, **self.meta}

@@ -168,10 +168,13 @@ def fleet_cpu(ctx: BenchContext, res: BenchResult) -> None:
         res.notes.append(f"CPU share with {vehicles_text(n)} (stand-in): NOT MEASURED: {why}")
     track_s = QUICK_FLEET_TRACK_S if ctx.quick else FLEET_TRACK_S
     for n in sizes:
-        try:
-            runs: list[FleetRun] = [fleet_station_run(ctx, n, track_s, f"cpu-{n}-{rep}") for rep in range(ctx.repeats)]
-        except BenchError as exc:
-            res.notes.append(f"CPU share with {vehicles_text(n)} (stand-in): NOT MEASURED: {exc}")
+        runs: list[FleetRun] = []
+        for rep in range(ctx.repeats):
+            try:
+                runs.append(fleet_station_run(ctx, n, track_s, f"cpu-{n}-{rep}"))
+            except BenchError as exc:  # said; the other repeats still count
+                res.notes.append(f"CPU share with {vehicles_text(n)} (stand-in), repeat {rep + 1}: NOT MEASURED: {exc}")
+        if not runs:
             continue
         case = f"gcs fly, {n} stand-in vehicle{'s' if n > 1 else ''}, tracking phase"
         share = res.add(case, "CPU share of one core", "%", [100 * r.cpu_share for r in runs])

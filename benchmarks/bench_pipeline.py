@@ -706,12 +706,16 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
         lasts = [max(t for t, _ in v.setpoints) for v in vehicles if v.setpoints]
         t0, t1 = (max(firsts), min(lasts)) if len(firsts) == n else (0, 0)
         window = "every vehicle commanded (no joint tracking)"
+        if t1 - t0 < 200_000_000 and firsts:
+            # Not even that (vehicles failed while others were still starting): the whole flight,
+            # from the first setpoint to the last; the counts show how much of it was answered.
+            t0, t1 = min(firsts), max(lasts)
+            window = "the whole flight (the station never commanded every vehicle at once)"
     inside_cpu = [sample for sample in cpu if t0 <= sample[0] <= t1]
     if t1 <= t0 or len(inside_cpu) < 2:
         tail = " | ".join(err_path.read_text(encoding="utf-8", errors="replace").strip().splitlines()[-6:])
-        raise BenchError(f"gcs fly with {n} vehicles (exit {proc.returncode}): {len(entered)} of {n} vehicles "
-                         f"reached the tracking phase, never all at once, and the station never commanded all "
-                         f"at once; its stderr ends: {tail}")
+        raise BenchError(f"gcs fly with {n} vehicles (exit {proc.returncode}) sent no setpoints to measure; "
+                         f"its stderr ends: {tail}")
     (c_t0, c0, m0), (c_t1, c1, m1) = inside_cpu[0], inside_cpu[-1]
     # Which pose each setpoint was computed from: the station's own record of the tick that sent it
     # (samples.parquet: clock_s, whose int(ms) is the setpoint's time_boot_ms, and the pose's stamp).
@@ -873,15 +877,20 @@ def fleet_measurements(ctx: BenchContext, res: BenchResult) -> None:
     for n in sizes:
         floors: list[FleetRun] = []
         stations: list[FleetRun] = []
-        try:
-            for rep in range(ctx.repeats):
-                floors.append(fleet_floor_run(ctx, n, floor_s, f"{n}-{rep}"))
-                stations.append(fleet_station_run(ctx, n, track_s, f"{n}-{rep}"))
-        except BenchError as exc:
-            res.notes.append(f"{vehicles_text(n)} (stand-in): NOT MEASURED: {exc}")
+        for rep in range(ctx.repeats):
+            # A repeat that could not run is said, and the others still count.
+            try:
+                floor = fleet_floor_run(ctx, n, floor_s, f"{n}-{rep}")
+                station = fleet_station_run(ctx, n, track_s, f"{n}-{rep}")
+            except BenchError as exc:
+                res.notes.append(f"{vehicles_text(n)} (stand-in), repeat {rep + 1}: NOT MEASURED: {exc}")
+                continue
+            floors.append(floor)
+            stations.append(station)
+        if not stations:
             if n == biggest or n == 1:
                 res.targets.append(Target(f"station overhead p99, {vehicles_text(n)} (stand-in)",
-                                          math.nan, 0.5 if n == 1 else 3.0, "ms", note=f"could not run: {exc}"))
+                                          math.nan, 0.5 if n == 1 else 3.0, "ms", note="could not run (see notes)"))
             continue
         fcase, scase = fleet_case("floor", n), fleet_case("station", n)
         for label, q in qs:

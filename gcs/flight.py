@@ -384,6 +384,9 @@ class Flight:
         self._ticks = 0
         # lockstep state
         self._last_step: int | None = None
+        self._newest_clock_step = -1  # newest tick step heard (Zenoh thread)
+        self._backlog_reported_mono = -math.inf  # when skipping a backlog was last reported
+        self._backlog_resync = False  # the next drain re-baselines at once (a backlog was skipped)
         self._sim_t: float | None = None
         self._step_samples: list[tuple[int, bytes, float]] = []  # poses waiting for their tick
         self._rx_offset = 0
@@ -420,6 +423,9 @@ class Flight:
 
     def on_clock(self, tick: simproto.ClockTick) -> None:
         """Zenoh thread: a lockstep clock tick."""
+        # Noted before queuing: the loop, seeing a newer tick noted than the one it takes, knows
+        # it is behind (e.g. the process was stopped) and skips to the newest.
+        self._newest_clock_step = max(self._newest_clock_step, tick.step)
         self._q.put(("clock", tick, time.monotonic()))
 
     def on_plant_event(self, obj: dict[str, Any]) -> None:
@@ -724,6 +730,19 @@ class Flight:
         samples, self._step_samples = self._step_samples, []
         for idx, payload, at in samples:
             self._absorb_sample(idx, payload, tick.sim_time_s, at)
+        if tick.step < self._newest_clock_step and (self._last_step is None or tick.step > self._last_step):
+            # A backlog of ticks (this process was stopped or starved while the plant free-ran):
+            # answering each in turn would fly the vehicle seconds behind the plant on stale
+            # poses. Take its poses at their own time, answer only the newest tick.
+            self._count("lockstep_backlog_ticks_skipped")
+            if mono - self._backlog_reported_mono >= REJECTION_EVENT_PERIOD_S:  # not every catch-up
+                self._backlog_reported_mono = mono
+                self._say_raw("warning", f"behind the plant's clock (step {tick.step}, newest {self._newest_clock_step}):"
+                                         " skipping to the newest tick "
+                                         f"({self.counters['lockstep_backlog_ticks_skipped']} skipped in all)")
+            self._last_clock_mono = mono
+            self._backlog_resync = True
+            return None
         if self._last_step is not None and tick.step == self._last_step:
             self._count("lockstep_repeated_tick")
             self._resend_last_setpoint()
@@ -870,6 +889,16 @@ class Flight:
         sysid = self.cfg.mavlink.target_system or link.target_system or 1
         need = tx_count - self._rx_offset
         events: list[Any] = link.poll()
+        if self._backlog_resync:
+            # Right after skipping a backlog the plant free-ran: what it sent meanwhile is in or
+            # lost, and waiting out the deadline for the lost part would stall the plant past its
+            # lockstep timeout again (and again). Re-baseline at once instead.
+            self._backlog_resync = False
+            short = need - link.rx_count(sysid)
+            if short > 0:
+                self._count("lockstep_backlog_resync")
+                self._rx_offset += short
+            return events
         deadline = time.monotonic() + LOCKSTEP_DRAIN_DEADLINE_S
         while link.rx_count(sysid) < need:
             remaining = deadline - time.monotonic()

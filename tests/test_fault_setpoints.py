@@ -13,6 +13,7 @@ free-runs at real time once the frozen ground station stops answering (docs/PROT
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -164,17 +165,7 @@ def test_ground_station_frozen_mid_flight(tmp_path: Path, flying: list[Flying]) 
     assert np.all(truth["armed"][truth["t"] > landed_at] == 0.0), "armed again after the failsafe landing"
 
 
-# Found by this test (package code, not fixed here): see the reason.
-FROZEN_BACKLOG = pytest.mark.xfail(strict=True, reason=(
-    "gcs/flight.py lockstep: thawed after a freeze shorter than its watchdogs, the ground station answers the "
-    "ticks queued while it was frozen one by one and flies ~4 s behind the plant, which free-ran meanwhile "
-    "(plant_sim applies the stale answers as setpoints): the vehicle oscillates with growing amplitude "
-    "(z 0.66-1.12 m, 0.9 m/s sideways after 8 s) and the flight crawls; after an 8 s freeze the same flew it "
-    "into the ground at 1 m/s. It should skip the backlog to the newest tick or stop commanding."))
-
-
 @pytest.mark.e2e
-@FROZEN_BACKLOG
 def test_ground_station_frozen_mid_flight_ardupilot(tmp_path: Path, flying: list[Flying]) -> None:  # noqa: F811
     # ArduPilot's failsafe for a silent GUIDED velocity stream: GUID_TIMEOUT (1.5 s here), then it
     # stops and holds where it is, still flying in GUIDED (it does not land by itself). The freeze
@@ -213,7 +204,9 @@ def test_ground_station_frozen_mid_flight_ardupilot(tmp_path: Path, flying: list
     # in the air, in GUIDED.
     held = (truth["t"] > t_stop + 3.0) & (truth["t"] <= t_stop + 3.7)
     assert held.any()
-    assert np.all(np.hypot(truth["vx"][held], truth["vy"][held]) < 0.05), "still moving after GUID_TIMEOUT"
+    # The freeze comes up to 1 s after t_stop, so the window may still see the end of the stop.
+    speed = np.hypot(truth["vx"][held], truth["vy"][held])
+    assert speed[-1] < 0.05 and float(np.max(speed)) < 0.15, f"still moving after GUID_TIMEOUT: {speed}"
     assert np.all(truth["armed"][held] == 1.0) and np.all(np.abs(truth["z"][held] - 1.0) < 0.2)
     assert set(truth["mode"][held]) == {"GUIDED"}
     assert "Traceback" not in f.stderr
@@ -223,3 +216,7 @@ def test_ground_station_frozen_mid_flight_ardupilot(tmp_path: Path, flying: list
     flying_on = after & (truth["armed"] == 1.0) & (truth["mode"] == "GUIDED")
     assert float(np.min(truth["z"][flying_on])) > 0.5 or not flying_on.any(), (code, f.stderr)
     assert float(np.max(truth["z"][after])) < 1.5, (code, f.stderr)
+    # How: the station skipped the ticks queued while it was stopped and answered the newest.
+    flight_counters = json.loads((rec / "metrics.json").read_text())["counters"]["flight"]
+    assert flight_counters.get("lockstep_backlog_ticks_skipped", 0) > 100, flight_counters
+    assert code == 0, f.stderr  # and it went on to fly the rest of its circle and land

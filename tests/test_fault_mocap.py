@@ -285,6 +285,8 @@ def test_mocap_rejections_are_shown_as_events(tmp_path: Path, flying: list[Flyin
     session = open_session(as_options(connect=[endpoint]))
     try:
         pub = session.declare_publisher(KEY)
+        # A put before the ground station's subscriber is routed to us reaches nobody.
+        wait_for(lambda: bool(pub.matching_status.matching), 30.0, "the ground station's mocap subscriber")
         pub.put(BAD_INPUTS["truncated"][0])
         pub.put(_rogue_payloads(9.0)[4][1])  # NaN position
         pub.undeclare()

@@ -225,11 +225,6 @@ def test_the_suites_leak_check_names_a_file_left_open_in_a_reference_cycle(tmp_p
     assert len(leaks) == 1 and "unclosed file" in leaks[0] and str(path) in leaks[0], leaks
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "tests/test_flight_failsafes.py Flying.close() reaps gcs fly only while it runs: when it has exited and "
-    "finish() was not called (a test failing in wait_event, e.g. 'gcs fly exited early'), its stdout/stderr "
-    "pipes stay open and the garbage collector closes them during a later test (the ResourceWarning that "
-    "pyproject.toml used to ignore). Fix: communicate() whenever the pipes are still open."))
 def test_flying_close_leaves_no_pipe_open_when_gcs_fly_ended_on_its_own(tmp_path: Path) -> None:
     import warnings
 

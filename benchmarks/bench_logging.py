@@ -178,7 +178,10 @@ def fleet_cpu(ctx: BenchContext, res: BenchResult) -> None:
             continue
         case = f"gcs fly, {n} stand-in vehicle{'s' if n > 1 else ''}, tracking phase"
         share = res.add(case, "CPU share of one core", "%", [100 * r.cpu_share for r in runs])
-        res.add(case, "CPU per vehicle per tick", "µs", [1e6 * r.cpu_share / (n * RATE_HZ) for r in runs])
+        # Per setpoint actually sent: a station that falls behind sends fewer than 120 a second.
+        res.add(case, "CPU per setpoint sent (all vehicles)", "µs",
+                [1e6 * r.cpu_share / (n * r.mean_rate_hz) if r.mean_rate_hz > 0 else math.nan for r in runs])
+        res.add(case, "mean setpoint rate per vehicle", "Hz", [r.mean_rate_hz for r in runs], better="higher")
         res.add(case, "slowest vehicle's setpoint rate", "Hz", [r.min_rate_hz for r in runs], better="higher")
         windows = "; ".join(f"{r.window_s:.1f} s of {r.window}" for r in runs)
         res.notes.append(f"{vehicles_text(n)} (stand-in): {share.best:.0f} % of one core (over 100 %: more than one core, "

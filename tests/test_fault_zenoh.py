@@ -4,9 +4,11 @@ flight holds on the mocap loss and resumes; a router that stays down longer than
 ``failsafe.land_after_s`` makes it land by the failsafe (MAVLink needs no Zenoh). Real time (the plant's own process, not lockstep: its clock ticks would
 stop with the router too), asserted from the plant's truth.csv.
 
-The router is a Python Zenoh session in router mode in its own process; ``restart`` on its stdin
-closes the session and opens a new one on the same endpoint, so the outage is what the sessions
-need to notice the loss and reconnect (``connect/retry``)."""
+The router is a Python Zenoh session in router mode in its own process; ``down``/``up`` on its
+stdin close its session and open a new one on the same endpoint. The restart test keeps it down
+until the station has seen the outage (an instant restart can be shorter than the 0.1 s hold
+threshold when both clients reconnect at once), then both sessions must reconnect
+(``connect/retry``)."""
 
 from __future__ import annotations
 
@@ -138,7 +140,14 @@ def test_router_restart_mid_flight_holds_then_resumes(tmp_path: Path, plants: li
     try:
         wait_for(lambda: gcs.poll() is None and any("approach -> track" in e["text"] for e in events(rec)), 120.0,
                  "the tracking phase", poll_s=0.1)
-        router.restart()
+        # Down until the station has seen the outage (a restart at once can be shorter than the
+        # 0.1 s hold threshold when both clients reconnect within it), then up again.
+        router.down()
+        try:
+            wait_for(lambda: gcs.poll() is None and any(e["text"].startswith("track -> hold") for e in events(rec)),
+                     60.0, "the hold on the mocap outage", poll_s=0.05)
+        finally:
+            router.up()
         _, err = gcs.communicate(timeout=120)
     finally:
         if gcs.poll() is None:

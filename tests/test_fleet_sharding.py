@@ -55,6 +55,9 @@ class Station:
     def close(self) -> None:
         if self.proc.poll() is None:
             self.proc.kill()
+        # Also when it ended on its own and finish() was never called (a failed assertion):
+        # communicate() reads and closes both pipes, which the GC would otherwise close later.
+        if any(p is not None and not p.closed for p in (self.proc.stdout, self.proc.stderr)):
             self.proc.communicate(timeout=30)
 
 

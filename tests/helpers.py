@@ -2,21 +2,44 @@
 
 from __future__ import annotations
 
+import random
 import socket
 import time
 from collections.abc import Callable
 
+#: Ports handed to tests come from below the kernel's ephemeral range (32768-60999 here; see
+#: /proc/sys/net/ipv4/ip_local_port_range). A port taken with bind(0) is an ephemeral one: until
+#: the test's process binds it, any socket that autobinds (a plant's udpout, a Zenoh client's
+#: connection) may get the same number, and then a plant's heartbeats to "the station" arrive at
+#: its own socket (pymavlink binds with SO_REUSEADDR): a flaky "no MAVLink at all".
+_PORT_RANGE = (20000, 32000)
+_handed_out: set[tuple[int, int]] = set()
+_rng = random.Random()
+
+
+def _free_port(kind: int) -> int:
+    for _ in range(1000):
+        port = _rng.randrange(*_PORT_RANGE)
+        if (kind, port) in _handed_out:  # given to a test that may not have bound it yet
+            continue
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _handed_out.add((kind, port))
+        return port
+    raise AssertionError(f"no free port in {_PORT_RANGE}")
+
 
 def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A free TCP port on 127.0.0.1, outside the ephemeral range, not handed out before."""
+    return _free_port(socket.SOCK_STREAM)
 
 
 def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A free UDP port on 127.0.0.1, outside the ephemeral range, not handed out before."""
+    return _free_port(socket.SOCK_DGRAM)
 
 
 def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.01) -> None:

@@ -745,6 +745,11 @@ class Flight:
             return None
         if self._last_step is not None and tick.step == self._last_step:
             self._count("lockstep_repeated_tick")
+            # Read MAVLink too: a udpin link learns where to send only from a received datagram,
+            # and at start-up the plant's first messages can all have gone before we listened;
+            # its join heartbeats (1 Hz) then wait in the socket, and without this read every
+            # re-sent answer went nowhere (the plant re-sent tick 0 until the watchdog fired).
+            self._absorb_link_events()
             self._resend_last_setpoint()
             return None
         if self._last_step is not None and tick.step < self._last_step:
@@ -760,6 +765,17 @@ class Flight:
             self._first_sim_t = tick.sim_time_s
         self._tick_info = tick
         return float(tick.sim_time_s)
+
+    def _absorb_link_events(self) -> None:
+        """MAVLink read between ticks, its events handed to the sequencer at the last tick's time."""
+        events = self._link.poll()
+        if not events or self.seq is None or self._last_tick_now is None:
+            return
+        now = self._last_tick_now
+        acts: list[Any] = []
+        for ev in events:
+            acts += self.seq.on_event(now, ev)
+        self._carry_out(now, acts)
 
     def _wait_mocap(self) -> float | None:
         fallback = self._last_tick_mono + MOCAP_FALLBACK_PERIODS * self.period_s

@@ -8,9 +8,6 @@ plant vehicle runs on its own clock, answered by its own station."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,6 +18,7 @@ from gcs.config import load_fleet
 from gcs.sim_child import SimChild, plant_config_for_fleet
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
 from tests.test_fault_zenoh import Router, routers  # noqa: F401  (fixture)
+from tests.test_fleet_sitl import BackgroundFly, background  # noqa: F401  (fixture)
 from tests.test_fly_e2e import assert_landed_and_disarmed, events, read_truth
 
 pytestmark = pytest.mark.e2e
@@ -37,40 +35,6 @@ def station_toml(router: str, vehicles: list[tuple[str, int, float]], *, hover_s
     return "\n".join(lines) + "\n"
 
 
-class Station:
-    """``gcs fly --config`` in the background; always killed and reaped at the end."""
-
-    def __init__(self, *args: str) -> None:
-        env = {**os.environ, "COLUMNS": "200"}
-        self.proc = subprocess.Popen([sys.executable, "-m", "gcs", "fly", "--viewer", "none", "--quiet", *args],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, env=env)
-        self.out = self.err = ""
-
-    def finish(self, timeout_s: float) -> int:
-        out, err = self.proc.communicate(timeout=timeout_s)
-        self.out, self.err = " ".join(out.split()), " ".join(err.split())
-        return self.proc.returncode
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        # Also when it ended on its own and finish() was never called (a failed assertion):
-        # communicate() reads and closes both pipes, which the GC would otherwise close later.
-        if any(p is not None and not p.closed for p in (self.proc.stdout, self.proc.stderr)):
-            self.proc.communicate(timeout=30)
-
-
-@pytest.fixture
-def stations() -> Iterator[list[Station]]:
-    started: list[Station] = []
-    try:
-        yield started
-    finally:
-        for s in started:
-            s.close()
-
-
 @pytest.fixture
 def plant_children() -> Iterator[list[SimChild]]:
     started: list[SimChild] = []
@@ -82,7 +46,7 @@ def plant_children() -> Iterator[list[SimChild]]:
 
 
 def test_two_stations_share_a_four_vehicle_plant_and_a_third_is_refused_an_owned_vehicle(
-        tmp_path: Path, routers: list[Router], stations: list[Station],  # noqa: F811
+        tmp_path: Path, routers: list[Router], background: list[BackgroundFly],  # noqa: F811
         plant_children: list[SimChild]) -> None:
     router = f"tcp/127.0.0.1:{free_tcp_port()}"
     routers.append(Router(router))
@@ -103,10 +67,10 @@ def test_two_stations_share_a_four_vehicle_plant_and_a_third_is_refused_an_owned
     plant.start()
 
     rec = {s: tmp_path / f"rec-{s}" for s in ("a", "b", "c")}
-    a = Station("--config", str(toml["a"]), "--record", str(rec["a"]))
-    stations.append(a)
-    b = Station("--config", str(toml["b"]), "--record", str(rec["b"]))
-    stations.append(b)
+    a = BackgroundFly("--config", str(toml["a"]), "--record", str(rec["a"]))
+    background.append(a)
+    b = BackgroundFly("--config", str(toml["b"]), "--record", str(rec["b"]))
+    background.append(b)
 
     def flying(r: Path, name: str) -> bool:
         assert a.proc.poll() is None and b.proc.poll() is None, "a station ended early"
@@ -117,9 +81,9 @@ def test_two_stations_share_a_four_vehicle_plant_and_a_third_is_refused_an_owned
              poll_s=0.1)
     c_cfg = tmp_path / "c.toml"
     c_cfg.write_text(f'[loop]\nmode = "lockstep"\n[zenoh]\nconnect = ["{router}"]\n[zenoh.extra]\nmode = "client"\n')
-    c = Station("--config", str(c_cfg), "--vehicle", "drone1", "--mavlink", f"udpin:127.0.0.1:{free_udp_port()}",
+    c = BackgroundFly("--config", str(c_cfg), "--vehicle", "drone1", "--mavlink", f"udpin:127.0.0.1:{free_udp_port()}",
                 "--traj", "hover", "--duration", "2", "--disturb-endpoint", "none", "--record", str(rec["c"]))
-    stations.append(c)
+    background.append(c)
     code_c = c.finish(120.0)
     assert code_c != 0
     assert "vehicle 'drone1' is already flown by another ground station" in c.err, c.err + c.out

@@ -201,7 +201,7 @@ sim = {{ sources = [] }}
     assert blind["armed"].max() == 0.0 and blind["z"].max() < 0.01, "the blind vehicle was armed"
 
 
-class _Background:
+class BackgroundFly:
     """``gcs fly`` in the background; always killed and reaped at the end."""
 
     def __init__(self, *args: str) -> None:
@@ -226,8 +226,8 @@ class _Background:
 
 
 @pytest.fixture
-def background() -> Iterator[list[_Background]]:
-    started: list[_Background] = []
+def background() -> Iterator[list[BackgroundFly]]:
+    started: list[BackgroundFly] = []
     try:
         yield started
     finally:
@@ -237,10 +237,10 @@ def background() -> Iterator[list[_Background]]:
 
 @pytest.mark.parametrize("presses", [1, 2])
 def test_ctrl_c_lands_every_vehicle_and_a_second_leaves_them_all_holding(
-        tmp_path: Path, background: list[_Background], presses: int) -> None:
+        tmp_path: Path, background: list[BackgroundFly], presses: int) -> None:
     port, zen = consecutive_udp_ports(2), free_tcp_port()
     rec = tmp_path / "rec"
-    fly = _Background("--sim", "--lockstep", "--vehicles", "2", "--traj", "hover", "--duration", "60",
+    fly = BackgroundFly("--sim", "--lockstep", "--vehicles", "2", "--traj", "hover", "--duration", "60",
                       "--mavlink", f"udpin:127.0.0.1:{port}", "--zenoh-connect", f"tcp/127.0.0.1:{zen}",
                       "--record", str(rec))
     background.append(fly)

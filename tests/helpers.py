@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import random
 import socket
+import subprocess
 import time
 from collections.abc import Callable
 
@@ -40,6 +41,15 @@ def free_tcp_port() -> int:
 def free_udp_port() -> int:
     """A free UDP port on 127.0.0.1, outside the ephemeral range, not handed out before."""
     return _free_port(socket.SOCK_DGRAM)
+
+
+def reap(proc: subprocess.Popen[str]) -> None:
+    """Kill ``proc`` if it still runs, and read and close its pipes also when it ended on its own
+    (a test failing before it called communicate()): the GC would otherwise close them later."""
+    if proc.poll() is None:
+        proc.kill()
+    if any(p is not None and not p.closed for p in (proc.stdout, proc.stderr)):
+        proc.communicate(timeout=30)
 
 
 def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.01) -> None:

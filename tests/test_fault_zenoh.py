@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.helpers import free_tcp_port, wait_for
+from tests.helpers import free_tcp_port, reap, wait_for
 from tests.test_fault_tools import PlantProc, plants  # noqa: F401  (fixture)
 from tests.test_fly_e2e import events, read_samples, read_truth
 
@@ -150,10 +150,7 @@ def test_router_restart_mid_flight_holds_then_resumes(tmp_path: Path, plants: li
             router.up()
         _, err = gcs.communicate(timeout=120)
     finally:
-        if gcs.poll() is None:
-            gcs.kill()
-        if gcs.stdout is not None and not gcs.stdout.closed:
-            gcs.communicate(timeout=30)  # reaps it and closes both pipes (also when it ended early)
+        reap(gcs)
     plant.stop()
     err = " ".join(err.split())
     assert gcs.returncode == 0, err
@@ -197,10 +194,7 @@ def test_router_down_longer_than_land_after_lands_by_the_failsafe(tmp_path: Path
         _, err = gcs.communicate(timeout=120)
         router.up()
     finally:
-        if gcs.poll() is None:
-            gcs.kill()
-        if gcs.stdout is not None and not gcs.stdout.closed:
-            gcs.communicate(timeout=30)
+        reap(gcs)
     plant.stop()
     err = " ".join(err.split())
     assert gcs.returncode == 3, err

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from gcs.trajectories import in_formation, make_trajectory
-from tests.helpers import free_tcp_port, free_udp_port, wait_for
+from tests.helpers import free_tcp_port, free_udp_port, reap, wait_for
 from tests.test_fly_e2e import (
     FLY_TIMEOUT_S,
     assert_landed_and_disarmed,
@@ -217,12 +217,7 @@ class BackgroundFly:
         return self.proc.returncode
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        # Also when it ended on its own and finish() was never called (a failed assertion):
-        # communicate() reads and closes both pipes, which the GC would otherwise close later.
-        if any(p is not None and not p.closed for p in (self.proc.stdout, self.proc.stderr)):
-            self.proc.communicate(timeout=30)
+        reap(self.proc)
 
 
 @pytest.fixture

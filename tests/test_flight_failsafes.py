@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -14,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.helpers import wait_for
+from tests.helpers import reap, wait_for
 from tests.test_fly_e2e import (
     assert_landed_and_disarmed,
     contains,
@@ -126,12 +125,7 @@ class Flying:
         return int(children[0])
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        # Also when it ended on its own and finish() was never called (a failed wait_event):
-        # communicate() reads and closes both pipes, which the GC would otherwise close later.
-        if any(p is not None and not p.closed for p in (self.proc.stdout, self.proc.stderr)):
-            self.proc.communicate(timeout=30)
+        reap(self.proc)
 
 
 @pytest.fixture
@@ -191,8 +185,7 @@ def test_lockstep_watchdog_when_the_plant_stops_ticking(tmp_path: Path, flying: 
     plant = f.plant_pid()
     os.kill(plant, signal.SIGSTOP)  # frozen: no more clock ticks
     try:
-        started = time.monotonic()
-        code = f.finish(60.0)
+        code = f.finish(60.0)  # a deadline: it must end on its own
     finally:
         try:
             os.kill(plant, signal.SIGCONT)
@@ -200,7 +193,6 @@ def test_lockstep_watchdog_when_the_plant_stops_ticking(tmp_path: Path, flying: 
             pass
     assert code == 3, f.stderr
     assert "the lockstep clock stopped: no tick from the plant on sim/drone1/clock for 5 s of wall time" in f.stderr
-    assert time.monotonic() - started < 60.0
     # The ground station stopped its plant on the way out (SIGTERM, then SIGKILL for a frozen one).
     wait_for(lambda: not Path(f"/proc/{plant}").exists() or "Z" in Path(f"/proc/{plant}/stat").read_text().split()[2],
              20.0, "the plant to be gone")

@@ -77,12 +77,31 @@ def stamp_from_seconds(t_s: float) -> tuple[int, int]:
     return int(sec), int(nsec)
 
 
-# Compiled once: the decoder runs for every pose of every source.
-_STRUCTS = {e: (struct.Struct(e + "iII"), struct.Struct(e + "7d")) for e in ("<", ">")}
-
-
 def _pad8(n: int) -> int:
     return (n + 7) & ~7
+
+
+# Compiled once, because the decoder runs for every pose of every source: the fixed head
+# (encapsulation, stamp, frame_id length) and, per frame_id length, the rest in one unpack
+# (the string with its NUL, the padding, position and orientation). Offsets are from the start
+# of the payload, i.e. 4 + the CDR offset.
+_HEAD_LE = struct.Struct("<4siII")
+_HEAD_BE = struct.Struct(">iII")
+
+
+def _tail(end: str, slen: int) -> struct.Struct:
+    return struct.Struct(f"{end}{slen}s{_pad8(12 + slen) - 12 - slen}x7d")
+
+
+_TAIL_LE = [_tail("<", n) for n in range(MAX_FRAME_ID_BYTES + 1)]
+_TAIL_BE = [_tail(">", n) for n in range(MAX_FRAME_ID_BYTES + 1)]
+#: The whole payload's length (encapsulation included) of a PoseStamped with a frame_id of n bytes + NUL.
+_SIZE = [4 + _pad8(12 + n) + 56 for n in range(MAX_FRAME_ID_BYTES + 1)]
+
+#: What :func:`decode_pose_fields` returns: stamp sec, stamp nanosec, the frame_id's bytes with
+#: their terminating NUL (not yet checked: see :func:`decode_frame_id`), position x y z (m),
+#: orientation x y z w, all as found in the payload.
+PoseFields = tuple[int, int, bytes, float, float, float, float, float, float, float]
 
 
 def encode_pose_stamped(
@@ -102,48 +121,61 @@ def encode_pose_stamped(
     return ENCAP_CDR_LE + head + body
 
 
+def decode_pose_fields(payload: bytes | bytearray | memoryview) -> PoseFields:
+    """The fields of a CDR PoseStamped (little- or big-endian), without building objects: the
+    fusion's per-pose path. Raises :class:`PoseDecodeError` for every malformed payload, in the
+    order and with the reasons of :func:`decode_pose_stamped`, except the frame_id's own checks
+    (NUL terminator, UTF-8), which are the last there and are left to :func:`decode_frame_id`:
+    a caller that has seen these bytes before need not check them again.
+    """
+    if type(payload) is not bytes:
+        payload = bytes(payload)
+    n = len(payload)
+    if n < 4 + 12:
+        raise PoseDecodeError(DecodeReason.TRUNCATED, f"{n} bytes is too short for a PoseStamped")
+    encap, sec, nsec, slen = _HEAD_LE.unpack_from(payload)
+    tails = _TAIL_LE
+    if encap != ENCAP_CDR_LE:
+        if encap != ENCAP_CDR_BE:
+            raise PoseDecodeError(DecodeReason.BAD_ENCAPSULATION, f"encapsulation {encap.hex()} is not plain CDR")
+        sec, nsec, slen = _HEAD_BE.unpack_from(payload, 4)
+        tails = _TAIL_BE
+    if slen == 0 or slen > MAX_FRAME_ID_BYTES:
+        raise PoseDecodeError(DecodeReason.BAD_STRING, f"frame_id length {slen} out of range 1..{MAX_FRAME_ID_BYTES}")
+    if nsec >= 1_000_000_000:
+        raise PoseDecodeError(DecodeReason.BAD_STRING, f"stamp nanosec {nsec} >= 1e9")
+    size = _SIZE[slen]
+    if n != size:
+        if n < size:
+            raise PoseDecodeError(DecodeReason.TRUNCATED, f"{n} bytes, a PoseStamped with this frame_id needs {size}")
+        if n > size + _MAX_TRAILING_PAD:
+            raise PoseDecodeError(DecodeReason.OVERSIZED, f"{n} bytes, a PoseStamped with this frame_id has {size}")
+        if any(payload[size:]):
+            # End padding is zeros. Non-zero bytes there are data of a longer message: a
+            # TransformStamped with a short child_frame_id is exactly 8 bytes longer and would
+            # otherwise decode as a "pose" (its translation shifted into the position).
+            raise PoseDecodeError(DecodeReason.OVERSIZED, f"{n} bytes, of which the last {n - size} "
+                                  "are not zero padding (another message type, e.g. TransformStamped?)")
+    return (sec, nsec, *tails[slen].unpack_from(payload, 16))
+
+
+def decode_frame_id(raw: bytes) -> str:
+    """The frame_id from its CDR bytes (terminating NUL included, as :func:`decode_pose_fields`
+    returns them). Raises :class:`PoseDecodeError` (``bad_string``) if they are not NUL-terminated
+    UTF-8."""
+    if raw[-1:] != b"\x00":
+        raise PoseDecodeError(DecodeReason.BAD_STRING, "frame_id is not NUL-terminated")
+    try:
+        return raw[:-1].decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise PoseDecodeError(DecodeReason.BAD_STRING, "frame_id is not UTF-8") from exc
+
+
 def decode_pose_stamped(payload: bytes | bytearray | memoryview) -> PoseStamped:
     """Parse a CDR PoseStamped (little- or big-endian). Raises :class:`PoseDecodeError`.
 
     Values are returned as found: finiteness and quaternion norm are checked by
     the fusion, which counts them under their own reasons.
     """
-    buf = bytes(payload)
-    if len(buf) < 4 + 12:
-        raise PoseDecodeError(DecodeReason.TRUNCATED, f"{len(buf)} bytes is too short for a PoseStamped")
-    encap = buf[:4]
-    if encap == ENCAP_CDR_LE:
-        end = "<"
-    elif encap == ENCAP_CDR_BE:
-        end = ">"
-    else:
-        raise PoseDecodeError(DecodeReason.BAD_ENCAPSULATION, f"encapsulation {encap.hex()} is not plain CDR")
-    body = memoryview(buf)[4:]
-    head, data = _STRUCTS[end]
-    sec, nsec, slen = head.unpack_from(body, 0)
-    if slen == 0 or slen > MAX_FRAME_ID_BYTES:
-        raise PoseDecodeError(DecodeReason.BAD_STRING, f"frame_id length {slen} out of range 1..{MAX_FRAME_ID_BYTES}")
-    if nsec >= 1_000_000_000:
-        raise PoseDecodeError(DecodeReason.BAD_STRING, f"stamp nanosec {nsec} >= 1e9")
-    str_end = 12 + slen
-    data_at = _pad8(str_end)
-    need = data_at + 56
-    if len(body) < need:
-        raise PoseDecodeError(DecodeReason.TRUNCATED, f"{len(buf)} bytes, a PoseStamped with this frame_id needs {need + 4}")
-    if len(body) > need + _MAX_TRAILING_PAD:
-        raise PoseDecodeError(DecodeReason.OVERSIZED, f"{len(buf)} bytes, a PoseStamped with this frame_id has {need + 4}")
-    if any(body[need:]):
-        # End padding is zeros. Non-zero bytes there are data of a longer message: a
-        # TransformStamped with a short child_frame_id is exactly 8 bytes longer and would
-        # otherwise decode as a "pose" (its translation shifted into the position).
-        raise PoseDecodeError(DecodeReason.OVERSIZED, f"{len(buf)} bytes, of which the last {len(body) - need} "
-                              "are not zero padding (another message type, e.g. TransformStamped?)")
-    raw = bytes(body[12:str_end])
-    if raw[-1:] != b"\x00":
-        raise PoseDecodeError(DecodeReason.BAD_STRING, "frame_id is not NUL-terminated")
-    try:
-        frame_id = raw[:-1].decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise PoseDecodeError(DecodeReason.BAD_STRING, "frame_id is not UTF-8") from exc
-    px, py, pz, qx, qy, qz, qw = data.unpack_from(body, data_at)
-    return PoseStamped(sec, nsec, frame_id, (px, py, pz), (qx, qy, qz, qw))
+    sec, nsec, raw, px, py, pz, qx, qy, qz, qw = decode_pose_fields(payload)
+    return PoseStamped(sec, nsec, decode_frame_id(raw), (px, py, pz), (qx, qy, qz, qw))

@@ -102,6 +102,34 @@ def claim_vehicle(session: Any, vehicle: str, *, timeout_s: float = OWNER_QUERY_
     return OwnerClaim(token, key)
 
 
+def claim_vehicles(session: Any, vehicles: Sequence[str], *,
+                   timeout_s: float = OWNER_QUERY_TIMEOUT_S) -> dict[str, OwnerClaim | VehicleOwned]:
+    """:func:`claim_vehicle` for many vehicles at once (one query for all of them, so a fleet of 50
+    does not wait 50 query round trips): each vehicle's claim, or the refusal naming the other
+    station's token. Tokens of refused vehicles are released."""
+    station = str(session.info.zid())
+    tokens = {v: session.liveliness().declare_token(owner_key(v, station)) for v in vehicles}
+    try:
+        replies = session.liveliness().get("gcs/*/owner/*", timeout=timeout_s)
+        alive = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+    except BaseException:
+        for token in tokens.values():
+            token.undeclare()
+        raise
+    out: dict[str, OwnerClaim | VehicleOwned] = {}
+    for v, token in tokens.items():
+        mine = owner_key(v, station)
+        others = sorted(k for k in alive if k.startswith(f"gcs/{v}/owner/") and k != mine)
+        if others:
+            token.undeclare()
+            out[v] = VehicleOwned(
+                f"vehicle {v!r} is already flown by another ground station (its Zenoh liveliness token "
+                f"{others[0]} is alive): refused before arming; two stations must never command one vehicle")
+        else:
+            out[v] = OwnerClaim(token, mine)
+    return out
+
+
 # --- flying a fleet ------------------------------------------------------------------------------
 
 
@@ -157,40 +185,6 @@ class FleetResult:
         if any(v.interrupted for v in failed):
             raise FlightInterrupted(text)
         raise FlightAborted(text)
-
-
-class _PlantGate:
-    """Starts the plant once every vehicle's link is open (or its flight ended before that)."""
-
-    def __init__(self, n: int) -> None:
-        self._cond = threading.Condition()
-        self._arrived: set[int] = set()
-        self._n = n
-        self._state = "waiting"  # -> "started" | "failed"
-        self._error = ""
-
-    def arrive(self, i: int) -> None:
-        """Vehicle ``i``'s thread: its link is open (called from its ``start_plant``), or it ended."""
-        with self._cond:
-            self._arrived.add(i)
-            self._cond.notify_all()
-
-    def wait_all(self) -> None:
-        with self._cond:
-            self._cond.wait_for(lambda: len(self._arrived) >= self._n)
-
-    def settle(self, error: str | None) -> None:
-        """The plant started (``None``) or did not (why); only the first word counts."""
-        with self._cond:
-            if self._state == "waiting":
-                self._state, self._error = ("failed", error) if error is not None else ("started", "")
-            self._cond.notify_all()
-
-    def wait_started(self) -> None:
-        with self._cond:
-            self._cond.wait_for(lambda: self._state != "waiting")
-            if self._state == "failed":
-                raise FlightAborted(self._error)
 
 
 class FleetFlight:
@@ -259,10 +253,12 @@ class FleetFlight:
                                       "fleet": {"vehicles": self.names, "index": i}},
                                 allow_command_disturb=allow_command_disturb, command_disturb_endpoint=None,
                                 entity_prefix=prefixes[i], recording_id=self.recording_id if prefixes[i] else None,
-                                blueprint=self.blueprint, claim_owner=claim_owner)
+                                # The fleet claims its vehicles in one query (claim_vehicles).
+                                blueprint=self.blueprint, claim_owner=False)
             except FlightAborted as exc:
                 raise FlightAborted(f"vehicle {name!r}: {exc}") from None
             self.flights.append(flight)
+        self.claim_owner = claim_owner
         self._ran = False
 
     def _dashboard(self) -> tuple[Any, list[str]]:
@@ -322,9 +318,12 @@ class FleetFlight:
     # --- running ------------------------------------------------------------------------------------
 
     def run(self) -> FleetResult:
-        """Fly every vehicle; returns when all have ended. Writes fleet.json. Raises :class:`FlightAborted`
-        only when the plant could not be started (then no vehicle was commanded)."""
-        from gcs.flight import FlightResult
+        """Fly every vehicle from this thread (:class:`gcs.fleet_loop.FleetLoop`); returns when all
+        have ended. Writes fleet.json. Raises :class:`FlightAborted` only when the plant or the
+        fleet's Zenoh session could not be started (then no vehicle was commanded)."""
+        from gcs.disturb_zenoh import open_command_session
+        from gcs.fleet_loop import FleetLoop
+        from gcs.zenoh_conf import open_session
 
         if self._ran:
             raise RuntimeError("a FleetFlight runs once")
@@ -332,72 +331,86 @@ class FleetFlight:
         for name in self.names:
             self.vehicle_dir(name).mkdir(parents=True, exist_ok=True)
         n = len(self.flights)
-        gate = _PlantGate(n)
         results: list[VehicleResult | None] = [None] * n
+        loop = FleetLoop(self.flights)
         child: Any = None
-        if self.plant_config is not None:
-            from gcs.sim_child import SimChild
-
-            child = SimChild(self.plant_config)
-
-        def fly(i: int) -> None:
-            flight, name = self.flights[i], self.names[i]
-
-            def start_plant() -> None:
-                gate.arrive(i)
-                gate.wait_started()
-
-            try:
-                res: FlightResult = flight.run(start_plant=start_plant if child is not None else None)
-                results[i] = VehicleResult(name, self.vehicle_dir(name), res.outcome.value, res.message, res.metrics)
-            except FlightAborted as exc:
-                results[i] = VehicleResult(name, self.vehicle_dir(name), "aborted", str(exc))
-                if self.log is not None:
-                    self.log(name, "abort", str(exc))
-            except Exception as exc:  # a bug in one vehicle's loop must not take the others down
-                results[i] = VehicleResult(name, self.vehicle_dir(name), "aborted",
-                                           f"internal error {type(exc).__name__}: {exc}")
-                if self.log is not None:
-                    self.log(name, "error", f"internal error {type(exc).__name__}: {exc}")
-            finally:
-                gate.arrive(i)
-
-        threads = [threading.Thread(target=fly, args=(i,), name=f"flight-{self.names[i]}", daemon=True)
-                   for i in range(n)]
-        plant_error: str | None = None
+        session = command_session = None
+        claims: dict[str, OwnerClaim | VehicleOwned] = {}
+        live: list[int] = []
         try:
-            for t in threads:
-                t.start()
-            if child is not None:
-                gate.wait_all()
+            # Every link first, then the plant: no vehicle misses the plant's first messages.
+            for i, f in enumerate(self.flights):
                 try:
-                    if not any(t.is_alive() for t in threads):
-                        raise FlightAborted("no vehicle's flight got as far as starting the plant")
-                    child.start()
-                    for f in self.flights:
-                        f.plant_alive = lambda: bool(child.alive)
-                        f.plant_stderr = child.stderr_tail
+                    f.open_link()
+                    live.append(i)
                 except FlightAborted as exc:
-                    plant_error = str(exc)
-                finally:
-                    gate.settle(plant_error)
-            # join() with a timeout keeps the main thread responsive to Ctrl-C (signal handlers run there).
-            for t in threads:
-                while t.is_alive():
-                    t.join(0.2)
+                    self._aborted(results, i, str(exc))
+            if self.plant_config is not None:
+                from gcs.sim_child import SimChild
+
+                if not live:
+                    raise FlightAborted("no vehicle's flight got as far as starting the plant")
+                child = SimChild(self.plant_config)
+                child.start()
+                for f in self.flights:
+                    f.plant_alive = lambda: bool(child.alive)
+                    f.plant_stderr = child.stderr_tail
+            # One Zenoh session (and one for the command-disturbance queryables) for the whole fleet.
+            options = self.configs[0].zenoh.options()
+            session = open_session(options)
+            command_session, _problem = open_command_session(options, None)
+            if self.claim_owner:
+                claims = claim_vehicles(session, [self.names[i] for i in live])
+            for i in list(live):
+                f = self.flights[i]
+                claim = claims.get(self.names[i])
+                try:
+                    if isinstance(claim, VehicleOwned):
+                        raise claim
+                    f.open_rest(session=session, command_session=command_session)
+                except FlightAborted as exc:
+                    live.remove(i)
+                    self._aborted(results, i, str(exc))
+                    f.close()
+            loop.run(live)
         finally:
+            for f in self.flights:
+                try:
+                    f.close()
+                except Exception as exc:  # one vehicle's files must not keep the others open
+                    if self.log is not None:
+                        self.log(f.cfg.vehicle, "error", f"closing failed: {type(exc).__name__}: {exc}")
+            for claim in claims.values():
+                if isinstance(claim, OwnerClaim):
+                    claim.close()
+            for sess in (command_session, session):
+                if sess is not None:
+                    try:
+                        sess.close()
+                    except Exception:  # closing a session that lost its peer; nothing to release
+                        pass
             if child is not None:
-                gate.settle("the fleet stopped before the plant started")
                 # After every flight: the plant's truth logs are complete once it has stopped.
                 child.stop()
-        if plant_error is not None:
-            raise FlightAborted(plant_error)
+        for i in live:
+            name = self.names[i]
+            if i in loop.failures:
+                self._aborted(results, i, loop.failures[i], kind="error")
+                continue
+            res = self.flights[i].result()
+            results[i] = VehicleResult(name, self.vehicle_dir(name), res.outcome.value, res.message, res.metrics)
         out = FleetResult(self.record_dir, [r if r is not None else
                                             VehicleResult(self.names[i], self.vehicle_dir(self.names[i]), "aborted",
                                                           "the flight did not start")
                                             for i, r in enumerate(results)])
         write_fleet_json(out)
         return out
+
+    def _aborted(self, results: list[VehicleResult | None], i: int, message: str, *, kind: str = "abort") -> None:
+        name = self.names[i]
+        results[i] = VehicleResult(name, self.vehicle_dir(name), "aborted", message)
+        if self.log is not None:
+            self.log(name, kind, message)
 
 
 def compact_progress(line: str) -> str:

@@ -168,12 +168,22 @@ class ControlCore:
         so the disturbance acts on the loop like an outside push, not like the law's own output."""
         refs, meas = _channels(ref_pos_enu_m, ref_yaw_rad), _channels(pos_enu_m, yaw_rad)
         u = {ch: float(self.laws[ch].update(refs[ch], meas[ch], dt_s)) for ch in _CHANNELS}
+        cmd, applied = self.finish(u, pos_enu_m, offset)
+        for ch, value in applied.items():
+            self.laws[ch].applied(value)
+        return cmd
+
+    def finish(self, u: Mapping[str, float], pos_enu_m: Any,
+               offset: Mapping[str, float] | None = None) -> tuple[CommandEnu, dict[str, float]]:
+        """The laws' raw output ``u`` by channel -> (the limited command, what each law is told it
+        applied). The second half of :meth:`step`, for a caller that stepped the laws itself (a
+        fleet steps every vehicle's laws in one batch: :mod:`gcs.fleet_loop`)."""
         self.raw = dict(u)
         off = {ch: float(offset.get(ch, 0.0)) for ch in _CHANNELS} if offset else None
         cmd = self.limit({ch: u[ch] + off[ch] for ch in _CHANNELS} if off else u, pos_enu_m)
-        for ch, value in cmd.by_channel().items():
-            self.laws[ch].applied(value - off[ch] if off else value)
-        return cmd
+        by = cmd.by_channel()
+        applied = {ch: by[ch] - off[ch] for ch in _CHANNELS} if off else by
+        return cmd, applied
 
     def limit(self, u: Mapping[str, float], pos_enu_m: Any) -> CommandEnu:
         """Speed limits (horizontal as a vector, so the direction is kept), then the geofence."""
@@ -266,6 +276,35 @@ class _InOrderSession:
 class _RefPose:
     pos_enu_m: tuple[float, float, float]
     yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class LawStep:
+    """What the laws take this tick: reference, fused pose (ENU m, rad), step ``dt_s`` (s), whether
+    they restart first (``reset``, bumpless on this reference and pose) and a command-side
+    disturbance by channel (m/s, rad/s; None: none)."""
+
+    ref: _RefPose
+    pos_enu_m: tuple[float, float, float]
+    yaw_rad: float
+    dt_s: float
+    reset: bool
+    offset: Mapping[str, float] | None
+
+
+@dataclass(slots=True)
+class PendingTick:
+    """A tick between :meth:`Flight.tick_begin` and :meth:`Flight.tick_end`. ``cmd``: what is sent
+    (None: nothing, or zero velocity in lockstep); ``law``: set when the laws must step first."""
+
+    now: float
+    started_mono: float
+    fused: FusedPose | None
+    ref: _RefPose
+    pose_age_s: float
+    dt_tick_s: float
+    cmd: CommandEnu | None
+    law: LawStep | None
 
 
 @dataclass
@@ -363,6 +402,18 @@ class Flight:
         self._interrupts = 0
         self._interrupts_handled = 0
         self._ran = False
+        self._closed = False
+        self._wall0 = 0.0
+        self._wall_s = 0.0
+        self._metrics: dict[str, Any] = {}
+        self._link_obj: Any = None  # the link, even if it failed to open (closed at close())
+        self._session: Any = None  # the flight's own Zenoh sessions (None: shared, not closed here)
+        self._disturb_session: Any = None
+        self._subs: list[Any] = []
+        #: The Rerun writer's flush period, s (None: RerunLog's default); a big fleet flushes less often.
+        self.rerun_batch_s: float | None = None
+        #: Driven by gcs.fleet_loop (one thread for many vehicles): the driver counts overruns.
+        self.shared_loop = False
         #: True once the loop runs (Ctrl-C then lands instead of stopping the start-up).
         self.loop_started = False
         # loop state
@@ -446,115 +497,154 @@ class Flight:
         """Fly. Opens the MAVLink link, then calls ``start_plant`` (``--sim``), then opens Zenoh and
         the recording; always closes them. Returns the outcome; raises :class:`FlightAborted` only
         when the flight could not start at all (link, Zenoh, recording folder)."""
+        self._claim_run()
+        try:
+            self.open_link()
+            if start_plant is not None:
+                start_plant()
+            self.open_rest()
+            self._mono0 = time.monotonic()
+            self._loop()
+        finally:
+            self.close()
+        return self.result()
+
+    # The steps of run(), for a driver that flies many vehicles in one thread (gcs.fleet_loop):
+    # open_link() for every vehicle, then the plant, then open_rest() for every vehicle, then
+    # ticks (take_item / tick_begin / tick_end), then close() and result().
+
+    def _claim_run(self) -> None:
         if self._ran:
             raise RuntimeError("a Flight runs once")
         self._ran = True
-        from gcs.disturb_zenoh import CommandDisturbServer, PlantDisturbSender, open_command_session
+        self._wall0 = time.monotonic()
+
+    def open_link(self) -> None:
+        """Open the MAVLink link (before the plant starts, so that none of its messages is missed)."""
         from gcs.mavlink_link import MavlinkLink, load_signing_key
+
+        if not self._ran:
+            self._claim_run()
+        cfg = self.cfg
+        key = load_signing_key(cfg.mavlink.signing_key) if cfg.mavlink.signing_key is not None else None
+        link = MavlinkLink(cfg.mavlink.connection, source_system=cfg.mavlink.source_system,
+                           source_component=cfg.mavlink.source_component, target_system=cfg.mavlink.target_system,
+                           signing_key=key)
+        # Kept before open(), so that close() closes a link that failed half-way too.
+        self._link_obj = link
+        link.open()
+        self._link = link
+
+    def open_rest(self, *, session: Any = None, command_session: Any = None) -> None:
+        """Open Zenoh, the ownership claim, the recording, the subscribers and the disturbance
+        endpoints. ``session``/``command_session``: Zenoh sessions shared with other vehicles (a
+        fleet; they stay open at :meth:`close`), else the flight opens its own."""
+        from gcs.disturb_zenoh import CommandDisturbServer, PlantDisturbSender, open_command_session
         from gcs.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapSubscriber
         from gcs.recorder import FlightRecorder
         from gcs.rerun_log import RerunLog
         from gcs.zenoh_conf import open_session
 
         cfg = self.cfg
-        key = load_signing_key(cfg.mavlink.signing_key) if cfg.mavlink.signing_key is not None else None
-        link = MavlinkLink(cfg.mavlink.connection, source_system=cfg.mavlink.source_system,
-                           source_component=cfg.mavlink.source_component, target_system=cfg.mavlink.target_system,
-                           signing_key=key)
-        wall0 = time.monotonic()
-        session = mocap = clock = events = recorder = disturb_session = None
-        try:
-            link.open()
-            self._link = link
-            if start_plant is not None:
-                start_plant()
+        if session is None:
             session = open_session(cfg.zenoh.options())
-            if self.claim_owner:
-                from gcs.fleet import claim_vehicle
+            self._session = session
+        if self.claim_owner:
+            from gcs.fleet import claim_vehicle
 
-                # Before anything is recorded or sent: two stations must never command one vehicle.
-                self._owner = claim_vehicle(session, cfg.vehicle)
-            fleet_kw: dict[str, Any] = {}
-            if self.entity_prefix:
-                fleet_kw["entity_prefix"] = self.entity_prefix
-            if self.blueprint is not None:
-                fleet_kw["blueprint"] = self.blueprint
-            self._rerun = RerunLog(self.record_dir / "flight.rrd", mode=cfg.viewer, url=cfg.viewer_url,
-                                   recording_id=self.recording_id or self.record_dir.name,
-                                   controller=cfg.controller, sources=[s.label for s in cfg.sources],
-                                   # A fleet's vehicles share one recording: one name for all of them.
-                                   recording_name=(f"{cfg.controller} {cfg.trajectory.name} fleet ({self.recording_id})"
-                                                   if self.recording_id else
-                                                   f"{cfg.controller} {cfg.trajectory.name} ({self.record_dir.name})"),
-                                   **fleet_kw)
-            meta = {"controller": cfg.controller, "trajectory": cfg.trajectory.name, "duration_s": self.duration_s,
-                    "rate_hz": cfg.loop.rate_hz, "vehicle": cfg.vehicle, "loop_mode": self.mode, **self.meta}
-            recorder = FlightRecorder(self.record_dir, meta=meta, config=cfg.resolved_dict(), rerun=self._rerun)
-            recorder.open()
-            self._recorder = recorder
-            self._rerun.log_reference_path(self.traj.path(self.duration_s))
-            lo, hi = cfg.geofence.min_enu_m, cfg.geofence.max_enu_m
-            self._rerun.log_geofence(lo, hi)
-            self._say_raw("geofence", "geofence " + ", ".join(f"{a} {lo[i]:g}..{hi[i]:g} m"
-                                                               for i, a in enumerate("xyz")))
-            if self._rerun.web_url:
-                self._say_raw("viewer", f"Rerun web viewer at {self._rerun.web_url}")
-            elif self._rerun.viewer_url:
-                self._say_raw("viewer", f"Rerun viewer at {self._rerun.viewer_url}")
-            ordered = _InOrderSession(session)
-            mocap = MocapSubscriber(ordered, [s.key for s in cfg.sources], self.on_sample)
-            if self.mode == "lockstep":
-                clock = ClockSubscriber(ordered, cfg.vehicle, self.on_clock)
-            # On the in-order session too: the plant publishes an applied disturbance before the clock
-            # tick of its step, so the loop hears it on that tick (PROTOCOL, Lockstep 1).
-            events = EventSubscriber(ordered, cfg.vehicle, self.on_plant_event)
-            disturb_session, problem = open_command_session(cfg.zenoh.options(), self.command_disturb_endpoint)
+            # Before anything is recorded or sent: two stations must never command one vehicle.
+            self._owner = claim_vehicle(session, cfg.vehicle)
+        fleet_kw: dict[str, Any] = {}
+        if self.entity_prefix:
+            fleet_kw["entity_prefix"] = self.entity_prefix
+        if self.blueprint is not None:
+            fleet_kw["blueprint"] = self.blueprint
+        if self.rerun_batch_s is not None:
+            fleet_kw["batch_s"] = self.rerun_batch_s
+        self._rerun = RerunLog(self.record_dir / "flight.rrd", mode=cfg.viewer, url=cfg.viewer_url,
+                               recording_id=self.recording_id or self.record_dir.name,
+                               controller=cfg.controller, sources=[s.label for s in cfg.sources],
+                               # A fleet's vehicles share one recording: one name for all of them.
+                               recording_name=(f"{cfg.controller} {cfg.trajectory.name} fleet ({self.recording_id})"
+                                               if self.recording_id else
+                                               f"{cfg.controller} {cfg.trajectory.name} ({self.record_dir.name})"),
+                               **fleet_kw)
+        meta = {"controller": cfg.controller, "trajectory": cfg.trajectory.name, "duration_s": self.duration_s,
+                "rate_hz": cfg.loop.rate_hz, "vehicle": cfg.vehicle, "loop_mode": self.mode, **self.meta}
+        recorder = FlightRecorder(self.record_dir, meta=meta, config=cfg.resolved_dict(), rerun=self._rerun)
+        recorder.open()
+        self._recorder = recorder
+        self._rerun.log_reference_path(self.traj.path(self.duration_s))
+        lo, hi = cfg.geofence.min_enu_m, cfg.geofence.max_enu_m
+        self._rerun.log_geofence(lo, hi)
+        self._say_raw("geofence", "geofence " + ", ".join(f"{a} {lo[i]:g}..{hi[i]:g} m"
+                                                           for i, a in enumerate("xyz")))
+        if self._rerun.web_url:
+            self._say_raw("viewer", f"Rerun web viewer at {self._rerun.web_url}")
+        elif self._rerun.viewer_url:
+            self._say_raw("viewer", f"Rerun viewer at {self._rerun.viewer_url}")
+        ordered = _InOrderSession(session)
+        self._subs.append(MocapSubscriber(ordered, [s.key for s in cfg.sources], self.on_sample))
+        if self.mode == "lockstep":
+            self._subs.append(ClockSubscriber(ordered, cfg.vehicle, self.on_clock))
+        # On the in-order session too: the plant publishes an applied disturbance before the clock
+        # tick of its step, so the loop hears it on that tick (PROTOCOL, Lockstep 1).
+        self._subs.append(EventSubscriber(ordered, cfg.vehicle, self.on_plant_event))
+        if command_session is None:
+            command_session, problem = open_command_session(cfg.zenoh.options(), self.command_disturb_endpoint)
+            self._disturb_session = command_session
             if problem is not None:
                 self._say_raw("warning", problem)
-            self._cmd_server = CommandDisturbServer(disturb_session, cfg.vehicle, allowed=self.allow_command_disturb)
-            self._cmd_server.open()
-            if self.command_disturb_endpoint is not None and problem is None:
-                verdict = "allowed" if self.allow_command_disturb else "refused (no --allow-command-disturb)"
-                self._say_raw("config", f"gcs disturb --target command: {verdict}, on {self.command_disturb_endpoint}")
-            if any(s.target == "plant" for s in self.schedule):
-                self._plant_sender = PlantDisturbSender(session, cfg.vehicle, self.on_scheduled_result)
-                self._plant_sender.open()
-            for s in self.schedule:
-                self._say_raw("config", f"scheduled disturbance: {s.describe()}")
-            self._mono0 = time.monotonic()
-            self._loop()
-        finally:
-            if self._cmd_server is not None:
-                self._cmd_server.close()
-            if self._plant_sender is not None:
-                self._plant_sender.close()
-            for sub in (events, clock, mocap):
-                if sub is not None:
-                    sub.close()
-            if self._owner is not None:
-                self._owner.close()
-            if disturb_session is not None:
+        else:
+            problem = None
+        self._cmd_server = CommandDisturbServer(command_session, cfg.vehicle, allowed=self.allow_command_disturb)
+        self._cmd_server.open()
+        if self.command_disturb_endpoint is not None and problem is None:
+            verdict = "allowed" if self.allow_command_disturb else "refused (no --allow-command-disturb)"
+            self._say_raw("config", f"gcs disturb --target command: {verdict}, on {self.command_disturb_endpoint}")
+        if any(s.target == "plant" for s in self.schedule):
+            self._plant_sender = PlantDisturbSender(session, cfg.vehicle, self.on_scheduled_result)
+            self._plant_sender.open()
+        for s in self.schedule:
+            self._say_raw("config", f"scheduled disturbance: {s.describe()}")
+
+    def close(self) -> None:
+        """Close whatever was opened (idempotent): the disturbance endpoints, the subscribers, the
+        ownership claim, the flight's own Zenoh sessions, the recording (metrics.json) and the link."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._cmd_server is not None:
+            self._cmd_server.close()
+        if self._plant_sender is not None:
+            self._plant_sender.close()
+        for sub in reversed(self._subs):
+            sub.close()
+        if self._owner is not None:
+            self._owner.close()
+        for sess in (self._disturb_session, self._session):
+            if sess is not None:
                 try:
-                    disturb_session.close()
-                except Exception:  # as for the main session
-                    pass
-            if session is not None:
-                try:
-                    session.close()
+                    sess.close()
                 except Exception:  # closing a session that lost its peer; nothing to release
                     pass
-            wall = time.monotonic() - wall0
-            metrics: dict[str, Any] = {}
-            if recorder is not None:
-                metrics = recorder.close(self._extra_metrics(link, wall))
+        self._wall_s = time.monotonic() - self._wall0
+        link = self._link_obj
+        if self._recorder is not None:
+            self._metrics = self._recorder.close(self._extra_metrics(link, self._wall_s))
+        if link is not None:
             link.close()
+
+    def result(self) -> FlightResult:
+        """How the flight ended (after :meth:`close`)."""
         seq = self.seq
         outcome = seq.outcome if seq is not None and seq.outcome is not None else Outcome.ABORTED
         message = seq.message if seq is not None else "the flight did not start"
         sim_t = None
         if self._sim_t is not None and self._first_sim_t is not None:
             sim_t = self._sim_t - self._first_sim_t
-        return FlightResult(outcome, message, self.record_dir, metrics, sim_time_s=sim_t, wall_time_s=wall)
+        return FlightResult(outcome, message, self.record_dir, self._metrics, sim_time_s=sim_t,
+                            wall_time_s=self._wall_s)
 
     def _extra_metrics(self, link: Any, wall_s: float) -> dict[str, Any]:
         seq = self.seq
@@ -604,7 +694,7 @@ class Flight:
         self._last_tick_mono = self._last_clock_mono = time.monotonic()
         try:
             while True:
-                self._handle_interrupts()
+                self.handle_interrupts()
                 if self.seq is not None and self.seq.finished:
                     return
                 now = self._wait_tick()
@@ -633,7 +723,7 @@ class Flight:
         except Exception:  # already failing; the original error is what matters
             pass
 
-    def _handle_interrupts(self) -> None:
+    def handle_interrupts(self) -> None:
         while self._interrupts_handled < self._interrupts:
             self._interrupts_handled += 1
             t = self._last_tick_now if self._last_tick_now is not None else 0.0
@@ -719,8 +809,13 @@ class Flight:
         item = self._get(_POLL_S)
         mono = time.monotonic()
         if item is None:
-            self._check_watchdogs(mono)
+            self.check_watchdogs(mono)
             return None
+        return self.take_lockstep(item, mono)
+
+    def take_lockstep(self, item: tuple[Any, ...], mono: float) -> float | None:
+        """One item of the queue in lockstep: a pose waits for its step's tick; a clock tick
+        returns the flight clock of the tick to run now (None: nothing to run)."""
         if item[0] == "pose":
             # Published for the coming step: it counts as arriving at that step's time (PROTOCOL 2).
             _, idx, payload, arrived = item
@@ -782,17 +877,13 @@ class Flight:
         item = self._get(fallback - time.monotonic())
         if item is None:
             mono = time.monotonic()
-            self._check_watchdogs(mono)
+            self.check_watchdogs(mono)
             return mono - self._mono0 if mono >= fallback else None
         # Take everything queued, so that a loop that fell behind ticks once on the newest data
         # instead of on each stale sample in turn.
         trigger = False
         while item is not None:
-            if item[0] == "pose":
-                _, idx, payload, arrived = item
-                primary_silent = arrived - self._last_primary_mono > MOCAP_FALLBACK_PERIODS * self.period_s
-                if self._absorb_sample(idx, payload, arrived - self._mono0, arrived):
-                    trigger = trigger or idx == self.primary or primary_silent
+            trigger = self.take_mocap(item) or trigger
             try:
                 item = self._q.get_nowait()
             except queue.Empty:
@@ -801,6 +892,23 @@ class Flight:
         if trigger and mono - self._last_tick_mono >= 0.5 * self.period_s:
             return mono - self._mono0
         return None
+
+    def take_mocap(self, item: tuple[Any, ...]) -> bool:
+        """One item of the queue in mocap mode: True if it should trigger a tick (an accepted
+        sample of the primary source, or of any source while the primary is silent)."""
+        if item[0] != "pose":
+            return False
+        _, idx, payload, arrived = item
+        primary_silent = arrived - self._last_primary_mono > MOCAP_FALLBACK_PERIODS * self.period_s
+        if self._absorb_sample(idx, payload, arrived - self._mono0, arrived):
+            return bool(idx == self.primary or primary_silent)
+        return False
+
+    def take_timer(self, item: tuple[Any, ...]) -> None:
+        """One item of the queue in timer mode: a sample is fused at once; the timer decides the ticks."""
+        if item[0] == "pose":
+            _, idx, payload, arrived = item
+            self._absorb_sample(idx, payload, arrived - self._mono0, arrived)
 
     def _wait_timer(self) -> float | None:
         mono = time.monotonic()
@@ -812,13 +920,12 @@ class Flight:
                 self._next_timer_mono = mono + self.period_s
             return mono - self._mono0
         item = self._get(self._next_timer_mono - mono)
-        if item is not None and item[0] == "pose":
-            _, idx, payload, arrived = item
-            self._absorb_sample(idx, payload, arrived - self._mono0, arrived)
-        self._check_watchdogs(time.monotonic())
+        if item is not None:
+            self.take_timer(item)
+        self.check_watchdogs(time.monotonic())
         return None
 
-    def _check_watchdogs(self, mono: float) -> None:
+    def check_watchdogs(self, mono: float) -> None:
         if mono - self._last_plant_check >= 0.5 and self.plant_alive is not None:
             self._last_plant_check = mono
             if not self.plant_alive():
@@ -847,6 +954,26 @@ class Flight:
     # --- one tick ------------------------------------------------------------------------------------
 
     def _tick(self, now: float) -> None:
+        pending = self.tick_begin(now)
+        step = pending.law
+        if step is not None:
+            try:
+                if step.reset:
+                    self.core.reset(step.ref.pos_enu_m, step.ref.yaw_rad, step.pos_enu_m, step.yaw_rad)
+                args = (step.ref.pos_enu_m, step.ref.yaw_rad, step.pos_enu_m, step.yaw_rad, step.dt_s)
+                cmd = self.core.step(*args, step.offset) if step.offset is not None else self.core.step(*args)
+            except ValueError as exc:  # controllers.ControllerInputError: refuse the tick, never send garbage
+                cmd = self.law_refused(exc)
+            else:
+                cmd = self.law_done(step, cmd)
+            pending.cmd = cmd
+        self.tick_end(pending)
+
+    def tick_begin(self, now: float) -> PendingTick:
+        """The first half of a tick: MAVLink in, fusion, the sequencer, disturbances, the reference
+        and what to command. When the laws must step (``law`` is set) the caller steps them (one
+        vehicle: :meth:`_tick`; a fleet: one batch for all, :mod:`gcs.fleet_loop`) and reports with
+        :meth:`law_done` / :meth:`law_refused` before :meth:`tick_end`."""
         started = self._last_tick_mono = time.monotonic()
         link = self._link
         if self.seq is None:
@@ -878,12 +1005,18 @@ class Flight:
         self._disturbances(now)
 
         ref = self._reference(now, view)
-        cmd = self._command(now, seq.output, ref, fused, new_pose)
+        planned = self._command_plan(now, seq.output, ref, fused, new_pose)
         if fused is not None:
             self._last_fused_seq = fused.seq
         self._prev_output = seq.output
+        if isinstance(planned, LawStep):
+            return PendingTick(now, started, fused, ref, pose_age, dt_tick, None, planned)
+        return PendingTick(now, started, fused, ref, pose_age, dt_tick, planned, None)
 
-        link.maybe_send_heartbeat(now)
+    def tick_end(self, pending: PendingTick) -> None:
+        """The second half of a tick: heartbeat, odometry, the setpoint, latency, recording, progress."""
+        now, cmd, fused = pending.now, pending.cmd, pending.fused
+        self._link.maybe_send_heartbeat(now)
         self._maybe_odometry(now, fused)
         if cmd is not None:
             self._send_setpoint(now, cmd)
@@ -894,10 +1027,10 @@ class Flight:
         if self._last_sample_mono is not None and self._last_sample_mono != self._latency_from_mono:
             latency_ms = (sent_mono - self._last_sample_mono) * 1000.0
             self._latency_from_mono = self._last_sample_mono
-        if sent_mono - started > self.period_s and self.mode != "timer":
+        if sent_mono - pending.started_mono > self.period_s and self.mode != "timer" and not self.shared_loop:
             self._overruns += 1
-        self._record(now, fused, ref, cmd, latency_ms, pose_age, dt_tick)
-        self._maybe_progress(now, fused, ref)
+        self._record(now, fused, pending.ref, cmd, latency_ms, pending.pose_age_s, pending.dt_tick_s)
+        self._maybe_progress(now, fused, pending.ref)
 
     def _drain(self, tx_count: int) -> list[Any]:
         """Receive MAVLink until the plant's ``tx_count`` messages are in (wall deadline)."""
@@ -951,8 +1084,10 @@ class Flight:
             return _RefPose(view.pos_enu_m, view.yaw_rad)
         return _RefPose((math.nan, math.nan, math.nan), math.nan)
 
-    def _command(self, now: float, output: Output, ref: _RefPose, fused: FusedPose | None,
-                 new_pose: bool) -> CommandEnu | None:
+    def _command_plan(self, now: float, output: Output, ref: _RefPose, fused: FusedPose | None,
+                      new_pose: bool) -> CommandEnu | LawStep | None:
+        """What this tick commands: nothing (None), a command decided without the laws (zero, the
+        last one riding through), or a :class:`LawStep` for the laws to take. Changes no law state."""
         if output is Output.NONE:
             self._last_law_t = None
             return None
@@ -964,33 +1099,40 @@ class Flight:
             # Between the fusion's staleness limit and the hold failsafe: ride through on the last command.
             self._count("ride_through_ticks")
             return self._last_cmd
-        pos, yaw = fused.pos_enu_m, float(fused.yaw_rad)
-        try:
-            if self._prev_output is not Output.CONTROL or self._last_law_t is None:
-                self.core.reset(ref.pos_enu_m, ref.yaw_rad, pos, yaw)
-                self._last_law_t = now - self.period_s
-                new_pose = True
-            if not new_pose:
-                return self._last_cmd
-            # Lockstep steps are exact already; in real time the step goes on the grid.
-            dt = law_step_s(self._last_law_t, now, grid_s=None if self.mode == "lockstep" else LAW_DT_GRID_S)
-            if dt <= 0.0:
-                return self._last_cmd
-            if self.disturber.any_active:
-                cmd = self.core.step(ref.pos_enu_m, ref.yaw_rad, pos, yaw, dt, self.disturber.offset(now))
-            else:
-                cmd = self.core.step(ref.pos_enu_m, ref.yaw_rad, pos, yaw, dt)
-            # In real time the laws' clock moves by the rounded steps: within half a grid step of now.
-            self._last_law_t = now if self.mode == "lockstep" else self._last_law_t + dt
-        except ValueError as exc:  # controllers.ControllerInputError: refuse the tick, never send garbage
-            self._law_errors += 1
-            self._count("law_errors")
-            if self._law_errors <= 3:
-                self._say_raw("error", f"control law refused its input: {exc}; sending zero velocity")
-            self._last_law_t = None
-            cmd = ZERO_COMMAND
+        p = fused.pos_enu_m
+        pos = (float(p[0]), float(p[1]), float(p[2]))
+        reset = self._prev_output is not Output.CONTROL or self._last_law_t is None
+        if reset:
+            # A bumpless restart on this tick's reference and pose, one period after the laws' clock.
+            self._last_law_t = now - self.period_s
+        elif not new_pose:
+            return self._last_cmd
+        assert self._last_law_t is not None
+        # Lockstep steps are exact already; in real time the step goes on the grid.
+        dt = law_step_s(self._last_law_t, now, grid_s=None if self.mode == "lockstep" else LAW_DT_GRID_S)
+        if dt <= 0.0:
+            return self._last_cmd
+        offset = self.disturber.offset(now) if self.disturber.any_active else None
+        return LawStep(ref, pos, float(fused.yaw_rad), dt, reset, offset)
+
+    def law_done(self, step: LawStep, cmd: CommandEnu) -> CommandEnu:
+        """The laws took ``step`` and the limits gave ``cmd``: the laws' clock moves on."""
+        assert self._last_law_t is not None and self._last_tick_now is not None
+        # In real time the laws' clock moves by the rounded steps: within half a grid step of now.
+        self._last_law_t = self._last_tick_now if self.mode == "lockstep" else self._last_law_t + step.dt_s
         self._last_cmd = cmd
         return cmd
+
+    def law_refused(self, exc: Exception) -> CommandEnu:
+        """The laws refused their input (controllers.ControllerInputError): zero velocity this tick,
+        a bumpless restart on the next; said for the first three."""
+        self._law_errors += 1
+        self._count("law_errors")
+        if self._law_errors <= 3:
+            self._say_raw("error", f"control law refused its input: {exc}; sending zero velocity")
+        self._last_law_t = None
+        self._last_cmd = ZERO_COMMAND
+        return ZERO_COMMAND
 
     # --- disturbances ---------------------------------------------------------------------------------
 

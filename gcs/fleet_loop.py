@@ -1,0 +1,404 @@
+"""One thread flying many vehicles: the fleet's control loop.
+
+Each vehicle keeps its own :class:`gcs.flight.Flight` — sequencer, fusion, failsafes, MAVLink
+link, recording — exactly as when it flies alone; only the loop is shared. One thread takes every
+vehicle's queued input (mocap samples, lockstep clock ticks) off one queue, decides which
+vehicles tick now, runs the first half of their ticks (:meth:`gcs.flight.Flight.tick_begin`),
+steps the control laws of all of them in one call per controller (:class:`BatchControl`,
+``controllers.batch``: the cost barely grows with the number of vehicles, where the scalar laws
+cost ~0.13 ms per vehicle), applies each vehicle's limits and geofence, and runs the second
+halves (:meth:`gcs.flight.Flight.tick_end`: setpoint out, recording). A station thread per
+vehicle (the previous design) spent most of its time handing the GIL around: one process held
+120 Hz for about 6 vehicles.
+
+When each vehicle ticks is the vehicle's own loop mode (``loop.mode``, the same for the whole
+fleet):
+
+* ``lockstep`` — on its own clock tick from the plant (each vehicle of a ``plant_sim`` fleet has
+  its own clock); the items of a vehicle that already has a tick to run wait for the next pass, so
+  every vehicle sees its inputs in the order it would alone (the same flight, tick for tick);
+* ``mocap`` — on a new sample of its primary source (or the fallback timer), as alone;
+* ``timer`` — one fixed-rate timer for every vehicle (``next += period``; a pass starting more than
+  a period late is an overrun of every vehicle, and the schedule skips ahead).
+
+What runs in one pass is batched; a vehicle whose tick comes a moment later runs in the next pass.
+Vehicles end independently; an ended vehicle's recording is closed on a background thread so the
+others' ticks do not wait for its files. A bug in one vehicle's tick lands that vehicle (NAV_LAND,
+as a single flight does) and ends it; the others fly on.
+
+The laws in a batch give the scalar laws' outputs to rounding (controllers/batch.py; the tests
+hold them within 1e-12), so a vehicle flies the same flight in a fleet as alone.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from gcs.errors import FlightAborted
+from gcs.flight import _CHANNELS, MOCAP_FALLBACK_PERIODS, CommandEnu, Flight, LawStep, PendingTick
+
+#: The queue is polled at least this often (s of wall time), so Ctrl-C and the watchdogs are prompt.
+POLL_S = 0.05
+#: Every vehicle's watchdogs (plant alive, lockstep clock) are checked this often, s (wall).
+WATCHDOG_PERIOD_S = 0.05
+
+
+class _TaggedQueue:
+    """What one flight's Zenoh callbacks put on, tagged with the flight's index, on the fleet's one queue."""
+
+    __slots__ = ("_put", "_i")
+
+    def __init__(self, shared: queue.SimpleQueue[tuple[int, tuple[Any, ...]]], i: int) -> None:
+        self._put = shared.put
+        self._i = i
+
+    def put(self, item: tuple[Any, ...]) -> None:
+        self._put((self._i, item))
+
+
+class BatchControl:
+    """The control laws of many flights, stepped in one batch per controller.
+
+    Built from the flights' own scalar laws (their parameters; ``controllers.batch.batch_from_laws``).
+    :meth:`step` takes the ticks whose laws must step this pass and fills each one's command:
+    restarts (``LawStep.reset``) and refused inputs per vehicle as :meth:`Flight._tick` does alone,
+    then one ``update`` of every stepped vehicle, then each vehicle's limits and geofence
+    (``ControlCore.finish``), then one ``applied`` with what the limits let through.
+    """
+
+    def __init__(self, flights: Sequence[Flight]) -> None:
+        from controllers.batch import batch_from_laws
+
+        self.flights = list(flights)
+        groups: dict[str, list[int]] = {}
+        for i, f in enumerate(self.flights):
+            groups.setdefault(f.cfg.controller, []).append(i)
+        #: controller -> (batch law, the flights' indices in it)
+        self.groups: dict[str, tuple[Any, list[int]]] = {}
+        #: flight index -> (controller, row in its batch)
+        self.row: dict[int, tuple[str, int]] = {}
+        for name, idx in groups.items():
+            batch = batch_from_laws([[self.flights[i].core.laws[ch] for ch in _CHANNELS] for i in idx])
+            self.groups[name] = (batch, idx)
+            for r, i in enumerate(idx):
+                self.row[i] = (name, r)
+        self.calls = 0
+
+    def step(self, work: Sequence[tuple[int, PendingTick]]) -> None:
+        """Step the laws of every ``(flight index, pending tick)`` in ``work`` (each with ``law`` set)."""
+        by_group: dict[str, list[tuple[int, int, PendingTick]]] = {}
+        for i, pending in work:
+            name, r = self.row[i]
+            by_group.setdefault(name, []).append((i, r, pending))
+        for name, items in by_group.items():
+            batch, idx = self.groups[name]
+            self._step_group(batch, len(idx), items)
+
+    def _step_group(self, batch: Any, n: int, items: list[tuple[int, int, PendingTick]]) -> None:
+        from controllers.errors import ControllerInputError
+
+        r_arr = np.zeros((n, 4))
+        m_arr = np.zeros((n, 4))
+        dt = np.ones(n)
+        mask = np.zeros(n, dtype=bool)
+        reset = np.zeros(n, dtype=bool)
+        for _i, r, pending in items:
+            s = pending.law
+            assert s is not None
+            rp, p = s.ref.pos_enu_m, s.pos_enu_m
+            # Columns in _CHANNELS order: z, yaw, x, y.
+            r_arr[r] = (rp[2], s.ref.yaw_rad, rp[0], rp[1])
+            m_arr[r] = (p[2], s.yaw_rad, p[0], p[1])
+            dt[r] = s.dt_s
+            mask[r] = True
+            reset[r] = s.reset
+        good = batch.valid(r_arr, m_arr, dt)
+        for i, r, pending in items:
+            if not good[r]:
+                # The laws refuse this vehicle's input, as its scalar laws would: zero this tick.
+                mask[r] = reset[r] = False
+                try:
+                    _raise_input_error(pending.law)
+                except ControllerInputError as exc:
+                    pending.cmd = self.flights[i].law_refused(exc)
+        if not mask.any():
+            return
+        self.calls += 1
+        try:
+            if reset.any():
+                batch.reset(r_arr, m_arr, mask=reset)
+            u = batch.update(r_arr, m_arr, dt, mask=mask)
+        except ValueError:
+            # An overflow in one vehicle's laws (valid() passed its input): find it, one vehicle at
+            # a time, so that the others still get their commands this tick.
+            self._step_one_by_one(batch, n, items, r_arr, m_arr, dt, mask, reset)
+            return
+        self._finish(batch, items, u, mask)
+
+    def _step_one_by_one(self, batch: Any, n: int, items: list[tuple[int, int, PendingTick]], r_arr: Any,
+                         m_arr: Any, dt: Any, mask: Any, reset: Any) -> None:
+        for i, r, pending in items:
+            if not mask[r]:
+                continue
+            one = np.zeros(n, dtype=bool)
+            one[r] = True
+            try:
+                if reset[r]:
+                    batch.reset(r_arr, m_arr, mask=one)
+                u = batch.update(r_arr, m_arr, dt, mask=one)
+            except ValueError as exc:
+                pending.cmd = self.flights[i].law_refused(exc)
+                continue
+            self._finish(batch, [(i, r, pending)], u, one)
+
+    def _finish(self, batch: Any, items: list[tuple[int, int, PendingTick]], u: Any, mask: Any) -> None:
+        applied = u.copy()
+        for i, r, pending in items:
+            if not mask[r]:
+                continue
+            s = pending.law
+            assert s is not None
+            row = u[r]
+            raw = {"z": float(row[0]), "yaw": float(row[1]), "x": float(row[2]), "y": float(row[3])}
+            flight = self.flights[i]
+            cmd, told = flight.core.finish(raw, s.pos_enu_m, s.offset)
+            applied[r] = (told["z"], told["yaw"], told["x"], told["y"])
+            pending.cmd = flight.law_done(s, cmd)
+        batch.applied(applied, mask=mask)
+
+
+def _raise_input_error(step: LawStep | None) -> None:
+    """Raise the error the scalar laws give for this step's input (the batch only says which vehicle)."""
+    from controllers.errors import ControllerInputError, InvalidTimeStep, NonFiniteInput
+    from controllers.law import MAX_INPUT
+
+    assert step is not None
+    values = {"x_ref": step.ref.pos_enu_m[0], "y_ref": step.ref.pos_enu_m[1], "z_ref": step.ref.pos_enu_m[2],
+              "yaw_ref": step.ref.yaw_rad, "x": step.pos_enu_m[0], "y": step.pos_enu_m[1], "z": step.pos_enu_m[2],
+              "yaw": step.yaw_rad}
+    for what, v in values.items():
+        if not math.isfinite(v):
+            raise NonFiniteInput(f"{what} = {v}: must be finite")
+        if abs(v) > MAX_INPUT:
+            raise ControllerInputError(f"{what} = {v}: must be within +-{MAX_INPUT:g}")
+    raise InvalidTimeStep(f"dt_s = {step.dt_s}: must be finite and > 0 s")
+
+
+class FleetLoop:
+    """Fly ``flights`` (each opened: :meth:`Flight.open_link` and :meth:`Flight.open_rest`) from this
+    thread until every one has ended. See the module docstring.
+
+    ``closed(i)`` is called (from a background thread) once flight ``i``'s recording is closed.
+    """
+
+    def __init__(self, flights: Sequence[Flight], *, closed: Callable[[int], None] | None = None) -> None:
+        if not flights:
+            raise FlightAborted("a fleet loop needs at least one vehicle")
+        modes = {f.mode for f in flights}
+        rates = {f.period_s for f in flights}
+        if len(modes) != 1 or len(rates) != 1:
+            raise FlightAborted("every vehicle of a fleet needs the same [loop] mode and rate_hz: "
+                                + ", ".join(f"{f.cfg.vehicle} {f.mode} {f.cfg.loop.rate_hz:g} Hz" for f in flights))
+        self.flights = list(flights)
+        self.mode = flights[0].mode
+        self.period_s = flights[0].period_s
+        self.control = BatchControl(self.flights)
+        self._closed_cb = closed
+        self._q: queue.SimpleQueue[tuple[int, tuple[Any, ...]]] = queue.SimpleQueue()
+        for i, f in enumerate(self.flights):
+            f._q = _TaggedQueue(self._q, i)  # type: ignore[assignment]
+            f.shared_loop = True
+        #: Flight index -> why it ended in an internal error (the others flew on).
+        self.failures: dict[int, str] = {}
+        self.passes = 0
+        self.overruns = 0
+        self._deferred: dict[int, list[tuple[Any, ...]]] = {}
+        self._closer_q: queue.SimpleQueue[int | None] = queue.SimpleQueue()
+        self._closer: threading.Thread | None = None
+
+    # --- the loop ----------------------------------------------------------------------------------
+
+    def run(self, active: Sequence[int] | None = None) -> None:
+        """Fly the flights ``active`` (default: all) until each has ended; returns once every ended
+        flight's recording is closed. Flights not in ``active`` are left alone."""
+        live = list(range(len(self.flights))) if active is None else list(active)
+        self._closer = threading.Thread(target=self._close_ended, name="fleet-closer", daemon=True)
+        self._closer.start()
+        try:
+            self._run(live)
+        finally:
+            self._closer_q.put(None)
+            self._closer.join()
+
+    def _run(self, live: list[int]) -> None:
+        # As a single flight does: what lives for the whole flight is moved out of the collector's way.
+        gc.collect()
+        gc.freeze()
+        mono0 = time.monotonic()
+        for i in live:
+            f = self.flights[i]
+            f._mono0 = mono0
+            f._next_timer_mono = mono0
+            f._last_tick_mono = f._last_clock_mono = mono0
+            f.loop_started = True
+        next_timer = mono0
+        next_watchdogs = mono0
+        while live:
+            for i in list(live):
+                f = self.flights[i]
+                self._guard(i, f.handle_interrupts)
+                if self._ended(i):
+                    live.remove(i)
+            if not live:
+                return
+            mono = time.monotonic()
+            timeout = POLL_S
+            if self.mode == "timer":
+                timeout = min(timeout, next_timer - mono)
+            elif self.mode == "mocap":
+                timeout = min([timeout] + [self.flights[i]._last_tick_mono + MOCAP_FALLBACK_PERIODS * self.period_s
+                                           - mono for i in live])
+            ready: dict[int, float] = {}
+            triggers: set[int] = set()
+            self._take_deferred(ready)
+            if not ready:
+                try:
+                    self._dispatch(*self._q.get(timeout=max(0.0, timeout)), ready, triggers)
+                except queue.Empty:
+                    pass
+            while True:
+                try:
+                    self._dispatch(*self._q.get_nowait(), ready, triggers)
+                except queue.Empty:
+                    break
+            mono = time.monotonic()
+            if self.mode == "timer" and mono >= next_timer:
+                if mono - next_timer > self.period_s:
+                    self._overrun(live)
+                next_timer += self.period_s
+                if next_timer <= mono:  # far behind: skip ahead rather than burst
+                    next_timer = mono + self.period_s
+                for i in live:
+                    ready[i] = mono - mono0
+            elif self.mode == "mocap":
+                for i in live:
+                    f = self.flights[i]
+                    since = mono - f._last_tick_mono
+                    if (i in triggers and since >= 0.5 * self.period_s) or since >= MOCAP_FALLBACK_PERIODS * self.period_s:
+                        ready[i] = mono - mono0
+            if mono >= next_watchdogs:
+                next_watchdogs = mono + WATCHDOG_PERIOD_S
+                for i in live:
+                    self._guard(i, self.flights[i].check_watchdogs, mono)
+            ticks = [(i, now) for i, now in ready.items() if i in live and not self._ended(i)]
+            if ticks:
+                self._pass(ticks)
+            for i in list(live):
+                if self._ended(i):
+                    live.remove(i)
+
+    def _dispatch(self, i: int, item: tuple[Any, ...], ready: dict[int, float], triggers: set[int]) -> None:
+        f = self.flights[i]
+        if self.mode == "lockstep":
+            if i in ready:
+                # A tick is waiting to run: this vehicle's later items come after it, as alone.
+                self._deferred.setdefault(i, []).append(item)
+                return
+            now = self._guard(i, f.take_lockstep, item, time.monotonic())
+            if now is not None:
+                ready[i] = now
+        elif self.mode == "mocap":
+            if self._guard(i, f.take_mocap, item):
+                triggers.add(i)
+        else:
+            self._guard(i, f.take_timer, item)
+
+    def _take_deferred(self, ready: dict[int, float]) -> None:
+        """The items that waited behind a tick in the last pass, each vehicle's in order."""
+        if not self._deferred:
+            return
+        deferred, self._deferred = self._deferred, {}
+        for i, items in deferred.items():
+            for k, item in enumerate(items):
+                if i in ready:
+                    self._deferred.setdefault(i, []).extend(items[k:])
+                    break
+                self._dispatch(i, item, ready, set())
+
+    def _pass(self, ticks: list[tuple[int, float]]) -> None:
+        """The ticks that run now: first halves, the laws in one batch, second halves."""
+        started = time.monotonic()
+        self.passes += 1
+        pending: list[tuple[int, PendingTick]] = []
+        for i, now in ticks:
+            f = self.flights[i]
+            p = self._guard(i, f.tick_begin, now)
+            if p is not None:
+                pending.append((i, p))
+        work = [(i, p) for i, p in pending if p.law is not None]
+        if work:
+            try:
+                self.control.step(work)
+            except Exception as exc:  # a bug in the batch: every vehicle in it lands
+                for i, _p in work:
+                    self._fail(i, exc)
+        for i, p in pending:
+            if i in self.failures:
+                continue
+            if p.law is not None and p.cmd is None:  # the batch gave it nothing (cannot happen)
+                p.cmd = CommandEnu((0.0, 0.0, 0.0), 0.0)
+            self._guard(i, self.flights[i].tick_end, p)
+        if self.mode != "timer" and time.monotonic() - started > self.period_s:
+            self._overrun([i for i, _ in ticks])
+
+    def _overrun(self, flights: Sequence[int]) -> None:
+        self.overruns += 1
+        for i in flights:
+            self.flights[i]._overruns += 1
+
+    # --- ending ------------------------------------------------------------------------------------
+
+    def _ended(self, i: int) -> bool:
+        """Whether flight ``i`` has ended; the first time, its closing is handed to the closer thread."""
+        f = self.flights[i]
+        done = i in self.failures or (f.seq is not None and f.seq.finished)
+        if done and not getattr(f, "_fleet_closing", False):
+            f._fleet_closing = True  # type: ignore[attr-defined]
+            f._flush_rejections()
+            self._closer_q.put(i)
+        return done
+
+    def _close_ended(self) -> None:
+        while True:
+            i = self._closer_q.get()
+            if i is None:
+                return
+            try:
+                self.flights[i].close()
+            except Exception as exc:  # one vehicle's files must not stop the others' closing
+                self.failures.setdefault(i, f"closing failed: {type(exc).__name__}: {exc}")
+            if self._closed_cb is not None:
+                self._closed_cb(i)
+
+    def _guard(self, i: int, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` for flight ``i``; a bug in it lands that vehicle and ends it (None returned)."""
+        if i in self.failures:
+            return None
+        try:
+            return fn(*args)
+        except Exception as exc:
+            self._fail(i, exc)
+            return None
+
+    def _fail(self, i: int, exc: Exception) -> None:
+        f = self.flights[i]
+        self.failures[i] = f"internal error {type(exc).__name__}: {exc}"
+        f._emergency_land(exc)

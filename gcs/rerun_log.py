@@ -76,7 +76,6 @@ import threading
 import time
 import urllib.parse
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -162,25 +161,25 @@ class _Health(Protocol):
     def rejected(self) -> Mapping[str, int]: ...
 
 
-@dataclass(slots=True)
-class _Tick:
-    t_s: float
-    wall_ns: int
-    values: tuple[float, ...]  # CHANNELS x SERIES, channel-major
-    pos: tuple[float, float, float] | None
-    quat: tuple[float, float, float, float] | None
-    ref_pos: tuple[float, float, float]
-    scalars: Mapping[str, float] | None
+#: One queued tick (:meth:`RerunLog.log_tick`), a flat tuple of numbers so that the caller builds no
+#: array and no dict: flight time s, wall ns since open, reference x y z (ENU m) and yaw (rad), pose
+#: x y z yaw, quaternion x y z w (ENU, body FLU -> world), command x y z (m/s) yaw (rad/s).
+_ROW_T, _ROW_WALL, _ROW_REF, _ROW_POSE, _ROW_QUAT, _ROW_CMD, _ROW_LEN = 0, 1, 2, 6, 10, 14, 18
+#: The tick row's column of each channel of CHANNELS in the (x, y, z, yaw) blocks above.
+_CHANNEL_COL = tuple("xyzw".index("w" if ch == "yaw" else ch) for ch in CHANNELS)
+_NO_POSE = (math.nan,) * 8
+_INDEX = ["flight_time", "wall_time"]
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _component_field(entity: str, archetype: str, field: str, component_type: str, value_type: Any) -> Any:
+def _component_field(entity: str, archetype: str, field: str, component_type: str, value_type: Any, *,
+                     as_list: bool = True) -> Any:
+    """The Arrow field of one component column of ``entity`` in a record batch for
+    ``send_record_batch`` (the metadata names the entity, so one batch holds several entities).
+    ``as_list=False``: the column holds one plain value per row, which Rerun wraps as a one-element
+    list (cheaper to build than a ListArray)."""
     import pyarrow as pa
 
-    return pa.field(f"{entity}:{archetype}:{field}", pa.list_(value_type), metadata={
+    return pa.field(f"{entity}:{archetype}:{field}", pa.list_(value_type) if as_list else value_type, metadata={
         "rerun:entity_path": entity,
         "rerun:archetype": f"rerun.archetypes.{archetype}",
         "rerun:component": f"{archetype}:{field}",
@@ -188,10 +187,20 @@ def _component_field(entity: str, archetype: str, field: str, component_type: st
     })
 
 
-def _scalar_field(entity: str) -> Any:
+def _scalar_field(entity: str, *, as_list: bool = True) -> Any:
     import pyarrow as pa
 
-    return _component_field(entity, "Scalars", "scalars", "Scalar", pa.float64())
+    return _component_field(entity, "Scalars", "scalars", "Scalar", pa.float64(), as_list=as_list)
+
+
+def _vec_type(pa: Any, size: int) -> Any:
+    """Rerun's Vec3D / Quaternion datatype: ``size`` non-null float32."""
+    return pa.list_(pa.field("item", pa.float32(), nullable=False), size)
+
+
+def _wrap_rad(a: Any) -> Any:
+    """Angles wrapped to [-pi, pi) (NaN stays NaN); numpy arrays."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _rgba(rgb: tuple[int, int, int]) -> int:
@@ -307,6 +316,7 @@ class RerunLog:
         #: ``vehicles/drone1`` (a fleet: every entity under ``/vehicles/drone1/...``).
         self.entity_prefix = prefix
         self._root = f"/{prefix}" if prefix else ""
+        self._channel_entities = [f"{self._root}/channels/{ch}/{s}" for ch in CHANNELS for s in SERIES]
         # A fleet vehicle's series are named and coloured for the vehicle (its last path part).
         self.label: str | None = None
         self.color: dashboard.Rgb | None = None
@@ -344,21 +354,32 @@ class RerunLog:
         self._out: Any = None  # the stream the writer logs to (prefixed in a fleet)
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
-        self._ticks: list[_Tick] = []
+        #: Time the writer thread was on a CPU, s (``write_s`` less the waits for the GIL and locks).
+        self.write_cpu_s = 0.0
+        #: Queued items the writer turned away as malformed (a non-number, a NaN flight time), by call;
+        #: each also leaves a "bad input" line in ``errors``.
+        self.rejected: dict[str, int] = {}
+        # The queues: the loop only appends tuples under the lock; the writer swaps the lists out.
+        self._ticks: list[tuple[Any, ...]] = []  # _ROW_* layout
+        self._telemetry: list[tuple[Any, int, dict[str, float]]] = []  # t_s, wall ns since open, scalars
+        self._loops: list[tuple[Any, int, Any, Any]] = []  # t_s, wall ns since open, latency_ms, overruns
         self._events: list[tuple[float, int, str, str]] = []
         self._series: list[tuple[str, float, int, float]] = []  # entity, t_s, wall_ns, value
         self._static: list[tuple[str, Any]] = []
+        self._wall0_ns = time.time_ns()  # the wall clock of the queued rows counts from here (exact in a float64)
         self._stop = False
         self._thread: threading.Thread | None = None
         self._consecutive_failures = 0
         self._path_pts: list[tuple[float, float, float]] = []
         self._path_next_t = -math.inf
         self._path_dt = 1.0 / path_rate_hz if path_rate_hz > 0 else 0.0
+        self._ref_dt = self._path_dt
         self._ref_next_t = -math.inf
         self._path_dirty = False
         self._path_logged_t = -math.inf
-        self._path_last: _Tick | None = None
-        self._base_fields: list[Any] | None = None
+        self._path_last: tuple[float, int] | None = None  # flight time s and wall ns of the newest point
+        self._fields: dict[tuple[str, str], Any] = {}  # (entity, component) -> Arrow field
+        self._schemas: dict[tuple[tuple[str, str], ...], Any] = {}
         self._health_parts: dict[str, str] = {}
         self._styled = False
 
@@ -563,29 +584,26 @@ class RerunLog:
         NaN and the vehicle is not moved); ``ref``: the reference sample; ``u``: the
         applied command by channel (``"x"``, ``"y"``, ``"z"`` m/s ENU, ``"yaw"`` rad/s;
         missing channels are NaN); ``scalars``: extra values logged under
-        ``telemetry/<name>``. Costs a few microseconds; never raises.
+        ``telemetry/<name>``. Never raises.
+
+        About 2 us: it only reads the numbers into one flat tuple and queues it; the writer thread
+        checks them (a row that is not numbers, or has a NaN time, is rejected and counted in
+        ``rejected["log_tick"]``) and derives the errors.
         """
         try:
-            if pose is not None:
-                p = np.asarray(pose.pos_enu_m, dtype=np.float64)
-                q = np.asarray(pose.quat_enu_xyzw, dtype=np.float64)
-                actual = {"x": float(p[0]), "y": float(p[1]), "z": float(p[2]), "yaw": float(pose.yaw_rad)}
-                pos: tuple[float, float, float] | None = (float(p[0]), float(p[1]), float(p[2]))
-                quat: tuple[float, float, float, float] | None = (float(q[0]), float(q[1]), float(q[2]),
-                                                                  float(q[3]))
-            else:
-                actual = dict.fromkeys(CHANNELS, math.nan)
-                pos = quat = None
             rp = ref.pos_enu_m
-            refs = {"x": float(rp[0]), "y": float(rp[1]), "z": float(rp[2]), "yaw": float(ref.yaw_rad)}
-            values: list[float] = []
-            for ch in CHANNELS:
-                err = refs[ch] - actual[ch]
-                if ch == "yaw":
-                    err = _wrap(err)
-                values += (refs[ch], actual[ch], err, float(u.get(ch, math.nan)))
-            tick = _Tick(float(t_s), time.time_ns(), tuple(values), pos, quat, (refs["x"], refs["y"], refs["z"]),
-                         dict(scalars) if scalars else None)
+            get = u.get
+            wall = time.time_ns() - self._wall0_ns
+            if pose is None:
+                row: tuple[Any, ...] = (t_s, wall, rp[0], rp[1], rp[2], ref.yaw_rad, *_NO_POSE,
+                                        get("x", math.nan), get("y", math.nan), get("z", math.nan),
+                                        get("yaw", math.nan))
+            else:
+                p, q = pose.pos_enu_m, pose.quat_enu_xyzw
+                row = (t_s, wall, rp[0], rp[1], rp[2], ref.yaw_rad, p[0], p[1], p[2], pose.yaw_rad,
+                       q[0], q[1], q[2], q[3], get("x", math.nan), get("y", math.nan), get("z", math.nan),
+                       get("yaw", math.nan))
+            extra = dict(scalars) if scalars else None
         except Exception as exc:
             self._error(f"log_tick: bad input: {exc}")
             return
@@ -593,7 +611,9 @@ class RerunLog:
             if not self.enabled or len(self._ticks) >= MAX_QUEUED:
                 self.dropped += 1
                 return
-            self._ticks.append(tick)
+            self._ticks.append(row)
+            if extra:
+                self._telemetry.append((t_s, wall, extra))
 
     def log_health(self, t_s: float, health: Sequence[_Health]) -> None:
         """Fusion health per source at ``t_s`` (a list of :class:`gcs.fusion.SourceHealth`; call it at
@@ -624,16 +644,15 @@ class RerunLog:
 
     def log_loop(self, t_s: float, latency_ms: float, overruns: int) -> None:
         """The loop at ``t_s``: ``loop/latency_ms`` (newest pose's arrival to setpoint sent, ms; NaN —
-        no new pose this tick — is not plotted) and ``loop/overruns`` (count so far). Never raises."""
-        wall = time.time_ns()
-        try:
-            items = [("loop/overruns", float(t_s), wall, float(overruns))]
-            if math.isfinite(latency_ms):
-                items.append(("loop/latency_ms", float(t_s), wall, float(latency_ms)))
-        except (TypeError, ValueError) as exc:
-            self._error(f"log_loop: bad input: {exc}")
-            return
-        self._queue_series(items)
+        no new pose this tick — is not plotted) and ``loop/overruns`` (count so far). About 1 us (queued
+        as it comes; the writer rejects what is not a number, counted in ``rejected["log_loop"]``).
+        Never raises."""
+        item = (t_s, time.time_ns() - self._wall0_ns, latency_ms, overruns)
+        with self._lock:
+            if not self.enabled or len(self._loops) >= MAX_QUEUED:
+                self.dropped += 1
+                return
+            self._loops.append(item)
 
     def log_reference_path(self, points_enu_m: ArrayLike) -> None:
         """The full planned path, (N, 3) ENU m, as a static line strip. Never raises."""
@@ -688,21 +707,32 @@ class RerunLog:
                 if not self._stop:
                     self._wake.wait(self.batch_s)
                 ticks, self._ticks = self._ticks, []
+                telemetry, self._telemetry = self._telemetry, []
+                loops, self._loops = self._loops, []
                 events, self._events = self._events, []
                 series, self._series = self._series, []
                 static, self._static = self._static, []
                 stop = self._stop
-            if self.enabled and (ticks or events or series or static or (stop and self._path_dirty)):
-                started = time.perf_counter()
-                self._write(ticks, events, series, static, final=stop)
+            if self.enabled and (ticks or telemetry or loops or events or series or static
+                                 or (stop and self._path_dirty)):
+                started, cpu = time.perf_counter(), time.thread_time()
+                self._write(ticks, telemetry, loops, events, series, static, final=stop)
+                self.write_cpu_s += time.thread_time() - cpu
                 self.write_s += time.perf_counter() - started
             if stop:
                 return
 
-    def _write(self, ticks: list[_Tick], events: list[tuple[float, int, str, str]],
+    def _write(self, ticks: list[tuple[Any, ...]], telemetry: list[tuple[Any, int, dict[str, float]]],
+               loops: list[tuple[Any, int, Any, Any]], events: list[tuple[float, int, str, str]],
                series: list[tuple[str, float, int, float]], static: list[tuple[str, Any]],
                final: bool = False) -> None:
+        """One flush. Everything temporal goes out as Arrow record batches whose columns name their
+        entities, turned into chunks and handed to Rerun in ONE ``send_chunks`` call: Rerun's cost is
+        per chunk (one per entity and flush, ~20 us in this thread and ~40 us in its own threads),
+        the Python cost per call. Only the rare static items and events use ``rec.log``."""
+        import pyarrow as pa
         import rerun as rr
+        from rerun.chunk import Chunk
 
         rec = self._out
         try:
@@ -719,12 +749,20 @@ class RerunLog:
                             static=True)
                 elif kind == "health_style":
                     log_health_styles(rec, entity, *data, label=self.label)
-            if ticks:
-                self._write_ticks(rr, rec, ticks)
+            batches: list[Any] = []
+            paths: list[tuple[float, int, Any]] = []
+            if ticks or loops:
+                self._tick_batches(pa, ticks, loops, batches, paths)
+            if telemetry:
+                self._telemetry_batch(pa, telemetry, batches)
             if series:
-                self._write_series(rr, rec, series)
+                self._series_batches(pa, series, batches)
             if final:
-                self._log_path(rr, rec)
+                self._path_snapshot(paths)
+            if paths:
+                self._path_batch(pa, paths, batches)
+            if batches:
+                rec.send_chunks([c for b in batches for c in Chunk.from_record_batch(b, index=_INDEX)])
             for t_s, wall_ns, kind, text in events:
                 rec.set_time("flight_time", duration=t_s)
                 rec.set_time("wall_time", timestamp=np.datetime64(wall_ns, "ns"))
@@ -740,87 +778,179 @@ class RerunLog:
                 with self._lock:
                     self.enabled = False
 
-    @staticmethod
-    def _indexes(rr: Any, t_s: Sequence[float], wall_ns: Sequence[int]) -> list[Any]:
-        return [rr.TimeColumn("flight_time", duration=np.asarray(t_s, dtype=np.float64)),
-                rr.TimeColumn("wall_time", timestamp=np.asarray(wall_ns, dtype="datetime64[ns]"))]
+    # --- building the record batches ------------------------------------------------------
 
-    def _write_series(self, rr: Any, rec: Any, series: list[tuple[str, float, int, float]]) -> None:
-        by_entity: dict[str, tuple[list[float], list[int], list[float]]] = {}
-        for entity, t_s, wall_ns, value in series:
-            ts, ws, vs = by_entity.setdefault(entity, ([], [], []))
-            ts.append(t_s)
-            ws.append(wall_ns)
-            vs.append(value)
-        for entity, (ts, ws, vs) in by_entity.items():
-            rec.send_columns(entity, indexes=self._indexes(rr, ts, ws),
-                             columns=rr.Scalars.columns(scalars=np.asarray(vs, dtype=np.float64)))
+    def _reject(self, call: str, why: object) -> None:
+        self.rejected[call] = self.rejected.get(call, 0) + 1
+        self._error(f"{call}: bad input: {why}")
 
-    def _write_ticks(self, rr: Any, rec: Any, ticks: list[_Tick]) -> None:
-        import pyarrow as pa
+    def _rows(self, call: str, items: Sequence[tuple[Any, ...]], width: int) -> Any:
+        """The queued rows as an (n, ``width``) float64 array; rows that are not ``width`` numbers or
+        whose flight time (column 0) is not finite are rejected (counted, named in ``errors``)."""
+        try:
+            m = np.array(items, dtype=np.float64)
+            if m.shape != (len(items), width):
+                raise ValueError("ragged rows")
+        except (TypeError, ValueError):  # some row is bad: find it, keep the others
+            good = []
+            for item in items:
+                try:
+                    r = np.array(item, dtype=np.float64)
+                    if r.shape != (width,):
+                        raise ValueError(f"{r.size} values where {width} are expected")
+                except (TypeError, ValueError) as exc:
+                    self._reject(call, exc)
+                    continue
+                good.append(r)
+            m = np.array(good, dtype=np.float64).reshape(-1, width)
+        finite_t = np.isfinite(m[:, 0])
+        if not finite_t.all():
+            for t in m[~finite_t, 0].tolist():
+                self._reject(call, f"flight time {t} s is not finite")
+            m = m[finite_t]
+        return m
 
-        n = len(ticks)
-        t_ns = np.fromiter((round(k.t_s * 1e9) for k in ticks), dtype=np.int64, count=n)
-        wall = np.fromiter((k.wall_ns for k in ticks), dtype=np.int64, count=n)
-        vals = np.array([k.values for k in ticks], dtype=np.float64).T  # (16, n)
-        offsets = pa.array(np.arange(n + 1, dtype=np.int32))
-        if self._base_fields is None:
-            self._base_fields = [pa.field("flight_time", pa.duration("ns")), pa.field("wall_time", pa.timestamp("ns"))]
-            self._base_fields += [_scalar_field(f"{self._root}/channels/{ch}/{s}") for ch in CHANNELS
-                                  for s in SERIES]
-        fields = list(self._base_fields)
-        arrays: list[Any] = [pa.array(t_ns, pa.duration("ns")), pa.array(wall, pa.timestamp("ns"))]
-        arrays += [pa.ListArray.from_arrays(offsets, pa.array(row)) for row in vals]
-        extra_names = sorted({name for k in ticks if k.scalars for name in k.scalars})
-        for name in extra_names:
-            fields.append(_scalar_field(f"{self._root}/telemetry/{name}"))
-            col = np.array([float(k.scalars.get(name, math.nan)) if k.scalars else math.nan for k in ticks])
-            arrays.append(pa.ListArray.from_arrays(offsets, pa.array(col)))
+    def _field(self, entity: str, kind: str) -> Any:
+        """The cached Arrow field of one plain (one value per row) component column of ``entity``:
+        ``kind`` is "scalar", "translation", "quaternion", "position" or "strip"."""
+        key = (entity, kind)
+        field = self._fields.get(key)
+        if field is None:
+            import pyarrow as pa
+
+            vec3 = _vec_type(pa, 3)
+            archetype, name, ctype, vtype = {
+                "scalar": ("Scalars", "scalars", "Scalar", pa.float64()),
+                "translation": ("Transform3D", "translation", "Translation3D", vec3),
+                "quaternion": ("Transform3D", "quaternion", "RotationQuat", _vec_type(pa, 4)),
+                "position": ("Points3D", "positions", "Position3D", vec3),
+                "strip": ("LineStrips3D", "strips", "LineStrip3D", pa.list_(pa.field("item", vec3, nullable=False))),
+            }[kind]
+            # A strip is itself a list: Rerun would read a plain column of strips as rows of points.
+            field = self._fields[key] = _component_field(entity, archetype, name, ctype, vtype,
+                                                         as_list=kind == "strip")
+        return field
+
+    def _batch(self, pa: Any, t_s: Any, wall_ns: Any, cols: list[tuple[Any, Any]]) -> Any:
+        """A record batch of ``cols`` (field, array) on the two timelines: ``t_s`` flight time (s,
+        float64 array) and ``wall_ns`` (ns since the epoch, int64 array)."""
+        key = tuple(f.name for f, _ in cols)
+        schema = self._schemas.get(key)
+        if schema is None:
+            if len(self._schemas) > 256:  # column sets vary only with telemetry names; stay bounded
+                self._schemas.clear()
+            schema = self._schemas[key] = pa.schema(
+                [pa.field("flight_time", pa.duration("ns")), pa.field("wall_time", pa.timestamp("ns"))]
+                + [f for f, _ in cols])
+        n = len(t_s)
+        t_ns = np.ascontiguousarray(np.rint(np.asarray(t_s) * 1e9), dtype=np.int64)
+        wall = np.ascontiguousarray(wall_ns, dtype=np.int64)
+        arrays = [pa.Array.from_buffers(pa.duration("ns"), n, [None, pa.py_buffer(t_ns)]),
+                  pa.Array.from_buffers(pa.timestamp("ns"), n, [None, pa.py_buffer(wall)])]
+        return pa.RecordBatch.from_arrays(arrays + [a for _, a in cols], schema=schema)
+
+    def _scalar_cols(self, pa: Any, entities: Sequence[str], values: Any) -> list[tuple[Any, Any]]:
+        """Scalar columns of ``entities`` from ``values`` (len(entities), n), one Arrow array sliced."""
+        n = values.shape[1]
+        flat = pa.array(np.ascontiguousarray(values, dtype=np.float64).ravel())
+        return [(self._field(e, "scalar"), flat.slice(i * n, n)) for i, e in enumerate(entities)]
+
+    def _vec_col(self, pa: Any, entity: str, kind: str, v: Any) -> tuple[Any, Any]:
+        size = v.shape[1]
+        arr = pa.FixedSizeListArray.from_arrays(pa.array(np.ascontiguousarray(v, dtype=np.float32).ravel()),
+                                                type=_vec_type(pa, size))
+        return self._field(entity, kind), arr
+
+    def _tick_batches(self, pa: Any, ticks: list[tuple[Any, ...]], loops: list[tuple[Any, int, Any, Any]],
+                      batches: list[Any], paths: list[tuple[float, int, Any]]) -> None:
+        """The channels, the loop series, the vehicle's transform and the reference marker of the
+        queued ticks: one record batch for the rows every tick has, plus one per sparse entity."""
+        root = self._root
+        m = self._rows("log_tick", ticks, _ROW_LEN) if ticks else np.empty((0, _ROW_LEN))
+        lm = self._rows("log_loop", loops, 4) if loops else np.empty((0, 4))
+        n = len(m)
+        t = m[:, _ROW_T]
+        wall = m[:, _ROW_WALL].astype(np.int64) + self._wall0_ns
+        loop_wall = lm[:, 1].astype(np.int64) + self._wall0_ns
+        # log_loop follows log_tick with the same time: the loop series then share the ticks' rows.
+        aligned = n > 0 and len(lm) == n and bool(np.array_equal(lm[:, 0], t))
+        latency_ok = np.isfinite(lm[:, 2])  # NaN (no new pose this tick) is not plotted
+        entities: list[str] = []
+        rows: list[Any] = []
+        if n:
+            ref = m[:, _ROW_REF:_ROW_REF + 4]
+            act = m[:, _ROW_POSE:_ROW_POSE + 4]
+            err = ref - act
+            err[:, 3] = _wrap_rad(err[:, 3])
+            idx = list(_CHANNEL_COL)
+            # (n, channel, series) -> (channel x series, n): the order of self._channel_entities.
+            rows.append(np.stack((ref[:, idx], act[:, idx], err[:, idx], m[:, _ROW_CMD:_ROW_CMD + 4][:, idx]),
+                                 axis=2).reshape(n, len(CHANNELS) * len(SERIES)).T)
+            entities += self._channel_entities
+        if aligned:
+            entities.append(f"{root}/loop/overruns")
+            rows.append(lm[:, 3][None, :])
+            if latency_ok.all():
+                entities.append(f"{root}/loop/latency_ms")
+                rows.append(lm[:, 2][None, :])
+        elif len(lm):
+            batches.append(self._batch(pa, lm[:, 0], loop_wall,
+                                       self._scalar_cols(pa, [f"{root}/loop/overruns"], lm[:, 3][None, :])))
+        if len(lm) and not (aligned and latency_ok.all()) and latency_ok.any():
+            batches.append(self._batch(pa, lm[latency_ok, 0], loop_wall[latency_ok],
+                                       self._scalar_cols(pa, [f"{root}/loop/latency_ms"],
+                                                         lm[latency_ok, 2][None, :])))
+        if not n:
+            return
+        cols = self._scalar_cols(pa, entities, np.concatenate(rows, axis=0))
+        pos = m[:, _ROW_POSE:_ROW_POSE + 3]
+        quat = m[:, _ROW_QUAT:_ROW_QUAT + 4]
+        posed = np.isfinite(pos).all(axis=1) & np.isfinite(quat).all(axis=1)  # else the vehicle stays put
+        vehicle = f"{root}/world/vehicle"
+        if posed.all():
+            cols += [self._vec_col(pa, vehicle, "translation", pos), self._vec_col(pa, vehicle, "quaternion", quat)]
+        elif posed.any():
+            batches.append(self._batch(pa, t[posed], wall[posed],
+                                       [self._vec_col(pa, vehicle, "translation", pos[posed]),
+                                        self._vec_col(pa, vehicle, "quaternion", quat[posed])]))
         if not self._styled:
             # The series styles ride in the first batch's first row (null in the others) rather than
             # as static rows of their own: each channel entity holds exactly one row per tick.
             self._styled = True
-            self._add_styles(pa, fields, arrays, n)
-        rec.send_record_batch(pa.RecordBatch.from_arrays(arrays, schema=pa.schema(fields)),
-                              index=["flight_time", "wall_time"])
+            cols += self._style_cols(pa, n)
+        batches.append(self._batch(pa, t, wall, cols))
         self.ticks_logged += n
 
-        # The reference marker, decimated like the flown path.
+        # The reference marker, decimated to path_rate_hz.
+        ref_pos = m[:, _ROW_REF:_ROW_REF + 3]
         marks = []
-        for k in ticks:
-            if k.t_s >= self._ref_next_t and all(math.isfinite(c) for c in k.ref_pos):
-                marks.append(k)
-                self._ref_next_t = k.t_s + self._path_dt
+        finite_ref: Any = np.isfinite(ref_pos).all(axis=1)
+        for i, (t_i, ok) in enumerate(zip(t.tolist(), finite_ref.tolist(), strict=True)):
+            if ok and t_i >= self._ref_next_t:
+                marks.append(i)
+                self._ref_next_t = t_i + self._ref_dt
         if marks:
-            rec.send_columns("world/reference_point",
-                             indexes=self._indexes(rr, [k.t_s for k in marks], [k.wall_ns for k in marks]),
-                             columns=rr.Points3D.columns(positions=[k.ref_pos for k in marks]))
+            batches.append(self._batch(pa, t[marks], wall[marks],
+                                       [self._vec_col(pa, f"{root}/world/reference_point", "position",
+                                                      ref_pos[marks])]))
+        # The flown path, decimated likewise, and re-logged every path_log_s of flight time however
+        # many ticks a flush holds, so that a replay scrubbed to time t shows the path flown until t.
+        for t_i, w_i, p_i in zip(t[posed].tolist(), wall[posed].tolist(), pos[posed].tolist(), strict=True):
+            if t_i >= self._path_next_t:
+                self._path_pts.append((p_i[0], p_i[1], p_i[2]))
+                self._path_next_t = t_i + self._path_dt
+                self._path_dirty = True
+                if len(self._path_pts) > self.max_path_points:
+                    self._path_pts = self._path_pts[::2]
+                    self._path_dt *= 2.0
+            self._path_last = (t_i, w_i)
+            if t_i - self._path_logged_t >= self.path_log_s:
+                self._path_snapshot(paths)
 
-        posed = [k for k in ticks if k.pos is not None and k.quat is not None]
-        if posed:
-            rec.send_columns(
-                "world/vehicle",
-                indexes=self._indexes(rr, [k.t_s for k in posed], [k.wall_ns for k in posed]),
-                columns=rr.Transform3D.columns(translation=[k.pos for k in posed],
-                                               quaternion=[k.quat for k in posed]),
-            )
-            for k in posed:
-                if k.t_s >= self._path_next_t and k.pos is not None:
-                    self._path_pts.append(k.pos)
-                    self._path_next_t = k.t_s + self._path_dt
-                    self._path_dirty = True
-                    if len(self._path_pts) > self.max_path_points:
-                        self._path_pts = self._path_pts[::2]
-                        self._path_dt *= 2.0
-                self._path_last = k
-                # Every path_log_s of flight time, however many ticks a batch holds, so that a
-                # replay scrubbed to time t shows the path flown until t.
-                if k.t_s - self._path_logged_t >= self.path_log_s:
-                    self._log_path(rr, rec)
-
-    def _add_styles(self, pa: Any, fields: list[Any], arrays: list[Any], n: int) -> None:
+    def _style_cols(self, pa: Any, n: int) -> list[tuple[Any, Any]]:
         rgb = self.color or dashboard.controller_color(self.controller)
         pad = [None] * (n - 1)
+        cols: list[tuple[Any, Any]] = []
         for ch in CHANNELS:
             names = dashboard.series_names(ch, self.label or self.controller)
             for s in SERIES:
@@ -831,18 +961,72 @@ class RerunLog:
                 for field, ctype, vtype, value in (("colors", "Color", pa.uint32(), color),
                                                    ("names", "Name", pa.string(), names[s]),
                                                    ("widths", "StrokeWidth", pa.float32(), width)):
-                    fields.append(_component_field(entity, "SeriesLines", field, ctype, vtype))
-                    arrays.append(pa.array([[value], *pad], type=pa.list_(vtype)))
+                    cols.append((_component_field(entity, "SeriesLines", field, ctype, vtype),
+                                 pa.array([[value], *pad], type=pa.list_(vtype))))
+        return cols
 
-    def _log_path(self, rr: Any, rec: Any) -> None:
+    def _path_snapshot(self, paths: list[tuple[float, int, Any]]) -> None:
+        """Queue the flown path so far (one LineStrips3D row at the newest point's time) if it grew."""
         last = self._path_last
         if not self._path_dirty or last is None:
             return
-        self._path_logged_t = last.t_s
-        rec.set_time("flight_time", duration=last.t_s)
-        rec.set_time("wall_time", timestamp=np.datetime64(last.wall_ns, "ns"))
-        rec.log("world/path/actual", rr.LineStrips3D([np.array(self._path_pts, dtype=np.float32)]))
+        self._path_logged_t = last[0]
+        paths.append((last[0], last[1], np.array(self._path_pts, dtype=np.float32).reshape(-1, 3)))
         self._path_dirty = False
+
+    def _path_batch(self, pa: Any, paths: list[tuple[float, int, Any]], batches: list[Any]) -> None:
+        vec3 = _vec_type(pa, 3)
+        pts = np.concatenate([p for _, _, p in paths])
+        offsets = np.concatenate(([0], np.cumsum([len(p) for _, _, p in paths]))).astype(np.int32)
+        strips = pa.ListArray.from_arrays(pa.array(offsets), pa.FixedSizeListArray.from_arrays(
+            pa.array(pts.ravel()), type=vec3), type=pa.list_(pa.field("item", vec3, nullable=False)))
+        one_each = pa.array(np.arange(len(paths) + 1, dtype=np.int32))  # one strip per row
+        strips = pa.ListArray.from_arrays(one_each, strips)
+        batches.append(self._batch(pa, np.array([t for t, _, _ in paths]), np.array([w for _, w, _ in paths]),
+                                   [(self._field(f"{self._root}/world/path/actual", "strip"), strips)]))
+
+    def _telemetry_batch(self, pa: Any, telemetry: list[tuple[Any, int, dict[str, float]]],
+                         batches: list[Any]) -> None:
+        names = sorted({name for _, _, sc in telemetry for name in sc})
+        good: list[tuple[float, int, list[float]]] = []
+        for t_s, wall, sc in telemetry:
+            try:
+                t = float(t_s)
+                if not math.isfinite(t):
+                    raise ValueError(f"flight time {t} s is not finite")
+                good.append((t, wall, [float(sc.get(name, math.nan)) for name in names]))
+            except (TypeError, ValueError) as exc:
+                self._reject("log_tick", f"scalars: {exc}")
+        if not good:
+            return
+        values = np.array([v for _, _, v in good], dtype=np.float64).T
+        batches.append(self._batch(pa, np.array([t for t, _, _ in good]),
+                                   np.array([w for _, w, _ in good], dtype=np.int64) + self._wall0_ns,
+                                   self._scalar_cols(pa, [f"{self._root}/telemetry/{name}" for name in names],
+                                                     values)))
+
+    def _series_batches(self, pa: Any, series: list[tuple[str, float, int, float]], batches: list[Any]) -> None:
+        """The health series: one record batch per set of entities logged at the same times."""
+        by_entity: dict[str, tuple[list[float], list[int], list[float]]] = {}
+        for entity, t_s, wall_ns, value in series:
+            if not math.isfinite(t_s):
+                self._reject("log_health", f"flight time {t_s} s is not finite")
+                continue
+            ts, ws, vs = by_entity.setdefault(entity, ([], [], []))
+            ts.append(t_s)
+            ws.append(wall_ns)
+            vs.append(value)
+        groups: dict[tuple[tuple[float, ...], tuple[int, ...]], list[str]] = {}
+        for entity, (ts, ws, _vs) in by_entity.items():
+            groups.setdefault((tuple(ts), tuple(ws)), []).append(entity)
+        for (times, walls), entities in groups.items():
+            values = np.array([by_entity[e][2] for e in entities], dtype=np.float64)
+            batches.append(self._batch(pa, np.array(times), np.array(walls, dtype=np.int64),
+                                       self._scalar_cols(pa, [self._path_of(e) for e in entities], values)))
+
+    def _path_of(self, entity: str) -> str:
+        """The full entity path of a layout path (``health/...``): under the fleet prefix, if any."""
+        return f"{self._root}/{entity}" if self._root else f"/{entity}"
 
     def _error(self, msg: str) -> None:
         with self._lock:

@@ -97,6 +97,10 @@ _TAIL_LE = [_tail("<", n) for n in range(MAX_FRAME_ID_BYTES + 1)]
 _TAIL_BE = [_tail(">", n) for n in range(MAX_FRAME_ID_BYTES + 1)]
 #: The whole payload's length (encapsulation included) of a PoseStamped with a frame_id of n bytes + NUL.
 _SIZE = [4 + _pad8(12 + n) + 56 for n in range(MAX_FRAME_ID_BYTES + 1)]
+#: The common case in one unpack: a little-endian message without end padding, indexed by the low
+#: byte of its frame_id length (so 0 stands for 256), from the encapsulation to the orientation.
+_WHOLE_LE = [struct.Struct(f"<4siII{n}s{_pad8(12 + n) - 12 - n}x7d") for n in (256, *range(1, 256))]
+assert all(_WHOLE_LE[n % 256].size == _SIZE[n] for n in range(1, MAX_FRAME_ID_BYTES + 1))
 
 #: What :func:`decode_pose_fields` returns: stamp sec, stamp nanosec, the frame_id's bytes with
 #: their terminating NUL (not yet checked: see :func:`decode_frame_id`), position x y z (m),
@@ -131,6 +135,17 @@ def decode_pose_fields(payload: bytes | bytearray | memoryview) -> PoseFields:
     if type(payload) is not bytes:
         payload = bytes(payload)
     n = len(payload)
+    if n > 12:
+        whole = _WHOLE_LE[payload[12]]
+        if n == whole.size:
+            encap, sec, nsec, slen, raw, px, py, pz, qx, qy, qz, qw = whole.unpack(payload)
+            # The length byte read was the low byte of a valid length, and the size fits it exactly:
+            # then only the encapsulation and the nanoseconds are left to check. Anything else
+            # takes the general path below, which finds what is wrong in the documented order.
+            if encap == ENCAP_CDR_LE and 0 < slen <= MAX_FRAME_ID_BYTES:
+                if nsec >= 1_000_000_000:
+                    raise PoseDecodeError(DecodeReason.BAD_STRING, f"stamp nanosec {nsec} >= 1e9")
+                return sec, nsec, raw, px, py, pz, qx, qy, qz, qw
     if n < 4 + 12:
         raise PoseDecodeError(DecodeReason.TRUNCATED, f"{n} bytes is too short for a PoseStamped")
     encap, sec, nsec, slen = _HEAD_LE.unpack_from(payload)

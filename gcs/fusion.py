@@ -69,7 +69,7 @@ import math
 import threading
 from collections import Counter, deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -182,25 +182,24 @@ class SourceHealth:
     excluded: int = 0
 
 
-# Per-sample state is plain floats: on 3- and 4-vectors numpy's per-call cost is most of the work
-# (one pose: 65 -> ~25 us). Arrays are made only for the FusedPose handed out.
+# Per-sample state is plain floats and tuples: on 3- and 4-vectors numpy's per-call cost is most of
+# the work, and a station flying 50 vehicles runs this 50 x 120 times a second. Arrays are made
+# only for the FusedPose handed out.
 _ZERO3: Pos3 = (0.0, 0.0, 0.0)
+
+# One accepted sample, a plain tuple because one is built per pose (a tuple costs a seventh of a
+# dataclass instance): (arrival_s: our clock, s; stamp_ns: mocap clock, ns; stamp_s: the same, s;
+# pos: ENU m; quat: x y z w, unit, body FLU -> world ENU; yaw: rad in (-pi, pi]).
+_Sample = tuple[float, int, float, Pos3, Quat4, float]
+
+_BURST = float(RATE_BURST)
+_EWMA_KEEP = 1.0 - RATE_EWMA_ALPHA
+_VELOCITY_BASELINE_NS = int(VELOCITY_BASELINE_S * 1e9)
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
 
 
 @dataclass(slots=True)
-class _Sample:
-    arrival_s: float
-    stamp_ns: int
-    pos: Pos3  # ENU m
-    quat: Quat4  # x y z w, unit
-    yaw: float
-
-    @property
-    def stamp_s(self) -> float:
-        return self.stamp_ns * 1e-9
-
-
-@dataclass
 class _Source:
     cfg: SourceConfig
     rot_cs: tuple[float, float]  # (cos, sin) of yaw_offset: Rz(yaw_offset)
@@ -208,7 +207,9 @@ class _Source:
     offset: Pos3
     weight: float
     aligned: bool  # no offset and no yaw offset: skip the alignment
+    plain: bool  # frame "enu" and aligned: the pose is used as it arrives (after normalising)
     frame_id: str | None = None  # header.frame_id of the first accepted sample
+    frame_raw: bytes | None = None  # the same as in the payload (NUL included): compared, not decoded
     min_delay_s: float = math.inf  # smallest arrival - stamp of an accepted sample (clock offset + latency)
     vel: Pos3 = _ZERO3  # ENU m/s, from the history
     yaw_rate: float = 0.0  # rad/s
@@ -219,8 +220,10 @@ class _Source:
     rejected: Counter[str] = field(default_factory=Counter)
     reanchors: int = 0
     excluded: int = 0
+    # The velocity's older sample is history[-before_k] (0: none is old enough); see _update_velocity.
+    before_k: int = 0
     candidates: list[_Sample] = field(default_factory=list)
-    tokens: float = float(RATE_BURST)
+    tokens: float = _BURST
     token_t: float | None = None
     ewma_dt: float | None = None
 
@@ -257,6 +260,31 @@ def _yaw(q: Quat4) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+# FusedPose without its generated __init__: a frozen dataclass sets each field through
+# object.__setattr__ (2.3 us for the eight); the slots' own setters take half of that. Same object,
+# same values: the generated __init__ does nothing else (no defaults, no __post_init__).
+_new_object = object.__new__
+(_set_t, _set_stamp, _set_pos, _set_quat, _set_yaw, _set_age, _set_used, _set_seq) = (
+    FusedPose.__dict__[name].__set__ for name in (
+        "t_s", "stamp_s", "pos_enu_m", "quat_enu_xyzw", "yaw_rad", "age_s", "sources_used", "seq"))
+assert len(fields(FusedPose)) == 8  # a new field needs its setter here
+
+
+def _new_pose(t_s: float, stamp_s: float, pos_enu_m: Vec, quat_enu_xyzw: Vec, yaw_rad: float, age_s: float,
+              sources_used: tuple[int, ...], seq: int) -> FusedPose:
+    """``FusedPose(t_s, stamp_s, ...)``, faster (see above)."""
+    pose: FusedPose = _new_object(FusedPose)
+    _set_t(pose, t_s)
+    _set_stamp(pose, stamp_s)
+    _set_pos(pose, pos_enu_m)
+    _set_quat(pose, quat_enu_xyzw)
+    _set_yaw(pose, yaw_rad)
+    _set_age(pose, age_s)
+    _set_used(pose, sources_used)
+    _set_seq(pose, seq)
+    return pose
+
+
 class Fusion:
     """Fuses the mocap sources of one vehicle. See the module docstring for the rules."""
 
@@ -268,6 +296,7 @@ class Fusion:
         self._src: list[_Source] = []
         for s in sources:
             c, sn = math.cos(s.yaw_offset_rad), math.sin(s.yaw_offset_rad)
+            aligned = s.yaw_offset_rad == 0.0 and s.offset_enu_m == (0.0, 0.0, 0.0)
             self._src.append(_Source(
                 cfg=s,
                 rot_cs=(c, sn),
@@ -275,13 +304,24 @@ class Fusion:
                 offset=(float(s.offset_enu_m[0]), float(s.offset_enu_m[1]), float(s.offset_enu_m[2])),
                 # Relative weights in (0, 1]: 1/sigma^2 scaled so that tiny sigmas cannot overflow.
                 weight=(sigma_min / s.sigma_m) ** 2,
-                aligned=s.yaw_offset_rad == 0.0 and s.offset_enu_m == (0.0, 0.0, 0.0),
+                aligned=aligned,
+                plain=aligned and s.frame == "enu",
             ))
         # Most trusted first; ties keep the configured order.
         self._trust_order = sorted(range(len(self._src)), key=lambda i: (-self._src[i].weight, i))
+        # The configuration read once: attribute look-ups on the per-pose path add up.
+        self._rate_hz = float(cfg.max_rate_hz)
+        # FusionConfig keeps this below 1, so that a zero quaternion (norm 0) and any one with a
+        # component beyond 2 (norm > 2, squares never overflow) fail the norm check on their own.
+        self._quat_tol = float(cfg.quat_norm_tol)
+        self._max_jump_m = float(cfg.max_jump_m)
+        self._max_yaw_jump_rad = float(cfg.max_yaw_jump_rad)
+        self._stale_s = float(cfg.stale_after_s)
+        self._one = len(self._src) == 1
         self._lock = threading.Lock()
+        self._acquire, self._release = self._lock.acquire, self._lock.release
         self._seq = 0
-        self._last_key: tuple[tuple[int, int], ...] | None = None
+        self._last_key: object = None
         self._last_pose: FusedPose | None = None
         self._yaw_unwrapped: float | None = None
 
@@ -298,67 +338,111 @@ class Fusion:
         any payload; an out-of-range ``source_idx`` is an ``IndexError`` (a caller bug).
         """
         src = self._src[source_idx]
-        with self._lock:
-            reason = self._add(src, float(arrival_s), payload)
+        arrival_s = float(arrival_s)
+        # acquire/release rather than `with`: a third of the cost, on every pose.
+        self._acquire()
+        try:
+            reason = self._add(src, arrival_s, payload)
             if reason is not None:
                 src.rejected[reason.value] += 1
             return reason
+        finally:
+            self._release()
 
     def _add(self, src: _Source, arrival_s: float, payload: bytes) -> RejectReason | None:
-        if not self._take_token(src, arrival_s):
+        # The checks of the module docstring, in its order, written out flat: each min()/max()
+        # call, helper call or tuple built here costs a visible share of the pose.
+        # 1. rate: token bucket (before decoding, so that a flood costs little).
+        tokens = src.tokens
+        token_t = src.token_t
+        if token_t is None:
+            src.token_t = arrival_s
+        else:
+            elapsed = arrival_s - token_t
+            if elapsed > 0.0:  # a clock going backwards (or NaN) refills nothing
+                tokens += elapsed * self._rate_hz
+                if not tokens < _BURST:
+                    tokens = _BURST
+            if arrival_s > token_t:
+                src.token_t = arrival_s
+        if tokens < 1.0:
+            src.tokens = tokens
             return RejectReason.RATE
+        src.tokens = tokens - 1.0
+
+        # 2. the CDR decoder.
         try:
-            msg = cdr.decode_pose_stamped(payload)
+            sec, nsec, raw, px, py, pz, qx, qy, qz, qw = _decode_fields(payload)
         except cdr.PoseDecodeError as exc:
             return _FROM_DECODE[exc.reason]
-        if src.frame_id is not None and msg.frame_id != src.frame_id:
-            return RejectReason.FRAME_CHANGED
-        # Scalar checks in plain floats: numpy's per-call overhead dominates at this size.
-        px, py, pz = msg.position
-        qx, qy, qz, qw = msg.orientation_xyzw
-        if not all(map(math.isfinite, (px, py, pz, qx, qy, qz, qw))):
+        # 3. frame_id: bytes equal to the first accepted sample's are that (valid) string; any
+        # others are checked as the decoder would (bad_string first), then are another frame.
+        if raw != src.frame_raw:
+            try:
+                _decode_frame_id(raw)
+            except cdr.PoseDecodeError:
+                return RejectReason.BAD_STRING
+            if src.frame_raw is not None:
+                return RejectReason.FRAME_CHANGED
+        # 4. finite and in range: a finite sum means finite terms; only otherwise look at each.
+        if not _isfinite(px + py + pz + qx + qy + qz + qw) and not all(
+                map(_isfinite, (px, py, pz, qx, qy, qz, qw))):
             return RejectReason.NONFINITE
-        if max(abs(px), abs(py), abs(pz)) > MAX_ABS_POS_M:
+        if not (-MAX_ABS_POS_M <= px <= MAX_ABS_POS_M and -MAX_ABS_POS_M <= py <= MAX_ABS_POS_M
+                and -MAX_ABS_POS_M <= pz <= MAX_ABS_POS_M):
             return RejectReason.NONFINITE
-        qmax = max(abs(qx), abs(qy), abs(qz), abs(qw))
-        if qmax == 0.0 or qmax > 2.0:
+        # 5. unit quaternion (see _quat_tol for the zero and huge ones).
+        norm = _sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if abs(norm - 1.0) > self._quat_tol:
             return RejectReason.BAD_QUATERNION
-        norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-        if abs(norm - 1.0) > self.cfg.quat_norm_tol:
-            return RejectReason.BAD_QUATERNION
-        q_unit: Quat4 = (qx / norm, qy / norm, qz / norm, qw / norm)
-        if src.cfg.frame == "enu":
-            p_enu, q_enu = (px, py, pz), q_unit
+        ux, uy, uz, uw = qx / norm, qy / norm, qz / norm, qw / norm
+        if src.plain:
+            pos: Pos3 = (px, py, pz)
+            quat: Quat4 = (ux, uy, uz, uw)
+            yaw = _atan2(2.0 * (uw * uz + ux * uy), 1.0 - 2.0 * (uy * uy + uz * uz))  # as _yaw
         else:
-            p_enu, q_enu = frames.source_to_enu_floats((px, py, pz), q_unit, src.cfg.frame)
-        if src.aligned:
-            pos, quat = p_enu, q_enu
-        else:
-            c, sn = src.rot_cs
-            ox, oy, oz = src.offset
-            ex, ey, ez = p_enu
-            pos = (c * ex - sn * ey + ox, sn * ex + c * ey + oy, ez + oz)
-            if max(abs(pos[0]), abs(pos[1]), abs(pos[2])) > MAX_ABS_POS_M:
+            aligned = self._to_world(src, (px, py, pz), (ux, uy, uz, uw))
+            if aligned is None:
                 return RejectReason.NONFINITE
-            rx, ry, rz, rw = _qmul(src.q_off, q_enu)
-            n = math.sqrt(rx * rx + ry * ry + rz * rz + rw * rw)
-            quat = (rx / n, ry / n, rz / n, rw / n)
-        yaw = _yaw(quat)
-        sample = _Sample(arrival_s, msg.stamp_sec * 1_000_000_000 + msg.stamp_nanosec, pos, quat, yaw)
+            pos, quat = aligned
+            yaw = _yaw(quat)
+        stamp_ns = sec * 1_000_000_000 + nsec
+        stamp_s = stamp_ns * 1e-9
+        sample: _Sample = (arrival_s, stamp_ns, stamp_s, pos, quat, yaw)
 
         last = src.last
         if last is None:
-            src.frame_id = msg.frame_id
+            src.frame_raw, src.frame_id = raw, _decode_frame_id(raw)
             self._accept(src, sample)
             return None
-        if sample.stamp_ns == last.stamp_ns:
+        last_ns = last[1]
+        # 6. duplicate / out of order; 7. late; 8. jump.
+        if stamp_ns == last_ns:
             return RejectReason.DUPLICATE
-        if sample.stamp_ns < last.stamp_ns:
-            reason: RejectReason | None = RejectReason.OUT_OF_ORDER
-        elif arrival_s - sample.stamp_s - src.min_delay_s > MAX_LATENCY_GROWTH_S:
+        reason: RejectReason | None = None
+        if stamp_ns < last_ns:
+            reason = RejectReason.OUT_OF_ORDER
+        elif arrival_s - stamp_s - src.min_delay_s > MAX_LATENCY_GROWTH_S:
             return RejectReason.LATE  # not a re-anchor candidate: a clock reset shows as out of order
         else:
-            reason = self._jump(last, (src.vel, src.yaw_rate), sample)
+            # As _jump(last, (src.vel, src.yaw_rate), sample), inlined.
+            dt = (stamp_ns - last_ns) * 1e-9
+            horizon = MAX_VELOCITY_BASELINE_S if dt > MAX_VELOCITY_BASELINE_S else dt
+            scale = dt / JUMP_WINDOW_S
+            if not scale > 1.0:
+                scale = 1.0
+            (sx, sy, sz), (rx, ry, rz), (vx, vy, vz) = pos, last[3], src.vel
+            dx, dy, dz = sx - (rx + vx * horizon), sy - (ry + vy * horizon), sz - (rz + vz * horizon)
+            if _sqrt(dx * dx + dy * dy + dz * dz) > self._max_jump_m * scale:
+                reason = RejectReason.JUMP
+            else:
+                lim_yaw = self._max_yaw_jump_rad * scale
+                if lim_yaw < _PI:
+                    a = _fmod(yaw - (last[5] + src.yaw_rate * horizon) + _PI, _TWO_PI)  # frames.wrap_pi
+                    if a <= 0.0:
+                        a += _TWO_PI
+                    if abs(a - _PI) > lim_yaw:
+                        reason = RejectReason.JUMP
         if reason is None:
             self._accept(src, sample)
             return None
@@ -366,37 +450,42 @@ class Fusion:
             return None
         return reason
 
-    def _take_token(self, src: _Source, arrival_s: float) -> bool:
-        if src.token_t is not None:
-            elapsed = max(0.0, arrival_s - src.token_t)
-            src.tokens = min(float(RATE_BURST), src.tokens + elapsed * self.cfg.max_rate_hz)
-        src.token_t = arrival_s if src.token_t is None else max(src.token_t, arrival_s)
-        if src.tokens < 1.0:
-            return False
-        src.tokens -= 1.0
-        return True
+    def _to_world(self, src: _Source, p_src: Pos3, q_src: Quat4) -> tuple[Pos3, Quat4] | None:
+        """The source's frame to ENU, then its alignment; None if the result is out of range."""
+        if src.cfg.frame == "enu":
+            p_enu, q_enu = p_src, q_src
+        else:
+            p_enu, q_enu = frames.source_to_enu_floats(p_src, q_src, src.cfg.frame)
+        if src.aligned:
+            return p_enu, q_enu
+        c, sn = src.rot_cs
+        ox, oy, oz = src.offset
+        ex, ey, ez = p_enu
+        pos = (c * ex - sn * ey + ox, sn * ex + c * ey + oy, ez + oz)
+        if max(abs(pos[0]), abs(pos[1]), abs(pos[2])) > MAX_ABS_POS_M:
+            return None
+        rx, ry, rz, rw = _qmul(src.q_off, q_enu)
+        n = math.sqrt(rx * rx + ry * ry + rz * rz + rw * rw)
+        return pos, (rx / n, ry / n, rz / n, rw / n)
 
-    def _limits(self, dt_s: float) -> tuple[float, float]:
-        scale = max(1.0, dt_s / JUMP_WINDOW_S)
-        return self.cfg.max_jump_m * scale, self.cfg.max_yaw_jump_rad * scale
-
-    def _jump(self, ref: _Sample, velocity: tuple[Pos3, float] | None, s: _Sample) -> RejectReason | None:
-        dt = (s.stamp_ns - ref.stamp_ns) * 1e-9
-        vel, yaw_rate = velocity if velocity is not None else (_ZERO3, 0.0)
+    def _jump(self, ref: _Sample, s: _Sample) -> RejectReason | None:
+        """The jump check of a re-anchor candidate against the previous one (no velocity)."""
+        dt = (s[1] - ref[1]) * 1e-9
         horizon = min(dt, MAX_VELOCITY_BASELINE_S)
-        lim_p, lim_yaw = self._limits(dt)
-        (sx, sy, sz), (rx, ry, rz), (vx, vy, vz) = s.pos, ref.pos, vel
+        scale = max(1.0, dt / JUMP_WINDOW_S)
+        lim_p, lim_yaw = self._max_jump_m * scale, self._max_yaw_jump_rad * scale
+        (sx, sy, sz), (rx, ry, rz), (vx, vy, vz) = s[3], ref[3], _ZERO3
         dx, dy, dz = sx - (rx + vx * horizon), sy - (ry + vy * horizon), sz - (rz + vz * horizon)
         if math.sqrt(dx * dx + dy * dy + dz * dz) > lim_p:
             return RejectReason.JUMP
-        if lim_yaw < math.pi and abs(frames.wrap_pi(s.yaw - (ref.yaw + yaw_rate * horizon))) > lim_yaw:
+        if lim_yaw < math.pi and abs(frames.wrap_pi(s[5] - (ref[5] + 0.0 * horizon))) > lim_yaw:
             return RejectReason.JUMP
         return None
 
     def _candidate(self, src: _Source, s: _Sample) -> bool:
         """Track consecutive, self-consistent rejections; True if ``s`` re-anchored the source."""
         cands = src.candidates
-        if cands and (s.stamp_ns <= cands[-1].stamp_ns or self._jump(cands[-1], None, s) is not None):
+        if cands and (s[1] <= cands[-1][1] or self._jump(cands[-1], s) is not None):
             cands.clear()
         cands.append(s)
         if len(cands) < self.cfg.reanchor_after:
@@ -406,21 +495,29 @@ class Fusion:
         src.min_delay_s = math.inf  # a mocap clock reset moves the clock offset
         src.history.clear()
         src.history.extend(consistent[:-1])
+        src.before_k = 0
         src.last = consistent[-2] if len(consistent) >= 2 else None
         self._accept(src, s)
         src.reanchors += 1
         return True
 
     def _accept(self, src: _Source, s: _Sample) -> None:
-        if src.last is not None:
-            interval = max(0.0, s.arrival_s - src.last.arrival_s)
-            src.ewma_dt = interval if src.ewma_dt is None else (
-                (1.0 - RATE_EWMA_ALPHA) * src.ewma_dt + RATE_EWMA_ALPHA * interval)
+        arrival_s = s[0]
+        last = src.last
+        if last is not None:
+            interval = arrival_s - last[0]
+            if not interval > 0.0:
+                interval = 0.0
+            ewma = src.ewma_dt
+            src.ewma_dt = interval if ewma is None else _EWMA_KEEP * ewma + RATE_EWMA_ALPHA * interval
         src.last = s
-        src.min_delay_s = min(src.min_delay_s, s.arrival_s - s.stamp_s)
+        delay = arrival_s - s[2]
+        if delay < src.min_delay_s:
+            src.min_delay_s = delay
         src.history.append(s)
-        src.vel, src.yaw_rate = _velocity(src.history)
-        src.candidates.clear()
+        _update_velocity(src)
+        if src.candidates:
+            src.candidates.clear()
         src.accepted += 1
         src.version += 1
 
@@ -428,81 +525,107 @@ class Fusion:
 
     def fuse(self, now_s: float) -> FusedPose | None:
         """The fused pose at ``now_s``, or ``None`` if no source is healthy. See the module docstring."""
-        with self._lock:
-            return self._fuse(float(now_s))
+        now_s = float(now_s)
+        self._acquire()
+        try:
+            return self._fuse(now_s)
+        finally:
+            self._release()
 
     def _fuse(self, now_s: float) -> FusedPose | None:
-        stale = self.cfg.stale_after_s
-        healthy = [i for i in self._trust_order
-                   if (s := self._src[i].last) is not None and now_s - s.arrival_s <= stale]
-        if not healthy:
-            return None
-        key = tuple((i, self._src[i].version) for i in healthy)
-        if key == self._last_key and self._last_pose is not None:
-            return replace(self._last_pose, age_s=max(0.0, now_s - self._last_pose.t_s))
-
-        primary = self._src[healthy[0]]
-        assert primary.last is not None
-        if len(healthy) == 1:
-            used = [healthy[0]]
-            pos, quat = primary.last.pos, primary.last.quat
-            yaw = primary.last.yaw
-            t_s = primary.last.arrival_s
+        stale = self._stale_s
+        key: object
+        if self._one:
+            last = self._src[0].last
+            if last is None or not now_s - last[0] <= stale:
+                return None
+            key = self._src[0].version
+            healthy = self._trust_order
         else:
-            poses: list[tuple[int, Pos3, Quat4]] = []
-            for i in healthy:
-                src = self._src[i]
-                last = src.last
-                assert last is not None
-                h = min(max(0.0, now_s - last.arrival_s), stale)
-                q = _qmul(_qz(src.yaw_rate * h), last.quat) if src.yaw_rate and h else last.quat
-                (lx, ly, lz), (vx, vy, vz) = last.pos, src.vel
-                poses.append((i, (lx + vx * h, ly + vy * h, lz + vz * h), q))
-            rx, ry, rz = poses[0][1]
-            kept = [poses[0]]
-            for entry in poses[1:]:
-                ex, ey, ez = entry[1]
-                if math.sqrt((ex - rx) ** 2 + (ey - ry) ** 2 + (ez - rz) ** 2) > self.cfg.max_jump_m:
-                    self._src[entry[0]].excluded += 1
-                else:
-                    kept.append(entry)
-            used = [i for i, _, _ in kept]
-            wsum = px = py = pz = ax = ay = az = aw = 0.0
-            q_ref = kept[0][2]
-            for i, p, q in kept:
-                w = self._src[i].weight
-                wsum += w
-                px, py, pz = px + w * p[0], py + w * p[1], pz + w * p[2]
-                if q[0] * q_ref[0] + q[1] * q_ref[1] + q[2] * q_ref[2] + q[3] * q_ref[3] < 0.0:
-                    w = -w  # q and -q are one attitude: average on q_ref's side
-                ax, ay, az, aw = ax + w * q[0], ay + w * q[1], az + w * q[2], aw + w * q[3]
-            pos = (px / wsum, py / wsum, pz / wsum)
-            n = math.sqrt(ax * ax + ay * ay + az * az + aw * aw)
-            quat = (ax / n, ay / n, az / n, aw / n)
-            yaw = _yaw(quat)
-            t_s = max(s.arrival_s for i in used if (s := self._src[i].last) is not None)
+            healthy = [i for i in self._trust_order
+                       if (s := self._src[i].last) is not None and now_s - s[0] <= stale]
+            if not healthy:
+                return None
+            key = tuple([(i, self._src[i].version) for i in healthy])
+        cached = self._last_pose
+        if cached is not None and key == self._last_key:
+            # Nothing new: the same pose, older. Handed out again as it is if even its age is unchanged.
+            age_s = now_s - cached.t_s
+            if not age_s > 0.0:
+                age_s = 0.0
+            if age_s == cached.age_s:
+                return cached
+            return _new_pose(cached.t_s, cached.stamp_s, cached.pos_enu_m, cached.quat_enu_xyzw, cached.yaw_rad,
+                             age_s, cached.sources_used, cached.seq)
 
-        if self._yaw_unwrapped is not None:
-            yaw = self._yaw_unwrapped + frames.wrap_pi(yaw - self._yaw_unwrapped)
+        primary = self._src[healthy[0]].last
+        assert primary is not None
+        if len(healthy) == 1:
+            used: tuple[int, ...] = (healthy[0],)
+            t_s, _, _, pos, quat, yaw = primary
+        else:
+            used, t_s, pos, quat, yaw = self._combine(now_s, healthy)
+
+        prev = self._yaw_unwrapped
+        if prev is not None:
+            a = _fmod(yaw - prev + _PI, _TWO_PI)  # frames.wrap_pi
+            if a <= 0.0:
+                a += _TWO_PI
+            yaw = prev + (a - _PI)
         self._yaw_unwrapped = yaw
         self._seq += 1
-        pose = FusedPose(
-            t_s=t_s,
-            stamp_s=primary.last.stamp_s,
-            pos_enu_m=np.array(pos),
-            quat_enu_xyzw=np.array(quat),
-            yaw_rad=yaw,
-            age_s=max(0.0, now_s - t_s),
-            sources_used=tuple(used),
-            seq=self._seq,
-        )
+        age_s = now_s - t_s
+        if not age_s > 0.0:
+            age_s = 0.0
+        pose = _new_pose(t_s, primary[2], _array(pos), _array(quat), yaw, age_s, used, self._seq)
         self._last_key, self._last_pose = key, pose
         return pose
+
+    def _combine(self, now_s: float, healthy: list[int]) -> tuple[tuple[int, ...], float, Pos3, Quat4, float]:
+        """Several healthy sources (most trusted first) -> (used, t_s, pos, quat, yaw): extrapolated to
+        ``now_s``, the outliers left out, the rest averaged (module docstring)."""
+        stale = self._stale_s
+        poses: list[tuple[int, Pos3, Quat4]] = []
+        for i in healthy:
+            src = self._src[i]
+            last = src.last
+            assert last is not None
+            h = now_s - last[0]
+            if not h > 0.0:
+                h = 0.0
+            if stale < h:
+                h = stale
+            q = _qmul(_qz(src.yaw_rate * h), last[4]) if src.yaw_rate and h else last[4]
+            (lx, ly, lz), (vx, vy, vz) = last[3], src.vel
+            poses.append((i, (lx + vx * h, ly + vy * h, lz + vz * h), q))
+        rx, ry, rz = poses[0][1]
+        kept = [poses[0]]
+        max_jump_m = self._max_jump_m
+        for entry in poses[1:]:
+            ex, ey, ez = entry[1]
+            if _sqrt((ex - rx) ** 2 + (ey - ry) ** 2 + (ez - rz) ** 2) > max_jump_m:
+                self._src[entry[0]].excluded += 1
+            else:
+                kept.append(entry)
+        wsum = px = py = pz = ax = ay = az = aw = 0.0
+        q_ref = kept[0][2]
+        for i, p, q in kept:
+            w = self._src[i].weight
+            wsum += w
+            px, py, pz = px + w * p[0], py + w * p[1], pz + w * p[2]
+            if q[0] * q_ref[0] + q[1] * q_ref[1] + q[2] * q_ref[2] + q[3] * q_ref[3] < 0.0:
+                w = -w  # q and -q are one attitude: average on q_ref's side
+            ax, ay, az, aw = ax + w * q[0], ay + w * q[1], az + w * q[2], aw + w * q[3]
+        n = _sqrt(ax * ax + ay * ay + az * az + aw * aw)
+        quat = (ax / n, ay / n, az / n, aw / n)
+        used = tuple([i for i, _, _ in kept])
+        t_s = max(s[0] for i in used if (s := self._src[i].last) is not None)
+        return used, t_s, (px / wsum, py / wsum, pz / wsum), quat, _yaw(quat)
 
     def last_pose_age(self, now_s: float) -> float:
         """Seconds since the newest accepted sample of any source arrived (inf if none yet)."""
         with self._lock:
-            arrivals = [s.last.arrival_s for s in self._src if s.last is not None]
+            arrivals = [s.last[0] for s in self._src if s.last is not None]
         return max(0.0, now_s - max(arrivals)) if arrivals else math.inf
 
     def health(self, now_s: float) -> list[SourceHealth]:
@@ -510,7 +633,7 @@ class Fusion:
         out = []
         with self._lock:
             for s in self._src:
-                age = math.inf if s.last is None else max(0.0, now_s - s.last.arrival_s)
+                age = math.inf if s.last is None else max(0.0, now_s - s.last[0])
                 rate = 0.0
                 if s.ewma_dt is not None and s.last is not None:
                     interval = max(s.ewma_dt, age)
@@ -524,28 +647,62 @@ class Fusion:
         return out
 
 
-def _velocity(history: deque[_Sample]) -> tuple[Pos3, float]:
-    """(vel_enu_mps, yaw_rate_radps) from the last sample and the newest one at least
-    VELOCITY_BASELINE_S older (or the oldest kept), by stamp spacing; bounded; zero if unknown."""
-    if len(history) < 2:
-        return _ZERO3, 0.0
+def _update_velocity(src: _Source) -> None:
+    """``src.vel`` (ENU m/s), ``src.yaw_rate`` (rad/s) after a sample was added to its history: from
+    the last sample and the newest one at least VELOCITY_BASELINE_S older (or the oldest kept), by
+    stamp spacing; bounded; zero if unknown.
+
+    The older sample is found from the previous one rather than by a search: stamps in the history
+    strictly increase (only later stamps are accepted; a re-anchor starts a new history), so the
+    samples at least the baseline older than the last are a prefix, which only grows.
+    """
+    history = src.history
+    n = len(history)
+    if n < 2:
+        src.vel, src.yaw_rate, src.before_k = _ZERO3, 0.0, 0
+        return
     last = history[-1]
-    before = history[0]
-    limit = last.stamp_ns - int(VELOCITY_BASELINE_S * 1e9)
-    for cand in reversed(history):
-        if cand.stamp_ns <= limit:
-            before = cand
-            break
-    dt = (last.stamp_ns - before.stamp_ns) * 1e-9
+    last_ns = last[1]
+    limit = last_ns - _VELOCITY_BASELINE_NS
+    k = src.before_k
+    if k:
+        k += 1  # the same sample is one further from the end
+        if k > n:
+            k = 0  # it dropped out of the history
+    if not k and history[0][1] <= limit:
+        k = n
+    if k:
+        while k > 2 and history[1 - k][1] <= limit:  # history[-(k - 1)]: the next newer one
+            k -= 1
+        before = history[-k]
+    else:
+        before = history[0]
+    src.before_k = k
+    dt = (last_ns - before[1]) * 1e-9
     if not 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
-        return _ZERO3, 0.0
-    (lx, ly, lz), (bx, by, bz) = last.pos, before.pos
+        src.vel, src.yaw_rate = _ZERO3, 0.0
+        return
+    (lx, ly, lz), (bx, by, bz) = last[3], before[3]
     vx, vy, vz = (lx - bx) / dt, (ly - by) / dt, (lz - bz) / dt
-    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+    speed = _sqrt(vx * vx + vy * vy + vz * vz)
     if speed > MAX_SPEED_MPS:
-        k = MAX_SPEED_MPS / speed
-        vx, vy, vz = vx * k, vy * k, vz * k
-    vel = (vx, vy, vz)
-    yaw_rate = frames.wrap_pi(last.yaw - before.yaw) / dt
-    yaw_rate = max(-MAX_YAW_RATE_RADPS, min(MAX_YAW_RATE_RADPS, yaw_rate))
-    return vel, yaw_rate
+        f = MAX_SPEED_MPS / speed
+        vx, vy, vz = vx * f, vy * f, vz * f
+    a = _fmod(last[5] - before[5] + _PI, _TWO_PI)  # frames.wrap_pi
+    if a <= 0.0:
+        a += _TWO_PI
+    yaw_rate = (a - _PI) / dt
+    if not yaw_rate < MAX_YAW_RATE_RADPS:
+        yaw_rate = MAX_YAW_RATE_RADPS
+    elif not yaw_rate > -MAX_YAW_RATE_RADPS:
+        yaw_rate = -MAX_YAW_RATE_RADPS
+    src.vel, src.yaw_rate = (vx, vy, vz), yaw_rate
+
+
+_decode_fields = cdr.decode_pose_fields
+_decode_frame_id = cdr.decode_frame_id
+_isfinite = math.isfinite
+_sqrt = math.sqrt
+_atan2 = math.atan2
+_fmod = math.fmod
+_array = np.array

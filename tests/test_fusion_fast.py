@@ -7,10 +7,16 @@ from __future__ import annotations
 import math
 import random
 import struct
+from collections.abc import Iterator
+from typing import Any
 
+import numpy as np
 import pytest
 
-from gcs import cdr
+from gcs import cdr, frames
+from gcs.config import FusionConfig, SourceConfig
+from gcs.fusion import Fusion, RejectReason
+from tests import test_fusion_fast_reference as reference
 from tests.test_fusion_fast_reference import _decode_reference
 
 
@@ -105,3 +111,165 @@ def test_fields_and_frame_id_make_up_the_message() -> None:
         with pytest.raises(cdr.PoseDecodeError) as exc:
             cdr.decode_frame_id(bad)
         assert exc.value.reason is cdr.DecodeReason.BAD_STRING
+
+
+# --- the fusion --------------------------------------------------------------------------------
+
+DT = 1.0 / 120.0
+
+
+def _truth(t: float) -> tuple[np.ndarray, float]:
+    """A vehicle flying circles and turning through +-pi: ENU position (m) and yaw (rad)."""
+    return (np.array([1.5 * math.sin(0.7 * t), 1.5 * math.cos(0.7 * t), 1.0 + 0.3 * math.sin(2.1 * t)]),
+            frames.wrap_pi(1.3 * t))
+
+
+class _Publisher:
+    """One mocap source's payloads: its frame, world alignment and clock offset, then faults."""
+
+    def __init__(self, cfg: SourceConfig, clock_offset_s: float, rng: random.Random) -> None:
+        self.cfg, self.clock_offset_s, self.rng = cfg, clock_offset_s, rng
+        self.bias = np.zeros(3)  # a relocation, for the re-anchoring
+        self.frame_id = "world"
+        self.last: bytes | None = None
+        self.last_stamp_s = 0.0
+
+    def pose(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        p, yaw = _truth(t)
+        p = p + self.bias + np.array([self.rng.gauss(0.0, 0.002) for _ in range(3)])
+        a = self.cfg.yaw_offset_rad
+        rz_inv = np.array([[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        p_src_world = rz_inv @ (p - np.array(self.cfg.offset_enu_m))
+        q = frames.euler_to_quat(0.02, -0.01, yaw - a)
+        p_src, q_src = frames.enu_to_source(p_src_world, q, self.cfg.frame)
+        return tuple(float(c) for c in p_src), tuple(float(c) for c in q_src)
+
+    def payload(self, t: float, stamp_s: float) -> bytes:
+        rng = self.rng
+        pos, quat = self.pose(t)
+        fault = rng.random()
+        if fault < 0.02:
+            pos = (rng.choice([math.nan, math.inf, 2e4, -1e300]), *pos[1:])
+        elif fault < 0.04:
+            quat = tuple(c * rng.choice([0.0, 1.01, 1.04, 1.2, 1e200]) for c in quat)
+        elif fault < 0.05:
+            pos = (pos[0] + rng.choice([-1.0, 1.0]) * rng.uniform(0.6, 3.0), *pos[1:])  # an outlier
+        elif fault < 0.055:
+            quat = tuple(float(c) for c in frames.euler_to_quat(0.0, 0.0, rng.uniform(-math.pi, math.pi)))
+        frame_id = self.frame_id if rng.random() > 0.01 else rng.choice(["map", "", "world2"])
+        self.last_stamp_s = stamp_s
+        data = cdr.encode_pose_stamped(stamp_s, list(pos), list(quat), frame_id)
+        if rng.random() < 0.03:  # the same message, big-endian: decodes the same
+            sec, nsec = cdr.stamp_from_seconds(stamp_s)
+            fid = frame_id.encode() + b"\x00"
+            head = struct.pack(">iII", sec, nsec, len(fid)) + fid
+            data = cdr.ENCAP_CDR_BE + head + b"\x00" * (-len(head) % 8) + struct.pack(">7d", *pos, *quat)
+        if rng.random() < 0.03:
+            data = _mutate(rng, data)
+        self.last = data
+        return data
+
+
+def _events(rng: random.Random, pubs: list[_Publisher], steps: int) -> Iterator[tuple[str, int, float, bytes]]:
+    """("add", source, arrival_s, payload) and ("fuse", -1, now_s, b"") in a flight's order, with
+    faults: duplicates, reordering, latency growth, silence, floods, relocations, clock resets and
+    bursts of samples microseconds apart (their history outgrows its length within a baseline)."""
+    t = 0.0
+    for _ in range(steps):
+        t += DT * rng.choice([1.0, 1.0, 1.0, 0.5, 2.0, 0.97, 1.03])
+        if rng.random() < 0.01:
+            t += rng.uniform(0.05, 0.6)  # silence: stale sources, then a bigger jump limit
+        for i, pub in enumerate(pubs):
+            if rng.random() < 0.1:
+                continue  # this source missed the frame
+            stamp = t + pub.clock_offset_s
+            event = rng.random()
+            arrival = t + rng.uniform(0.0, 0.004)
+            if event < 0.02 and pub.last is not None:
+                yield "add", i, arrival, pub.last  # duplicate
+                continue
+            if event < 0.04:
+                stamp -= rng.uniform(0.01, 0.2)  # out of order
+            elif event < 0.05:
+                arrival += rng.uniform(0.11, 0.3)  # late
+            elif event < 0.055:
+                pub.bias = pub.bias + np.array([rng.uniform(-2.0, 2.0), rng.uniform(-2.0, 2.0), 0.0])
+            elif event < 0.06:
+                pub.clock_offset_s -= rng.uniform(1.0, 100.0)  # a mocap clock reset
+                stamp = t + pub.clock_offset_s
+            elif event < 0.065:
+                for k in range(rng.randrange(10, 300)):  # a flood at 10 kHz of stamps 1 us apart
+                    yield "add", i, arrival + k * 1e-4, pub.payload(t, stamp + k * 1e-6)
+                continue
+            yield "add", i, arrival, pub.payload(t, stamp)
+        now = t + rng.choice([0.0, 0.0, 0.001, 0.004, 0.03, 0.08])
+        yield "fuse", -1, now, b""
+        if rng.random() < 0.3:
+            yield "fuse", -1, now + rng.choice([0.0, 0.002]), b""  # no new data: the same seq
+
+
+def _pose_tuple(p: Any) -> tuple[Any, ...] | None:
+    if p is None:
+        return None
+    return (p.t_s, p.stamp_s, *p.pos_enu_m.tolist(), *p.quat_enu_xyzw.tolist(), p.yaw_rad, p.age_s,
+            p.sources_used, p.seq, p.pos_enu_m.shape, p.quat_enu_xyzw.shape, p.pos_enu_m.dtype)
+
+
+def _health_tuple(hs: list[Any]) -> list[tuple[Any, ...]]:
+    return [(h.name, h.key, h.rate_hz, h.age_s, h.accepted, h.rejected, h.healthy, h.reanchors, h.excluded)
+            for h in hs]
+
+
+def _close(a: tuple[Any, ...] | None, b: tuple[Any, ...] | None) -> bool:
+    """Equal, floats to 1e-12 (today they agree bit for bit; the bound leaves room for a reordered sum)."""
+    if a is None or b is None:
+        return a is b
+    return len(a) == len(b) and all(
+        math.isclose(x, y, rel_tol=0.0, abs_tol=1e-12) if isinstance(x, float) else x == y
+        for x, y in zip(a, b, strict=True))
+
+
+SETUPS = {
+    "one source": ([SourceConfig(key="a")], FusionConfig()),
+    # Floods pass the rate limit: more samples within a velocity baseline than the history keeps.
+    "one fast source": ([SourceConfig(key="a")], FusionConfig(max_rate_hz=20000.0)),
+    "two sources": ([SourceConfig(key="a", sigma_m=0.001),
+                     SourceConfig(key="b", sigma_m=0.003, frame="ned", offset_enu_m=(0.5, -0.2, 0.1),
+                                  yaw_offset_rad=0.4)], FusionConfig(reanchor_after=3)),
+    "three sources": ([SourceConfig(key="a", sigma_m=0.002, frame="yup"),
+                       SourceConfig(key="b", sigma_m=0.002, yaw_offset_rad=-2.5),
+                       SourceConfig(key="c", sigma_m=0.001, offset_enu_m=(1.0, 2.0, 0.0))],
+                      FusionConfig(reanchor_after=2, max_rate_hz=300.0, stale_after_s=0.03)),
+}
+
+
+@pytest.mark.parametrize("setup", sorted(SETUPS))
+@pytest.mark.parametrize("seed", range(2))
+def test_fusion_matches_the_reference_on_random_flights(setup: str, seed: int) -> None:
+    sources, fcfg = SETUPS[setup]
+    rng = random.Random(f"{setup}/{seed}")
+    fast, ref = Fusion(sources, fcfg), reference.Fusion(sources, fcfg)
+    pubs = [_Publisher(s, rng.uniform(-1e4, 1e4) if i else 0.0, rng) for i, s in enumerate(sources)]
+    reasons: set[str | None] = set()
+    poses = 0
+    for kind, idx, t, data in _events(rng, pubs, 3000):
+        if kind == "add":
+            got, want = fast.add_sample(idx, t, data), ref.add_sample(idx, t, data)
+            assert (got and got.value) == (want and want.value), (idx, t, data.hex())
+            assert got is None or isinstance(got, RejectReason)
+            reasons.add(got and got.value)
+        else:
+            got_pose, want_pose = _pose_tuple(fast.fuse(t)), _pose_tuple(ref.fuse(t))
+            assert _close(got_pose, want_pose), (t, got_pose, want_pose)
+            poses += want_pose is not None
+            assert fast.last_pose_age(t) == ref.last_pose_age(t)
+            if rng.random() < 0.05:
+                assert _health_tuple(fast.health(t)) == _health_tuple(ref.health(t))
+    assert _health_tuple(fast.health(t)) == _health_tuple(ref.health(t))
+    # The flights reached every rejection, re-anchors and (with several sources) exclusions, so the
+    # comparison covered each branch.
+    assert reasons == {None, *(r.value for r in RejectReason)}
+    health = ref.health(t)
+    assert poses > 1000
+    assert sum(h.reanchors for h in health) > 0
+    assert len(sources) == 1 or sum(h.excluded for h in health) > 0

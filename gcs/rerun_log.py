@@ -370,7 +370,10 @@ class RerunLog:
         self._stop = False
         self._thread: threading.Thread | None = None
         self._consecutive_failures = 0
-        self._path_pts: list[tuple[float, float, float]] = []
+        # The flown path's points (ENU m), decimated: a preallocated buffer, so that a snapshot is one copy
+        # (converting a list of up to max_path_points tuples took ~0.4 ms per snapshot).
+        self._path_pts = np.empty((self.max_path_points + 1, 3), dtype=np.float32)
+        self._path_n = 0
         self._path_next_t = -math.inf
         self._path_dt = 1.0 / path_rate_hz if path_rate_hz > 0 else 0.0
         self._ref_dt = self._path_dt
@@ -605,7 +608,7 @@ class RerunLog:
                        get("yaw", math.nan))
             extra = dict(scalars) if scalars else None
         except Exception as exc:
-            self._error(f"log_tick: bad input: {exc}")
+            self._reject("log_tick", exc)
             return
         with self._lock:
             if not self.enabled or len(self._ticks) >= MAX_QUEUED:
@@ -638,7 +641,7 @@ class RerunLog:
                     items.append((f"{base}/age_ms", float(t_s), wall, float(h.age_s) * 1000.0))
                 items.append((f"{base}/rejected", float(t_s), wall, float(sum(h.rejected.values()))))
         except Exception as exc:
-            self._error(f"log_health: bad input: {exc}")
+            self._reject("log_health", exc)
             return
         self._queue_series(items)
 
@@ -659,7 +662,7 @@ class RerunLog:
         try:
             pts = np.asarray(points_enu_m, dtype=np.float32).reshape(-1, 3)
         except Exception as exc:
-            self._error(f"log_reference_path: bad input: {exc}")
+            self._reject("log_reference_path", exc)
             return
         self._queue_static("world/path/reference", ("strip", pts))
 
@@ -671,7 +674,7 @@ class RerunLog:
             if not all(a < b for a, b in zip(lo, hi, strict=True)):
                 raise ValueError(f"min {lo} must be below max {hi} on every axis")
         except Exception as exc:
-            self._error(f"log_geofence: bad input: {exc}")
+            self._reject("log_geofence", exc)
             return
         self._queue_static("world/geofence", ("box", (lo, hi)))
 
@@ -781,8 +784,11 @@ class RerunLog:
     # --- building the record batches ------------------------------------------------------
 
     def _reject(self, call: str, why: object) -> None:
-        self.rejected[call] = self.rejected.get(call, 0) + 1
-        self._error(f"{call}: bad input: {why}")
+        """Count one malformed input of ``call`` and say why in ``errors`` (either thread)."""
+        with self._lock:
+            self.rejected[call] = self.rejected.get(call, 0) + 1
+            if len(self.errors) < 100:
+                self.errors.append(f"{call}: bad input: {why}")
 
     def _rows(self, call: str, items: Sequence[tuple[Any, ...]], width: int) -> Any:
         """The queued rows as an (n, ``width``) float64 array; rows that are not ``width`` numbers or
@@ -937,11 +943,14 @@ class RerunLog:
         # many ticks a flush holds, so that a replay scrubbed to time t shows the path flown until t.
         for t_i, w_i, p_i in zip(t[posed].tolist(), wall[posed].tolist(), pos[posed].tolist(), strict=True):
             if t_i >= self._path_next_t:
-                self._path_pts.append((p_i[0], p_i[1], p_i[2]))
+                self._path_pts[self._path_n] = p_i
+                self._path_n += 1
                 self._path_next_t = t_i + self._path_dt
                 self._path_dirty = True
-                if len(self._path_pts) > self.max_path_points:
-                    self._path_pts = self._path_pts[::2]
+                if self._path_n > self.max_path_points:
+                    kept = self._path_pts[:self._path_n:2].copy()
+                    self._path_n = len(kept)
+                    self._path_pts[:self._path_n] = kept
                     self._path_dt *= 2.0
             self._path_last = (t_i, w_i)
             if t_i - self._path_logged_t >= self.path_log_s:
@@ -971,7 +980,7 @@ class RerunLog:
         if not self._path_dirty or last is None:
             return
         self._path_logged_t = last[0]
-        paths.append((last[0], last[1], np.array(self._path_pts, dtype=np.float32).reshape(-1, 3)))
+        paths.append((last[0], last[1], self._path_pts[:self._path_n].copy()))
         self._path_dirty = False
 
     def _path_batch(self, pa: Any, paths: list[tuple[float, int, Any]], batches: list[Any]) -> None:

@@ -1,0 +1,347 @@
+"""The cheap Rerun logging path (gcs.rerun_log): every tick's values read back from flight.rrd when the
+writer flushes a dozen ticks at a time (120 Hz, batch_s 0.1 s), malformed rows rejected and counted,
+and the cost per tick printed (caller and writer, wall and CPU).
+
+Also a measurement script for the report (a real-time 120 Hz feed; the module under test can be an
+older copy of gcs/rerun_log.py, to compare)::
+
+    .venv/bin/python tests/test_rerun_fast.py --seconds 20 --batch-s 0.1 [--module OLD_rerun_log.py]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+RATE_HZ = 120.0
+DT_S = 1.0 / RATE_HZ
+CHANNELS = ("z", "yaw", "x", "y")
+SERIES = ("ref", "actual", "error", "cmd")
+
+
+@dataclass
+class Health:
+    """The fields of gcs.fusion.SourceHealth that the dashboard reads."""
+
+    name: str
+    rate_hz: float
+    age_s: float
+    rejected: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Tick:
+    """One synthetic tick and what the recording must hold for it (ENU m, rad, m/s, rad/s)."""
+
+    t_s: float
+    ref_enu_m: tuple[float, float, float]
+    ref_yaw_rad: float
+    pos_enu_m: tuple[float, float, float] | None
+    yaw_rad: float
+    quat_enu_xyzw: tuple[float, float, float, float]
+    u: dict[str, float]
+    latency_ms: float
+    overruns: int
+
+    def expected(self, ch: str, series: str) -> float:
+        ref = self.ref_yaw_rad if ch == "yaw" else self.ref_enu_m["xyz".index(ch)]
+        if series == "ref":
+            return ref
+        if series == "cmd":
+            return self.u[ch]
+        if self.pos_enu_m is None:
+            return math.nan
+        actual = self.yaw_rad if ch == "yaw" else self.pos_enu_m["xyz".index(ch)]
+        if series == "actual":
+            return actual
+        err = ref - actual
+        return (err + math.pi) % (2.0 * math.pi) - math.pi if ch == "yaw" else err
+
+
+def synthetic_ticks(n: int, *, missing: Callable[[int], bool] = lambda k: False,
+                    no_latency: Callable[[int], bool] = lambda k: False) -> list[Tick]:
+    """``n`` ticks at 120 Hz of a 1 m circle at 1 m height; the vehicle 2 cm east and yawing at 2 rad/s
+    (so the yaw error wraps); ``missing(k)``: no pose at tick k; ``no_latency(k)``: NaN latency."""
+    out = []
+    for k in range(n):
+        t = k * DT_S
+        ref = (math.cos(0.5 * t), math.sin(0.5 * t), 1.0)
+        yaw = 0.3 + 2.0 * t
+        pos = None if missing(k) else (ref[0] + 0.02, ref[1], ref[2] - 0.01)
+        out.append(Tick(t, ref, 0.5 * t, pos, yaw, (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)),
+                        {"x": 0.1 * math.sin(t), "y": -0.1, "z": 0.01 * k, "yaw": 0.05},
+                        math.nan if no_latency(k) else 0.4 + 0.001 * k, k // 100))
+    return out
+
+
+def feed(log: Any, ticks: list[Tick], *, per_flush: int | None = 12, paced: bool = False,
+         health: list[Health] | None = None, wait: Callable[..., None] | None = None) -> dict[str, float]:
+    """Feed ``log`` as the flight loop does (log_tick + log_loop every tick, log_health every 12th).
+
+    ``per_flush``: after every so many ticks wait (condition, deadline) until the writer has taken
+    them, so that each flush holds that many ticks, as at 120 Hz with batch_s = per_flush / 120 s;
+    ``paced``: real time at 120 Hz instead. Returns the caller's cost per tick, us (wall and CPU)."""
+    from gcs.fusion import FusedPose
+
+    health = health or [Health("vicon", 120.0, 0.004, {"jump": 1}), Health("vrpn", 119.0, 0.005)]
+    wall = cpu = 0.0
+    nxt = time.monotonic()
+    for k, tk in enumerate(ticks):
+        pose = None if tk.pos_enu_m is None else FusedPose(
+            t_s=tk.t_s, stamp_s=tk.t_s, pos_enu_m=np.array(tk.pos_enu_m), quat_enu_xyzw=np.array(tk.quat_enu_xyzw),
+            yaw_rad=tk.yaw_rad, age_s=0.0, sources_used=(0,), seq=k)
+        ref = SimpleNamespace(pos_enu_m=np.array(tk.ref_enu_m), yaw_rad=tk.ref_yaw_rad)
+        w0, c0 = time.perf_counter(), time.thread_time()
+        log.log_tick(tk.t_s, pose, ref, tk.u)
+        log.log_loop(tk.t_s, tk.latency_ms, tk.overruns)
+        cpu += time.thread_time() - c0
+        wall += time.perf_counter() - w0
+        if k % 12 == 0:
+            log.log_health(tk.t_s, health)
+        if paced:
+            nxt += DT_S
+            delay = nxt - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)  # pacing the feed, not sequencing: nothing waits on it
+        elif per_flush and (k + 1) % per_flush == 0 and wait is not None:
+            done = k + 1
+            wait(lambda done=done: log.ticks_logged >= done or bool(log.rejected), 30.0,
+                 f"the writer to take {done} ticks", poll_s=0.0005)
+    n = max(1, len(ticks))
+    return {"caller_wall_us": wall / n * 1e6, "caller_cpu_us": cpu / n * 1e6}
+
+
+def _writer_cpu(module: ModuleType) -> list[float]:
+    """Count the writer thread's CPU time per flush (works on older copies without write_cpu_s)."""
+    acc = [0.0]
+    cls = module.RerunLog
+    original = cls._write
+
+    def timed(self: Any, *args: Any, **kwargs: Any) -> None:
+        c0 = time.thread_time()
+        try:
+            original(self, *args, **kwargs)
+        finally:
+            acc[0] += time.thread_time() - c0
+
+    cls._write = timed
+    return acc
+
+
+def measure(module: ModuleType, path: Path, ticks: list[Tick], *, batch_s: float, per_flush: int | None,
+            paced: bool, wait: Callable[..., None] | None = None) -> dict[str, float]:
+    """Caller and writer cost per tick of one RerunLog of ``module`` fed ``ticks``, us; and the whole
+    process's CPU per tick over the feed and close (Rerun's own threads included)."""
+    acc = _writer_cpu(module)
+    log = module.RerunLog(path, recording_id="fast", controller="hodfc", sources=["vicon", "vrpn"],
+                          batch_s=batch_s, compact_on_close=False)
+    log.open()
+    p0 = time.process_time()
+    try:
+        costs = feed(log, ticks, per_flush=per_flush, paced=paced, wait=wait)
+    finally:
+        log.close()
+    n = len(ticks)
+    assert not log.errors and not log.dropped, (log.errors[:3], log.dropped)
+    return {**costs, "writer_wall_us": log.write_s / n * 1e6, "writer_cpu_us": acc[0] / n * 1e6,
+            "process_cpu_us": (time.process_time() - p0) / n * 1e6}
+
+
+# --- reading the recording back -----------------------------------------------------------------
+
+
+def entity_rows(path: Path) -> dict[str, dict[str, list[Any]]]:
+    """Temporal rows per entity, sorted by flight time: {"flight_time": [ns], "wall_time": [ns], component: [..]}."""
+    from gcs.rerun_log import read_rrd
+
+    out: dict[str, dict[str, list[Any]]] = {}
+    for chunk in read_rrd(path).stream():
+        if chunk.is_static or chunk.entity_path == "/__properties":
+            continue
+        rb = chunk.to_record_batch()
+        cols = out.setdefault(chunk.entity_path, {})
+        for name in rb.schema.names:
+            if name == "flight_time" or name == "wall_time" or ":" in name:
+                values = rb.column(name).cast("int64").to_pylist() if name in ("flight_time", "wall_time") \
+                    else rb.column(name).to_pylist()
+                cols.setdefault(name, []).extend(values)
+    for cols in out.values():
+        order = np.argsort(np.asarray(cols["flight_time"]), kind="stable")
+        for name in cols:
+            cols[name] = [cols[name][i] for i in order]
+    return out
+
+
+def _same(got: list[float], want: list[float]) -> bool:
+    g, w = np.asarray(got, dtype=np.float64), np.asarray(want, dtype=np.float64)
+    return g.shape == w.shape and bool(np.all((np.isnan(g) & np.isnan(w)) | np.isclose(g, w, rtol=0, atol=1e-12)))
+
+
+@pytest.mark.parametrize("prefix", ["", "vehicles/drone7"])
+def test_every_tick_reads_back_at_twelve_ticks_per_flush(tmp_path: Path, prefix: str) -> None:
+    """20 s at 120 Hz, a flush per 12 ticks (what batch_s 0.1 s gives): every value of every tick is in
+    the file at its tick's flight time, the sparse entities only where they have data."""
+    from gcs import rerun_log
+    from tests.helpers import wait_for
+
+    n = 2400 if not prefix else 600
+    ticks = synthetic_ticks(n, missing=lambda k: 500 <= k < 530 or k % 97 == 5, no_latency=lambda k: k % 6 == 1)
+    path = tmp_path / "flight.rrd"
+    log = rerun_log.RerunLog(path, recording_id="fast", controller="hodfc", sources=["vicon", "vrpn"],
+                             entity_prefix=prefix, batch_s=0.002)
+    wall_open = time.time_ns()
+    log.open()
+    try:
+        costs = feed(log, ticks, per_flush=12, wait=wait_for)
+    finally:
+        log.close()
+    wall_closed = time.time_ns()
+    assert log.errors == [] and log.failures == 0 and log.dropped == 0 and log.rejected == {}
+    assert log.ticks_logged == n
+    print(f"\n{n} ticks, 12 per flush: caller {costs['caller_cpu_us']:.1f} us CPU per tick "
+          f"({costs['caller_wall_us']:.1f} us wall) for log_tick + log_loop; writer {log.write_cpu_s / n * 1e6:.1f} "
+          f"us CPU per tick ({log.write_s / n * 1e6:.1f} us wall)")
+
+    root = f"/{prefix}" if prefix else ""
+    rows = entity_rows(path)
+    t_ns = [round(tk.t_s * 1e9) for tk in ticks]
+    for ch in CHANNELS:
+        for s in SERIES:
+            got = rows[f"{root}/channels/{ch}/{s}"]
+            assert got["flight_time"] == t_ns, (ch, s)
+            assert _same([v[0] for v in got["Scalars:scalars"]], [tk.expected(ch, s) for tk in ticks]), (ch, s)
+    walls = rows[f"{root}/channels/z/ref"]["wall_time"]
+    assert wall_open <= walls[0] and walls[-1] <= wall_closed and walls == sorted(walls)
+    assert rows[f"{root}/loop/overruns"]["flight_time"] == t_ns
+    assert [v[0] for v in rows[f"{root}/loop/overruns"]["Scalars:scalars"]] == [tk.overruns for tk in ticks]
+    timed = [tk for tk in ticks if math.isfinite(tk.latency_ms)]
+    lat = rows[f"{root}/loop/latency_ms"]
+    assert lat["flight_time"] == [round(tk.t_s * 1e9) for tk in timed]
+    assert _same([v[0] for v in lat["Scalars:scalars"]], [tk.latency_ms for tk in timed])
+
+    posed = [tk for tk in ticks if tk.pos_enu_m is not None]
+    posed_enu_m = [tk.pos_enu_m for tk in ticks if tk.pos_enu_m is not None]
+    veh = rows[f"{root}/world/vehicle"]
+    assert veh["flight_time"] == [round(tk.t_s * 1e9) for tk in posed]
+    assert np.allclose([v[0] for v in veh["Transform3D:translation"]], posed_enu_m, atol=1e-6)
+    assert np.allclose([v[0] for v in veh["Transform3D:quaternion"]], [tk.quat_enu_xyzw for tk in posed], atol=1e-6)
+
+    # The reference marker at 10 Hz: the first tick, then the first tick at least 0.1 s after the last mark.
+    marks, next_t = [], -math.inf
+    for tk in ticks:
+        if tk.t_s >= next_t:
+            marks.append(tk)
+            next_t = tk.t_s + 0.1
+    ref_pt = rows[f"{root}/world/reference_point"]
+    assert ref_pt["flight_time"] == [round(tk.t_s * 1e9) for tk in marks]
+    assert np.allclose([v[0] for v in ref_pt["Points3D:positions"]], [tk.ref_enu_m for tk in marks], atol=1e-6)
+
+    # The flown path: re-logged every 0.5 s of flight time, each strip the one before plus the new points,
+    # the last one (written on close) holding the posed ticks decimated to 10 Hz.
+    strips = rows[f"{root}/world/path/actual"]["LineStrips3D:strips"]
+    assert len(strips) >= int(n * DT_S / 0.5)
+    assert all(len(a[0]) <= len(b[0]) for a, b in zip(strips, strips[1:], strict=False))
+    points: list[tuple[float, float, float]] = []
+    next_t = -math.inf
+    for tk, pos in zip(posed, posed_enu_m, strict=True):
+        if tk.t_s >= next_t:
+            points.append(pos)
+            next_t = tk.t_s + 0.1
+    assert np.allclose(strips[-1][0], points, atol=1e-6)
+
+    health_t = [round(tk.t_s * 1e9) for k, tk in enumerate(ticks) if k % 12 == 0]
+    for q, value in (("rate_hz", 120.0), ("age_ms", 4.0), ("rejected", 1.0)):
+        got = rows[f"{root}/health/vicon/{q}"]
+        assert got["flight_time"] == health_t
+        assert _same([v[0] for v in got["Scalars:scalars"]], [value] * len(health_t))
+    # Both timelines on every temporal chunk.
+    assert all(set(cols) >= {"flight_time", "wall_time"} for cols in rows.values())
+
+
+def test_malformed_rows_are_rejected_by_name_and_the_rest_kept(tmp_path: Path) -> None:
+    from gcs import rerun_log
+
+    ticks = synthetic_ticks(60)
+    path = tmp_path / "flight.rrd"
+    log = rerun_log.RerunLog(path, recording_id="bad", batch_s=0.002)
+    log.open()
+    try:
+        feed(log, ticks[:30], per_flush=None)
+        ref = SimpleNamespace(pos_enu_m=np.array([0.0, 0.0, 1.0]), yaw_rad=0.0)
+        bad_pose = SimpleNamespace(pos_enu_m=("a", "b", "c"), quat_enu_xyzw=(0, 0, 0, 1), yaw_rad=0.0)
+        log.log_tick(0.26, bad_pose, ref, {})             # not numbers
+        log.log_tick(math.nan, None, ref, {})              # no flight time
+        log.log_tick(0.27, None, SimpleNamespace(pos_enu_m=(1.0,), yaw_rad=0.0), {})  # no z: caught at once
+        log.log_tick(0.28, None, ref, {"x": 0.1}, scalars={"battery_v": "low"})  # type: ignore[dict-item]
+        log.log_loop(0.28, "slow", 0)  # type: ignore[arg-type]
+        log.log_loop(math.inf, 1.0, 0)                     # no flight time
+        feed(log, ticks[30:], per_flush=None)
+    finally:
+        log.close()
+    assert log.rejected == {"log_tick": 4, "log_loop": 2}, log.rejected
+    assert len(log.errors) == 6 and all("bad input" in e for e in log.errors), log.errors
+    assert log.failures == 0
+    rows = entity_rows(path)
+    assert len(rows["/channels/z/ref"]["flight_time"]) == 61  # 60 good ticks and the one with bad scalars
+    assert round(0.28e9) in rows["/channels/x/cmd"]["flight_time"]
+    assert "/telemetry/battery_v" not in rows
+    assert len(rows["/loop/overruns"]["flight_time"]) == 60
+    for cols in rows.values():
+        for name, values in cols.items():
+            if name.endswith("Scalars:scalars"):
+                assert all(v is None or not math.isinf(v[0]) for v in values), name
+
+
+def _load(path: str | None) -> ModuleType:
+    if path is None:
+        from gcs import rerun_log
+
+        return rerun_log
+    spec = importlib.util.spec_from_file_location("rerun_log_under_test", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Print the cost per tick of a real-time 120 Hz feed (best of ``--repeats``; the machine is shared)."""
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--batch-s", type=float, default=0.1)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--module", help="a copy of gcs/rerun_log.py to measure instead (e.g. the previous version)")
+    ap.add_argument("--unpaced", action="store_true", help="a flush per 120*batch_s ticks, without real time")
+    ap.add_argument("--out", default="/tmp", help="where the recordings go")
+    args = ap.parse_args(argv)
+    from tests.helpers import wait_for
+
+    module = _load(args.module)
+    n = round(args.seconds * RATE_HZ)
+    ticks = synthetic_ticks(n)
+    runs = [measure(module, Path(args.out) / f"rerun_fast_{i}.rrd", ticks, batch_s=args.batch_s,
+                    per_flush=round(RATE_HZ * args.batch_s) if args.unpaced else None, paced=not args.unpaced,
+                    wait=wait_for)
+            for i in range(args.repeats)]
+    best = {k: min(r[k] for r in runs) for k in runs[0]}
+    print(f"{module.__file__}: {n} ticks at {RATE_HZ:g} Hz, batch_s {args.batch_s:g}, "
+          f"{'unpaced' if args.unpaced else 'real time'}; best of {args.repeats}, us per tick:")
+    for k, v in best.items():
+        print(f"  {k:16s} {v:8.1f}   (all: {', '.join(f'{r[k]:.1f}' for r in runs)})")
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    main()

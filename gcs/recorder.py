@@ -44,6 +44,7 @@ from gcs.config import toml_dumps
 from gcs.errors import UserFacingError
 from gcs.flight_metrics import compute_metrics, loop_stats
 from gcs.rerun_log import RerunLog
+from gcs.writer_pool import WriterPool
 
 SAMPLES_FILE = "samples.parquet"
 METRICS_FILE = "metrics.json"
@@ -215,8 +216,13 @@ class FlightRecorder:
         config: Mapping[str, Any],
         rerun: RerunLog | None = None,
         flush_interval_s: float = FLUSH_INTERVAL_S,
+        pool: WriterPool | None = None,
     ) -> None:
         self.out_dir = Path(out_dir)
+        #: Flush on this shared thread instead of one of our own (a fleet: gcs.writer_pool).
+        self.pool = pool
+        self._pool_id: int | None = None
+        self._pool_written = 0
         self.meta = dict(meta)
         self.config = dict(config)
         self.rerun = rerun
@@ -263,6 +269,9 @@ class FlightRecorder:
         if self.rerun is not None:
             self.rerun.open()
             self.errors.extend(f"rerun: {e}" for e in self.rerun.errors)
+        if self.pool is not None:
+            self._pool_id = self.pool.add(f"recorder {self.out_dir.name}", self._pool_flush, self.flush_interval_s)
+            return
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
 
@@ -347,6 +356,15 @@ class FlightRecorder:
             took = time.monotonic() - started
             interval = max(self.flush_interval_s, took / _WRITER_DUTY)
 
+    def _pool_flush(self) -> float:
+        """One turn on the shared writer thread: rewrite the file if rows came; when to come back, s."""
+        if self._cols.n == self._pool_written:
+            return self.flush_interval_s
+        started = time.monotonic()
+        if self.flush():
+            self._pool_written = self.samples_written
+        return max(self.flush_interval_s, (time.monotonic() - started) / _WRITER_DUTY)
+
     def close(self, extra_metrics: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Stop the writer, write the final samples.parquet, metrics.json and config; close
         events.jsonl and the Rerun log. Returns the metrics dict (also in ``self.metrics``).
@@ -366,6 +384,9 @@ class FlightRecorder:
         if self._thread is not None:
             self._thread.join(30.0)
             self._thread = None
+        if self.pool is not None and self._pool_id is not None:
+            self.pool.remove(self._pool_id)
+            self._pool_id = None
         metrics = self._build_metrics(dict(extra_metrics or {}))
         if self._opened:
             self.flush()

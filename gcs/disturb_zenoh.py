@@ -77,7 +77,13 @@ class CommandDisturbServer:
         self.counters: dict[str, int] = {"received": 0, "applied": 0, "refused": 0}
 
     def open(self) -> None:
-        self._queryable = self._session.declare_queryable(self.key, self._on_query)
+        import zenoh
+
+        # Run on Zenoh's own thread (the handler only queues the query): zenoh-python's default
+        # gives every queryable a Python thread of its own, which in a fleet of 50 is 50 threads
+        # waking to contend for the GIL with the control loop.
+        self._queryable = self._session.declare_queryable(self.key,
+                                                          zenoh.handlers.Callback(self._on_query, indirect=False))
 
     def close(self, reason: str = "the flight ended before the disturbance was applied") -> None:
         q, self._queryable = self._queryable, None

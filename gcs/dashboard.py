@@ -176,6 +176,9 @@ def make_blueprint(sources: Sequence[str] = (), *, overlay: bool = False) -> Any
 
 
 FLEET_ROOT = "/vehicles"
+#: Up to this many vehicles, the fleet layout has a tab per vehicle; beyond, every vehicle in one
+#: plot per channel (:func:`fleet_blueprint`).
+FLEET_TABS_MAX = 8
 
 
 def vehicle_root(name: str) -> str:
@@ -189,7 +192,9 @@ def fleet_blueprint(vehicles: Sequence[str]) -> Any:
     flown and planned path, the geofence; ENU, m), below it the events of every vehicle (the entity
     column names the vehicle); on the right one tab per vehicle with its channel plots (z, yaw, x, y:
     reference vs actual, error, command, time axes linked across every tab), its fusion health and its
-    loop latency. ``vehicles``: the fleet's names in order (at least one, each once).
+    loop latency; beyond :data:`FLEET_TABS_MAX` vehicles, instead of the tabs, every vehicle's error
+    and command in one plot per channel, and every vehicle's latency and health. ``vehicles``: the
+    fleet's names in order (at least one, each once).
     """
     import rerun.blueprint as rrb
     import rerun.blueprint.encodings as rrbe
@@ -204,6 +209,62 @@ def fleet_blueprint(vehicles: Sequence[str]) -> Any:
     def series_view(name: str, contents: list[str], *, legend: bool = False) -> Any:
         return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=linked,
                                   plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftTop, visible=legend))
+
+    if len(names) > FLEET_TABS_MAX:
+        right = _fleet_overview(names, series_view)
+    else:
+        right = rrb.Tabs(*_vehicle_tabs(names, series_view), name="vehicles")
+    world = rrb.Spatial3DView(
+        origin=FLEET_ROOT, name=f"fleet of {len(names)} (ENU, m)",
+        contents=[f"+ {vehicle_root(v)}/world/**" for v in names],
+        eye_controls=rrb.EyeControls3D(position=(4.5, -6.5, 4.8), look_target=(0.0, 0.0, 0.9),
+                                       eye_up=(0.0, 0.0, 1.0)),
+    )
+    events = rrb.TextLogView(origin=FLEET_ROOT, name="events (all vehicles)",
+                             contents=[f"+ {vehicle_root(v)}/events" for v in names],
+                             columns=rrb.TextLogColumns(text_log_columns=[
+                                 rrbe.TextLogColumn("EntityPath", visible=True), rrbe.TextLogColumn("LogLevel"),
+                                 rrbe.TextLogColumn("Body")]))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(world, events, row_shares=[3, 1], name="fleet"),
+            right,
+            column_shares=[2, 3],
+        ),
+        rrb.TimePanel(timeline="flight_time", state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        auto_views=False,
+    )
+
+
+def _fleet_overview(names: Sequence[str], series_view: Any) -> Any:
+    """A big fleet's right-hand side: per channel every vehicle's error and command in one plot
+    each, then every vehicle's loop latency and fusion health. A tab per vehicle would be 15 views
+    per vehicle: 750 for 50 vehicles, which takes Rerun about a second per stream to build and the
+    viewer long to lay out; any one vehicle's full layout is ``gcs replay <fleet dir>/<vehicle>``."""
+    import rerun.blueprint as rrb
+
+    rows = []
+    for ch, _title, cmd_title in CHANNEL_TITLES:
+        unit = UNITS[ch][0]
+        rows.append(rrb.Horizontal(
+            series_view(f"{ch} error, every vehicle [{unit}]",
+                        [f"+ {vehicle_root(v)}/channels/{ch}/error/**" for v in names]),
+            series_view(f"{cmd_title}, every vehicle", [f"+ {vehicle_root(v)}/channels/{ch}/cmd/**" for v in names]),
+            name=f"channel {ch}, every vehicle",
+        ))
+    rows.append(rrb.Horizontal(
+        series_view("loop latency [ms], every vehicle", [f"+ {vehicle_root(v)}/loop/latency_ms/**" for v in names]),
+        series_view("fusion health, every vehicle", [f"+ {vehicle_root(v)}/health/**" for v in names]),
+        name="health and loop, every vehicle",
+    ))
+    return rrb.Vertical(*rows, name=f"{len(names)} vehicles")
+
+
+def _vehicle_tabs(names: Sequence[str], series_view: Any) -> list[Any]:
+    """A small fleet's right-hand side: one tab per vehicle with its whole single-vehicle layout."""
+    import rerun.blueprint as rrb
 
     tabs = []
     for v in names:
@@ -225,28 +286,7 @@ def fleet_blueprint(vehicles: Sequence[str]) -> Any:
             name=f"{v} health and loop",
         ))
         tabs.append(rrb.Vertical(*rows, name=v))
-    world = rrb.Spatial3DView(
-        origin=FLEET_ROOT, name=f"fleet of {len(names)} (ENU, m)",
-        contents=[f"+ {vehicle_root(v)}/world/**" for v in names],
-        eye_controls=rrb.EyeControls3D(position=(4.5, -6.5, 4.8), look_target=(0.0, 0.0, 0.9),
-                                       eye_up=(0.0, 0.0, 1.0)),
-    )
-    events = rrb.TextLogView(origin=FLEET_ROOT, name="events (all vehicles)",
-                             contents=[f"+ {vehicle_root(v)}/events" for v in names],
-                             columns=rrb.TextLogColumns(text_log_columns=[
-                                 rrbe.TextLogColumn("EntityPath", visible=True), rrbe.TextLogColumn("LogLevel"),
-                                 rrbe.TextLogColumn("Body")]))
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(world, events, row_shares=[3, 1], name="fleet"),
-            rrb.Tabs(*tabs, name="vehicles"),
-            column_shares=[2, 3],
-        ),
-        rrb.TimePanel(timeline="flight_time", state="collapsed"),
-        rrb.BlueprintPanel(state="collapsed"),
-        rrb.SelectionPanel(state="collapsed"),
-        auto_views=False,
-    )
+    return tabs
 
 
 def vehicles_in(entity_paths: Sequence[str]) -> list[str]:

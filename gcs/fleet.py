@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from gcs.config import FlightConfig
-from gcs.errors import FlightAborted
+from gcs.errors import FlightAborted, UserFacingError
 
 #: How long a station waits for the answers to its ownership query, s (wall). A router answers
 #: from its token table at once; the deadline only matters when a peer never answers.
@@ -333,6 +333,16 @@ class FleetFlight:
         n = len(self.flights)
         results: list[VehicleResult | None] = [None] * n
         loop = FleetLoop(self.flights)
+        from gcs.writer_pool import WriterPool
+
+        # One writer thread for every vehicle's recorder (gcs.writer_pool), and the Rerun logs
+        # flush less often the bigger the fleet: a thread each and 10 flushes a second each
+        # cost more than the control of 50 vehicles.
+        pool = WriterPool("fleet-recorders").start() if n > 1 else None
+        for f in self.flights:
+            f.writer_pool = pool
+            if n > 1:
+                f.rerun_batch_s = rerun_batch_s(n)
         child: Any = None
         session = command_session = None
         claims: dict[str, OwnerClaim | VehicleOwned] = {}
@@ -343,7 +353,7 @@ class FleetFlight:
                 try:
                     f.open_link()
                     live.append(i)
-                except FlightAborted as exc:
+                except UserFacingError as exc:  # its port is taken, a bad key: this vehicle only
                     self._aborted(results, i, str(exc))
             if self.plant_config is not None:
                 from gcs.sim_child import SimChild
@@ -361,6 +371,10 @@ class FleetFlight:
             command_session, _problem = open_command_session(options, None)
             if self.claim_owner:
                 claims = claim_vehicles(session, [self.names[i] for i in live])
+            # One clock origin for every vehicle, before any subscriber exists (FleetLoop.run).
+            mono0 = time.monotonic()
+            for i in live:
+                self.flights[i]._mono0 = mono0
             for i in list(live):
                 f = self.flights[i]
                 claim = claims.get(self.names[i])
@@ -368,11 +382,11 @@ class FleetFlight:
                     if isinstance(claim, VehicleOwned):
                         raise claim
                     f.open_rest(session=session, command_session=command_session)
-                except FlightAborted as exc:
+                except UserFacingError as exc:  # owned by another station, an unwritable folder
                     live.remove(i)
                     self._aborted(results, i, str(exc))
                     f.close()
-            loop.run(live)
+            loop.run(live, mono0=mono0)
         finally:
             for f in self.flights:
                 try:
@@ -389,6 +403,8 @@ class FleetFlight:
                         sess.close()
                     except Exception:  # closing a session that lost its peer; nothing to release
                         pass
+            if pool is not None:
+                pool.close()
             if child is not None:
                 # After every flight: the plant's truth logs are complete once it has stopped.
                 child.stop()
@@ -411,6 +427,13 @@ class FleetFlight:
         results[i] = VehicleResult(name, self.vehicle_dir(name), "aborted", message)
         if self.log is not None:
             self.log(name, kind, message)
+
+
+def rerun_batch_s(n_vehicles: int) -> float:
+    """How often each vehicle's Rerun log is flushed in a fleet of ``n_vehicles``, s: 0.1 s (the
+    single-flight default) up to 5 vehicles, then longer, up to 0.5 s from 25 vehicles on; a
+    flush's cost is mostly per call, not per tick, so fewer flushes of more ticks cost less."""
+    return min(0.5, 0.1 * max(1, math.ceil(n_vehicles / 5)))
 
 
 def compact_progress(line: str) -> str:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import gc
 import math
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -47,6 +48,8 @@ from gcs.flight import _CHANNELS, MOCAP_FALLBACK_PERIODS, CommandEnu, Flight, La
 
 #: The queue is polled at least this often (s of wall time), so Ctrl-C and the watchdogs are prompt.
 POLL_S = 0.05
+#: The interpreter's thread switch interval while a fleet flies, s (see FleetLoop.run).
+SWITCH_INTERVAL_S = 0.0005
 #: Every vehicle's watchdogs (plant alive, lockstep clock) are checked this often, s (wall).
 WATCHDOG_PERIOD_S = 0.05
 
@@ -226,31 +229,41 @@ class FleetLoop:
 
     # --- the loop ----------------------------------------------------------------------------------
 
-    def run(self, active: Sequence[int] | None = None) -> None:
+    def run(self, active: Sequence[int] | None = None, *, mono0: float | None = None) -> None:
         """Fly the flights ``active`` (default: all) until each has ended; returns once every ended
-        flight's recording is closed. Flights not in ``active`` are left alone."""
+        flight's recording is closed. Flights not in ``active`` are left alone. ``mono0``: the
+        flights' clock origin (monotonic s; default now). Set it before the subscribers are
+        declared, so that samples queued while other vehicles were being opened carry true arrival
+        times (their arrival minus stamp is the source's delay, which the fusion learns from)."""
         live = list(range(len(self.flights))) if active is None else list(active)
         self._closer = threading.Thread(target=self._close_ended, name="fleet-closer", daemon=True)
         self._closer.start()
+        # Every mocap sample reaches Python on Zenoh's thread, which needs the GIL for it: with the
+        # default 5 ms switch interval a busy loop lets it in some 200 times a second, and 50
+        # vehicles send 6000 samples a second (their delay then grows until the fusion rejects
+        # them as late). A shorter interval serves them within a fraction of a tick.
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
         try:
-            self._run(live)
+            self._run(live, time.monotonic() if mono0 is None else mono0)
         finally:
+            sys.setswitchinterval(switch)
             self._closer_q.put(None)
             self._closer.join()
 
-    def _run(self, live: list[int]) -> None:
+    def _run(self, live: list[int], mono0: float) -> None:
         # As a single flight does: what lives for the whole flight is moved out of the collector's way.
         gc.collect()
         gc.freeze()
-        mono0 = time.monotonic()
+        start = time.monotonic()
         for i in live:
             f = self.flights[i]
             f._mono0 = mono0
-            f._next_timer_mono = mono0
-            f._last_tick_mono = f._last_clock_mono = mono0
+            f._next_timer_mono = start
+            f._last_tick_mono = f._last_clock_mono = start
             f.loop_started = True
-        next_timer = mono0
-        next_watchdogs = mono0
+        next_timer = start
+        next_watchdogs = start
         while live:
             for i in list(live):
                 f = self.flights[i]

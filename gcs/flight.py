@@ -412,6 +412,8 @@ class Flight:
         self._subs: list[Any] = []
         #: The Rerun writer's flush period, s (None: RerunLog's default); a big fleet flushes less often.
         self.rerun_batch_s: float | None = None
+        #: A fleet's shared writer thread for the recorder (gcs.writer_pool; None: its own thread).
+        self.writer_pool: Any = None
         #: Driven by gcs.fleet_loop (one thread for many vehicles): the driver counts overruns.
         self.shared_loop = False
         #: True once the loop runs (Ctrl-C then lands instead of stopping the start-up).
@@ -571,7 +573,8 @@ class Flight:
                                **fleet_kw)
         meta = {"controller": cfg.controller, "trajectory": cfg.trajectory.name, "duration_s": self.duration_s,
                 "rate_hz": cfg.loop.rate_hz, "vehicle": cfg.vehicle, "loop_mode": self.mode, **self.meta}
-        recorder = FlightRecorder(self.record_dir, meta=meta, config=cfg.resolved_dict(), rerun=self._rerun)
+        recorder = FlightRecorder(self.record_dir, meta=meta, config=cfg.resolved_dict(), rerun=self._rerun,
+                                  pool=self.writer_pool)
         recorder.open()
         self._recorder = recorder
         self._rerun.log_reference_path(self.traj.path(self.duration_s))

@@ -83,6 +83,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs import dashboard
+from gcs.writer_pool import WriterPool
 
 ViewerMode = Literal["none", "spawn", "serve", "connect"]
 VIEWER_MODES: tuple[str, ...] = ("none", "spawn", "serve", "connect")
@@ -304,6 +305,7 @@ class RerunLog:
         path_log_s: float = 0.5,
         max_path_points: int = 2000,
         compact_on_close: bool = True,
+        pool: WriterPool | None = None,
     ) -> None:
         if mode not in VIEWER_MODES:
             raise ValueError(f"viewer mode {mode!r} must be one of {', '.join(VIEWER_MODES)}")
@@ -336,6 +338,9 @@ class RerunLog:
         self.path_rate_hz = path_rate_hz
         self.path_log_s = path_log_s
         self.compact_on_close = compact_on_close
+        #: Flush on this shared writer thread instead of one of our own (a fleet: gcs.writer_pool).
+        self.pool = pool
+        self._pool_id: int | None = None
         self.max_path_points = max(2, max_path_points)
         #: Time the writer thread spent in Rerun calls, s (the background cost of logging).
         self.write_s = 0.0
@@ -422,6 +427,10 @@ class RerunLog:
         except Exception as exc:  # the data still records without a layout
             self._error(f"the dashboard blueprint or styles could not be sent: {exc}")
         self.enabled = True
+        if self.pool is not None:
+            # A fleet: flushed on the shared writer thread, not on a thread of its own.
+            self._pool_id = self.pool.add(f"rerun {self.path.parent.name}", self._pool_flush, self.batch_s)
+            return
         self._thread = threading.Thread(target=self._run, name="rerun-log", daemon=True)
         self._thread.start()
 
@@ -496,6 +505,11 @@ class RerunLog:
         with self._wake:
             self._stop = True
             self._wake.notify_all()
+        if self.pool is not None and self._pool_id is not None:
+            self.pool.remove(self._pool_id)  # never called again: the last flush is ours
+            self._pool_id = None
+            if self.enabled:
+                self._flush_once()
         if thread is not None:
             thread.join(timeout_s)
             if thread.is_alive():
@@ -705,25 +719,33 @@ class RerunLog:
     # --- the writer thread ------------------------------------------------------------
 
     def _run(self) -> None:
-        while True:
-            with self._wake:
-                if not self._stop:
-                    self._wake.wait(self.batch_s)
-                ticks, self._ticks = self._ticks, []
-                telemetry, self._telemetry = self._telemetry, []
-                loops, self._loops = self._loops, []
-                events, self._events = self._events, []
-                series, self._series = self._series, []
-                static, self._static = self._static, []
-                stop = self._stop
-            if self.enabled and (ticks or telemetry or loops or events or series or static
-                                 or (stop and self._path_dirty)):
-                started, cpu = time.perf_counter(), time.thread_time()
-                self._write(ticks, telemetry, loops, events, series, static, final=stop)
-                self.write_cpu_s += time.thread_time() - cpu
-                self.write_s += time.perf_counter() - started
-            if stop:
-                return
+        while not self._flush_once(wait=True):
+            pass
+
+    def _pool_flush(self) -> float:
+        """One turn on a shared writer thread (gcs.writer_pool); when to come back, s."""
+        self._flush_once()
+        return self.batch_s
+
+    def _flush_once(self, *, wait: bool = False) -> bool:
+        """Write what is queued (after waiting ``batch_s`` unless stopped, with ``wait``); True once stopped."""
+        with self._wake:
+            if wait and not self._stop:
+                self._wake.wait(self.batch_s)
+            ticks, self._ticks = self._ticks, []
+            telemetry, self._telemetry = self._telemetry, []
+            loops, self._loops = self._loops, []
+            events, self._events = self._events, []
+            series, self._series = self._series, []
+            static, self._static = self._static, []
+            stop = self._stop
+        if self.enabled and (ticks or telemetry or loops or events or series or static
+                             or (stop and self._path_dirty)):
+            started, cpu = time.perf_counter(), time.thread_time()
+            self._write(ticks, telemetry, loops, events, series, static, final=stop)
+            self.write_cpu_s += time.thread_time() - cpu
+            self.write_s += time.perf_counter() - started
+        return stop
 
     def _write(self, ticks: list[tuple[Any, ...]], telemetry: list[tuple[Any, int, dict[str, float]]],
                loops: list[tuple[Any, int, Any, Any]], events: list[tuple[float, int, str, str]],

@@ -102,6 +102,19 @@ _SIZE = [4 + _pad8(12 + n) + 56 for n in range(MAX_FRAME_ID_BYTES + 1)]
 _WHOLE_LE = [struct.Struct(f"<4siII{n}s{_pad8(12 + n) - 12 - n}x7d") for n in (256, *range(1, 256))]
 assert all(_WHOLE_LE[n % 256].size == _SIZE[n] for n in range(1, MAX_FRAME_ID_BYTES + 1))
 
+def whole_le_layout(frame_id_bytes: int) -> struct.Struct:
+    """The whole little-endian PoseStamped whose frame_id has ``frame_id_bytes`` bytes (its NUL
+    included, 1..MAX_FRAME_ID_BYTES), without end padding, as one precompiled struct: ``unpack``
+    gives (encapsulation bytes, sec, nanosec, frame_id length, frame_id bytes, x, y, z, qx, qy, qz,
+    qw) and ``size`` is the payload's length. For a caller that expects one frame_id: a payload
+    of that size whose encapsulation is :data:`ENCAP_CDR_LE`, whose length field equals
+    ``frame_id_bytes`` and whose nanosec is below 1e9 is what :func:`decode_pose_fields` would
+    return; anything else must go through it."""
+    if not 1 <= frame_id_bytes <= MAX_FRAME_ID_BYTES:
+        raise ValueError(f"frame_id length {frame_id_bytes} out of range 1..{MAX_FRAME_ID_BYTES}")
+    return _WHOLE_LE[frame_id_bytes % 256]
+
+
 #: What :func:`decode_pose_fields` returns: stamp sec, stamp nanosec, the frame_id's bytes with
 #: their terminating NUL (not yet checked: see :func:`decode_frame_id`), position x y z (m),
 #: orientation x y z w, all as found in the payload.

@@ -68,8 +68,9 @@ import enum
 import math
 import threading
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -199,6 +200,10 @@ _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
 
+def _no_unpack(payload: bytes) -> tuple[Any, ...]:
+    raise AssertionError("no payload has the size -1")
+
+
 @dataclass(slots=True)
 class _Source:
     cfg: SourceConfig
@@ -210,6 +215,10 @@ class _Source:
     plain: bool  # frame "enu" and aligned: the pose is used as it arrives (after normalising)
     frame_id: str | None = None  # header.frame_id of the first accepted sample
     frame_raw: bytes | None = None  # the same as in the payload (NUL included): compared, not decoded
+    # The little-endian payload of frame_raw (gcs.cdr.whole_le_layout): its size, unpack, length field.
+    whole_size: int = -1
+    whole_unpack: Callable[[bytes], tuple[Any, ...]] = _no_unpack
+    whole_slen: int = 0
     min_delay_s: float = math.inf  # smallest arrival - stamp of an accepted sample (clock offset + latency)
     vel: Pos3 = _ZERO3  # ENU m/s, from the history
     yaw_rate: float = 0.0  # rad/s
@@ -370,9 +379,14 @@ class Fusion:
             return RejectReason.RATE
         src.tokens = tokens - 1.0
 
-        # 2. the CDR decoder.
+        # 2. the CDR decoder; a payload shaped as the source's first accepted one in one unpack.
         try:
-            sec, nsec, raw, px, py, pz, qx, qy, qz, qw = _decode_fields(payload)
+            if len(payload) == src.whole_size and type(payload) is bytes:
+                encap, sec, nsec, slen, raw, px, py, pz, qx, qy, qz, qw = src.whole_unpack(payload)
+                if encap != _ENCAP_LE or slen != src.whole_slen or nsec >= 1_000_000_000:
+                    sec, nsec, raw, px, py, pz, qx, qy, qz, qw = _decode_fields(payload)  # its verdict
+            else:
+                sec, nsec, raw, px, py, pz, qx, qy, qz, qw = _decode_fields(payload)
         except cdr.PoseDecodeError as exc:
             return _FROM_DECODE[exc.reason]
         # 3. frame_id: bytes equal to the first accepted sample's are that (valid) string; any
@@ -413,6 +427,8 @@ class Fusion:
         last = src.last
         if last is None:
             src.frame_raw, src.frame_id = raw, _decode_frame_id(raw)
+            whole = cdr.whole_le_layout(len(raw))
+            src.whole_size, src.whole_unpack, src.whole_slen = whole.size, whole.unpack, len(raw)
             self._accept(src, sample)
             return None
         last_ns = last[1]
@@ -443,12 +459,61 @@ class Fusion:
                         a += _TWO_PI
                     if abs(a - _PI) > lim_yaw:
                         reason = RejectReason.JUMP
-        if reason is None:
-            self._accept(src, sample)
-            return None
-        if self._candidate(src, sample):
-            return None
-        return reason
+        if reason is not None:
+            return None if self._candidate(src, sample) else reason
+        # _accept(src, sample) and _update_velocity(src), written out for the common case (same
+        # steps in the same order): last is history[-1], so the history holds two samples now.
+        interval = arrival_s - last[0]
+        if not interval > 0.0:
+            interval = 0.0
+        ewma = src.ewma_dt
+        src.ewma_dt = interval if ewma is None else _EWMA_KEEP * ewma + RATE_EWMA_ALPHA * interval
+        src.last = sample
+        delay = arrival_s - stamp_s
+        if delay < src.min_delay_s:
+            src.min_delay_s = delay
+        history = src.history
+        history.append(sample)
+        n = len(history)
+        limit = stamp_ns - _VELOCITY_BASELINE_NS
+        k = src.before_k
+        if k:
+            k += 1
+            if k > n:
+                k = 0
+        if not k and history[0][1] <= limit:
+            k = n
+        if k:
+            while k > 2 and history[1 - k][1] <= limit:
+                k -= 1
+            before = history[-k]
+        else:
+            before = history[0]
+        src.before_k = k
+        dt = (stamp_ns - before[1]) * 1e-9
+        if 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
+            (bx, by, bz) = before[3]
+            vx, vy, vz = (sx - bx) / dt, (sy - by) / dt, (sz - bz) / dt
+            speed = _sqrt(vx * vx + vy * vy + vz * vz)
+            if speed > MAX_SPEED_MPS:
+                f = MAX_SPEED_MPS / speed
+                vx, vy, vz = vx * f, vy * f, vz * f
+            a = _fmod(yaw - before[5] + _PI, _TWO_PI)  # frames.wrap_pi
+            if a <= 0.0:
+                a += _TWO_PI
+            yaw_rate = (a - _PI) / dt
+            if not yaw_rate < MAX_YAW_RATE_RADPS:
+                yaw_rate = MAX_YAW_RATE_RADPS
+            elif not yaw_rate > -MAX_YAW_RATE_RADPS:
+                yaw_rate = -MAX_YAW_RATE_RADPS
+            src.vel, src.yaw_rate = (vx, vy, vz), yaw_rate
+        else:
+            src.vel, src.yaw_rate = _ZERO3, 0.0
+        if src.candidates:
+            src.candidates.clear()
+        src.accepted += 1
+        src.version += 1
+        return None
 
     def _to_world(self, src: _Source, p_src: Pos3, q_src: Quat4) -> tuple[Pos3, Quat4] | None:
         """The source's frame to ENU, then its alignment; None if the result is out of range."""
@@ -528,58 +593,55 @@ class Fusion:
         now_s = float(now_s)
         self._acquire()
         try:
-            return self._fuse(now_s)
-        finally:
-            self._release()
+            stale = self._stale_s
+            key: object
+            if self._one:
+                last = self._src[0].last
+                if last is None or not now_s - last[0] <= stale:
+                    return None
+                key = self._src[0].version
+                healthy = self._trust_order
+            else:
+                healthy = [i for i in self._trust_order
+                           if (s := self._src[i].last) is not None and now_s - s[0] <= stale]
+                if not healthy:
+                    return None
+                key = tuple([(i, self._src[i].version) for i in healthy])
+            cached = self._last_pose
+            if cached is not None and key == self._last_key:
+                # Nothing new: the same pose, older. Handed out again as it is if even its age is unchanged.
+                age_s = now_s - cached.t_s
+                if not age_s > 0.0:
+                    age_s = 0.0
+                if age_s == cached.age_s:
+                    return cached
+                return _new_pose(cached.t_s, cached.stamp_s, cached.pos_enu_m, cached.quat_enu_xyzw, cached.yaw_rad,
+                                 age_s, cached.sources_used, cached.seq)
 
-    def _fuse(self, now_s: float) -> FusedPose | None:
-        stale = self._stale_s
-        key: object
-        if self._one:
-            last = self._src[0].last
-            if last is None or not now_s - last[0] <= stale:
-                return None
-            key = self._src[0].version
-            healthy = self._trust_order
-        else:
-            healthy = [i for i in self._trust_order
-                       if (s := self._src[i].last) is not None and now_s - s[0] <= stale]
-            if not healthy:
-                return None
-            key = tuple([(i, self._src[i].version) for i in healthy])
-        cached = self._last_pose
-        if cached is not None and key == self._last_key:
-            # Nothing new: the same pose, older. Handed out again as it is if even its age is unchanged.
-            age_s = now_s - cached.t_s
+            primary = self._src[healthy[0]].last
+            assert primary is not None
+            if len(healthy) == 1:
+                used: tuple[int, ...] = (healthy[0],)
+                t_s, _, _, pos, quat, yaw = primary
+            else:
+                used, t_s, pos, quat, yaw = self._combine(now_s, healthy)
+
+            prev = self._yaw_unwrapped
+            if prev is not None:
+                a = _fmod(yaw - prev + _PI, _TWO_PI)  # frames.wrap_pi
+                if a <= 0.0:
+                    a += _TWO_PI
+                yaw = prev + (a - _PI)
+            self._yaw_unwrapped = yaw
+            self._seq += 1
+            age_s = now_s - t_s
             if not age_s > 0.0:
                 age_s = 0.0
-            if age_s == cached.age_s:
-                return cached
-            return _new_pose(cached.t_s, cached.stamp_s, cached.pos_enu_m, cached.quat_enu_xyzw, cached.yaw_rad,
-                             age_s, cached.sources_used, cached.seq)
-
-        primary = self._src[healthy[0]].last
-        assert primary is not None
-        if len(healthy) == 1:
-            used: tuple[int, ...] = (healthy[0],)
-            t_s, _, _, pos, quat, yaw = primary
-        else:
-            used, t_s, pos, quat, yaw = self._combine(now_s, healthy)
-
-        prev = self._yaw_unwrapped
-        if prev is not None:
-            a = _fmod(yaw - prev + _PI, _TWO_PI)  # frames.wrap_pi
-            if a <= 0.0:
-                a += _TWO_PI
-            yaw = prev + (a - _PI)
-        self._yaw_unwrapped = yaw
-        self._seq += 1
-        age_s = now_s - t_s
-        if not age_s > 0.0:
-            age_s = 0.0
-        pose = _new_pose(t_s, primary[2], _array(pos), _array(quat), yaw, age_s, used, self._seq)
-        self._last_key, self._last_pose = key, pose
-        return pose
+            pose = _new_pose(t_s, primary[2], _array(pos), _array(quat), yaw, age_s, used, self._seq)
+            self._last_key, self._last_pose = key, pose
+            return pose
+        finally:
+            self._release()
 
     def _combine(self, now_s: float, healthy: list[int]) -> tuple[tuple[int, ...], float, Pos3, Quat4, float]:
         """Several healthy sources (most trusted first) -> (used, t_s, pos, quat, yaw): extrapolated to
@@ -700,6 +762,7 @@ def _update_velocity(src: _Source) -> None:
 
 
 _decode_fields = cdr.decode_pose_fields
+_ENCAP_LE = cdr.ENCAP_CDR_LE
 _decode_frame_id = cdr.decode_frame_id
 _isfinite = math.isfinite
 _sqrt = math.sqrt

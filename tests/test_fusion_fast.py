@@ -113,6 +113,19 @@ def test_fields_and_frame_id_make_up_the_message() -> None:
         assert exc.value.reason is cdr.DecodeReason.BAD_STRING
 
 
+def test_whole_layout_unpacks_every_frame_id_length() -> None:
+    for n in range(1, cdr.MAX_FRAME_ID_BYTES + 1):
+        payload = cdr.encode_pose_stamped(3.5, (1.0, 2.0, 3.0), (0.0, 0.0, 0.6, 0.8), frame_id="f" * (n - 1))
+        whole = cdr.whole_le_layout(n)
+        assert whole.size == len(payload)
+        encap, sec, nsec, slen, *fields = whole.unpack(payload)
+        assert (encap, slen) == (cdr.ENCAP_CDR_LE, n)
+        assert (sec, nsec, *fields) == cdr.decode_pose_fields(payload)
+    for bad in (0, cdr.MAX_FRAME_ID_BYTES + 1):
+        with pytest.raises(ValueError, match="out of range"):
+            cdr.whole_le_layout(bad)
+
+
 # --- the fusion --------------------------------------------------------------------------------
 
 DT = 1.0 / 120.0

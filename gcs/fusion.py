@@ -220,17 +220,21 @@ class _Source:
     whole_unpack: Callable[[bytes], tuple[Any, ...]] = _no_unpack
     whole_slen: int = 0
     min_delay_s: float = math.inf  # smallest arrival - stamp of an accepted sample (clock offset + latency)
-    vel: Pos3 = _ZERO3  # ENU m/s, from the history
+    vel: Pos3 = _ZERO3  # ENU m/s, from the last sample and before
     yaw_rate: float = 0.0  # rad/s
     last: _Sample | None = None
-    history: deque[_Sample] = field(default_factory=lambda: deque(maxlen=_HISTORY))
+    # The velocity's two samples: the last and ``before``, the newest accepted one at least
+    # VELOCITY_BASELINE_S older (stamps), among the last _HISTORY accepted (else the oldest of them).
+    # ``recent`` holds the accepted samples after ``before`` (the last _HISTORY at most); with stamps
+    # strictly increasing (only later stamps are accepted; a re-anchor starts over), ``before``
+    # follows the last by popping the front of ``recent``, instead of a search every sample.
+    before: _Sample | None = None
+    recent: deque[_Sample] = field(default_factory=lambda: deque(maxlen=_HISTORY))
     version: int = 0
     accepted: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
     reanchors: int = 0
     excluded: int = 0
-    # The velocity's older sample is history[-before_k] (0: none is old enough); see _update_velocity.
-    before_k: int = 0
     candidates: list[_Sample] = field(default_factory=list)
     tokens: float = _BURST
     token_t: float | None = None
@@ -462,7 +466,7 @@ class Fusion:
         if reason is not None:
             return None if self._candidate(src, sample) else reason
         # _accept(src, sample) and _update_velocity(src), written out for the common case (same
-        # steps in the same order): last is history[-1], so the history holds two samples now.
+        # steps in the same order).
         interval = arrival_s - last[0]
         if not interval > 0.0:
             interval = 0.0
@@ -472,24 +476,15 @@ class Fusion:
         delay = arrival_s - stamp_s
         if delay < src.min_delay_s:
             src.min_delay_s = delay
-        history = src.history
-        history.append(sample)
-        n = len(history)
+        recent = src.recent
+        recent.append(sample)
         limit = stamp_ns - _VELOCITY_BASELINE_NS
-        k = src.before_k
-        if k:
-            k += 1
-            if k > n:
-                k = 0
-        if not k and history[0][1] <= limit:
-            k = n
-        if k:
-            while k > 2 and history[1 - k][1] <= limit:
-                k -= 1
-            before = history[-k]
-        else:
-            before = history[0]
-        src.before_k = k
+        before = src.before
+        while recent[0][1] <= limit:  # never the sample just added: its stamp is above the limit
+            before = recent.popleft()
+        src.before = before
+        if before is None or len(recent) == _HISTORY:
+            before = recent[0]  # none old enough among the last _HISTORY: the oldest of them
         dt = (stamp_ns - before[1]) * 1e-9
         if 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
             (bx, by, bz) = before[3]
@@ -558,9 +553,9 @@ class Fusion:
         consistent = list(cands)
         cands.clear()
         src.min_delay_s = math.inf  # a mocap clock reset moves the clock offset
-        src.history.clear()
-        src.history.extend(consistent[:-1])
-        src.before_k = 0
+        src.before = None
+        src.recent.clear()
+        src.recent.extend(consistent[:-1])
         src.last = consistent[-2] if len(consistent) >= 2 else None
         self._accept(src, s)
         src.reanchors += 1
@@ -579,7 +574,7 @@ class Fusion:
         delay = arrival_s - s[2]
         if delay < src.min_delay_s:
             src.min_delay_s = delay
-        src.history.append(s)
+        src.recent.append(s)
         _update_velocity(src)
         if src.candidates:
             src.candidates.clear()
@@ -710,36 +705,19 @@ class Fusion:
 
 
 def _update_velocity(src: _Source) -> None:
-    """``src.vel`` (ENU m/s), ``src.yaw_rate`` (rad/s) after a sample was added to its history: from
-    the last sample and the newest one at least VELOCITY_BASELINE_S older (or the oldest kept), by
-    stamp spacing; bounded; zero if unknown.
-
-    The older sample is found from the previous one rather than by a search: stamps in the history
-    strictly increase (only later stamps are accepted; a re-anchor starts a new history), so the
-    samples at least the baseline older than the last are a prefix, which only grows.
-    """
-    history = src.history
-    n = len(history)
-    if n < 2:
-        src.vel, src.yaw_rate, src.before_k = _ZERO3, 0.0, 0
-        return
-    last = history[-1]
+    """``src.vel`` (ENU m/s), ``src.yaw_rate`` (rad/s) after a sample was added to ``src.recent``:
+    from the last sample and the newest one at least VELOCITY_BASELINE_S older (or the oldest of
+    the last _HISTORY), by stamp spacing; bounded; zero if unknown."""
+    recent = src.recent
+    last = recent[-1]
     last_ns = last[1]
     limit = last_ns - _VELOCITY_BASELINE_NS
-    k = src.before_k
-    if k:
-        k += 1  # the same sample is one further from the end
-        if k > n:
-            k = 0  # it dropped out of the history
-    if not k and history[0][1] <= limit:
-        k = n
-    if k:
-        while k > 2 and history[1 - k][1] <= limit:  # history[-(k - 1)]: the next newer one
-            k -= 1
-        before = history[-k]
-    else:
-        before = history[0]
-    src.before_k = k
+    before = src.before
+    while recent[0][1] <= limit:
+        before = recent.popleft()
+    src.before = before
+    if before is None or len(recent) == _HISTORY:
+        before = recent[0]
     dt = (last_ns - before[1]) * 1e-9
     if not 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
         src.vel, src.yaw_rate = _ZERO3, 0.0

@@ -197,6 +197,9 @@ _BURST = float(RATE_BURST)
 _EWMA_KEEP = 1.0 - RATE_EWMA_ALPHA
 _VELOCITY_BASELINE_NS = int(VELOCITY_BASELINE_S * 1e9)
 _PI = math.pi
+# sqrt(s) > MAX_SPEED_MPS needs s > this (sqrt is monotonic and exact here), which saves the sqrt.
+_MAX_SPEED2 = MAX_SPEED_MPS * MAX_SPEED_MPS
+assert math.sqrt(_MAX_SPEED2) == MAX_SPEED_MPS
 _TWO_PI = 2.0 * math.pi
 
 
@@ -402,16 +405,16 @@ class Fusion:
                 return RejectReason.BAD_STRING
             if src.frame_raw is not None:
                 return RejectReason.FRAME_CHANGED
-        # 4. finite and in range: a finite sum means finite terms; only otherwise look at each.
-        if not _isfinite(px + py + pz + qx + qy + qz + qw) and not all(
-                map(_isfinite, (px, py, pz, qx, qy, qz, qw))):
-            return RejectReason.NONFINITE
+        # 4. finite and in range; 5. unit quaternion (see _quat_tol for the zero and huge ones).
+        # NaN fails every comparison, so the range test also finds non-finite coordinates, and a
+        # non-finite quaternion component makes the norm test fail: only then is it told apart.
         if not (-MAX_ABS_POS_M <= px <= MAX_ABS_POS_M and -MAX_ABS_POS_M <= py <= MAX_ABS_POS_M
                 and -MAX_ABS_POS_M <= pz <= MAX_ABS_POS_M):
             return RejectReason.NONFINITE
-        # 5. unit quaternion (see _quat_tol for the zero and huge ones).
         norm = _sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-        if abs(norm - 1.0) > self._quat_tol:
+        if not abs(norm - 1.0) <= self._quat_tol:
+            if not (_isfinite(qx) and _isfinite(qy) and _isfinite(qz) and _isfinite(qw)):
+                return RejectReason.NONFINITE
             return RejectReason.BAD_QUATERNION
         ux, uy, uz, uw = qx / norm, qy / norm, qz / norm, qw / norm
         if src.plain:
@@ -489,8 +492,8 @@ class Fusion:
         if 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
             (bx, by, bz) = before[3]
             vx, vy, vz = (sx - bx) / dt, (sy - by) / dt, (sz - bz) / dt
-            speed = _sqrt(vx * vx + vy * vy + vz * vz)
-            if speed > MAX_SPEED_MPS:
+            speed2 = vx * vx + vy * vy + vz * vz
+            if speed2 > _MAX_SPEED2 and (speed := _sqrt(speed2)) > MAX_SPEED_MPS:
                 f = MAX_SPEED_MPS / speed
                 vx, vy, vz = vx * f, vy * f, vz * f
             a = _fmod(yaw - before[5] + _PI, _TWO_PI)  # frames.wrap_pi
@@ -632,7 +635,15 @@ class Fusion:
             age_s = now_s - t_s
             if not age_s > 0.0:
                 age_s = 0.0
-            pose = _new_pose(t_s, primary[2], _array(pos), _array(quat), yaw, age_s, used, self._seq)
+            pose: FusedPose = _new_object(FusedPose)  # as _new_pose, written out
+            _set_t(pose, t_s)
+            _set_stamp(pose, primary[2])
+            _set_pos(pose, _array(pos))
+            _set_quat(pose, _array(quat))
+            _set_yaw(pose, yaw)
+            _set_age(pose, age_s)
+            _set_used(pose, used)
+            _set_seq(pose, self._seq)
             self._last_key, self._last_pose = key, pose
             return pose
         finally:

@@ -186,6 +186,18 @@ def quat_enu_flu_to_ned_frd(q_enu_flu: ArrayLike) -> Vec:
     return np.array(_shepperd(m[3], -m[4], -m[5], m[0], -m[1], -m[2], -m[6], m[7], m[8]))
 
 
+def enu_to_ned_floats(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """:func:`enu_to_ned` in plain floats (for per-tick senders, where numpy's per-call cost dominates)."""
+    return y, x, -z
+
+
+def quat_enu_flu_to_ned_frd_floats(x: float, y: float, z: float, w: float) -> tuple[float, float, float, float]:
+    """:func:`quat_enu_flu_to_ned_frd` in plain floats: (x, y, z, w) in, (x, y, z, w) out."""
+    m = _rot(x, y, z, w)
+    q = _shepperd(m[3], -m[4], -m[5], m[0], -m[1], -m[2], -m[6], m[7], m[8])
+    return q[0], q[1], q[2], q[3]
+
+
 # --- mocap source frames -> ENU ----------------------------------------------
 
 def source_to_enu(pos_src_m: ArrayLike, q_src_xyzw: ArrayLike, frame: str) -> tuple[Vec, Vec]:

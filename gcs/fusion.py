@@ -325,6 +325,8 @@ class Fusion:
             ))
         # Most trusted first; ties keep the configured order.
         self._trust_order = sorted(range(len(self._src)), key=lambda i: (-self._src[i].weight, i))
+        self._trusted = [self._src[i] for i in self._trust_order]
+        self._none_healthy = (-1,) * len(self._src)
         # The configuration read once: attribute look-ups on the per-pose path add up.
         self._rate_hz = float(cfg.max_rate_hz)
         # FusionConfig keeps this below 1, so that a zero quaternion (norm 0) and any one with a
@@ -600,11 +602,13 @@ class Fusion:
                 key = self._src[0].version
                 healthy = self._trust_order
             else:
-                healthy = [i for i in self._trust_order
-                           if (s := self._src[i].last) is not None and now_s - s[0] <= stale]
-                if not healthy:
+                # Per source in trust order, its version if healthy, else -1: equal keys, equal
+                # healthy sources with the same samples (versions start at 1 with the first sample).
+                key = tuple([s.version if (last := s.last) is not None and now_s - last[0] <= stale else -1
+                             for s in self._trusted])
+                if key == self._none_healthy:
                     return None
-                key = tuple([(i, self._src[i].version) for i in healthy])
+                healthy = [i for i, v in zip(self._trust_order, key, strict=True) if v >= 0]
             cached = self._last_pose
             if cached is not None and key == self._last_key:
                 # Nothing new: the same pose, older. Handed out again as it is if even its age is unchanged.
@@ -651,44 +655,45 @@ class Fusion:
 
     def _combine(self, now_s: float, healthy: list[int]) -> tuple[tuple[int, ...], float, Pos3, Quat4, float]:
         """Several healthy sources (most trusted first) -> (used, t_s, pos, quat, yaw): extrapolated to
-        ``now_s``, the outliers left out, the rest averaged (module docstring)."""
+        ``now_s``, the outliers left out, the rest averaged (module docstring). One pass: the most
+        trusted source is always used, and each other one is compared with it as it comes."""
         stale = self._stale_s
-        poses: list[tuple[int, Pos3, Quat4]] = []
+        max_jump_m = self._max_jump_m
+        used: list[int] = []
+        wsum = px = py = pz = ax = ay = az = aw = 0.0
+        t_s = rx = ry = rz = 0.0
+        q_ref: Quat4 = (0.0, 0.0, 0.0, 1.0)
         for i in healthy:
             src = self._src[i]
             last = src.last
             assert last is not None
-            h = now_s - last[0]
+            arrival_s = last[0]
+            h = now_s - arrival_s
             if not h > 0.0:
                 h = 0.0
             if stale < h:
                 h = stale
             q = _qmul(_qz(src.yaw_rate * h), last[4]) if src.yaw_rate and h else last[4]
             (lx, ly, lz), (vx, vy, vz) = last[3], src.vel
-            poses.append((i, (lx + vx * h, ly + vy * h, lz + vz * h), q))
-        rx, ry, rz = poses[0][1]
-        kept = [poses[0]]
-        max_jump_m = self._max_jump_m
-        for entry in poses[1:]:
-            ex, ey, ez = entry[1]
-            if _sqrt((ex - rx) ** 2 + (ey - ry) ** 2 + (ez - rz) ** 2) > max_jump_m:
-                self._src[entry[0]].excluded += 1
+            ex, ey, ez = lx + vx * h, ly + vy * h, lz + vz * h
+            if used:
+                if _sqrt((ex - rx) ** 2 + (ey - ry) ** 2 + (ez - rz) ** 2) > max_jump_m:
+                    src.excluded += 1
+                    continue
+                if arrival_s > t_s:  # as max() over the used ones, in their order
+                    t_s = arrival_s
             else:
-                kept.append(entry)
-        wsum = px = py = pz = ax = ay = az = aw = 0.0
-        q_ref = kept[0][2]
-        for i, p, q in kept:
-            w = self._src[i].weight
+                rx, ry, rz, q_ref, t_s = ex, ey, ez, q, arrival_s
+            used.append(i)
+            w = src.weight
             wsum += w
-            px, py, pz = px + w * p[0], py + w * p[1], pz + w * p[2]
+            px, py, pz = px + w * ex, py + w * ey, pz + w * ez
             if q[0] * q_ref[0] + q[1] * q_ref[1] + q[2] * q_ref[2] + q[3] * q_ref[3] < 0.0:
                 w = -w  # q and -q are one attitude: average on q_ref's side
             ax, ay, az, aw = ax + w * q[0], ay + w * q[1], az + w * q[2], aw + w * q[3]
         n = _sqrt(ax * ax + ay * ay + az * az + aw * aw)
         quat = (ax / n, ay / n, az / n, aw / n)
-        used = tuple([i for i, _, _ in kept])
-        t_s = max(s[0] for i in used if (s := self._src[i].last) is not None)
-        return used, t_s, (px / wsum, py / wsum, pz / wsum), quat, _yaw(quat)
+        return tuple(used), t_s, (px / wsum, py / wsum, pz / wsum), quat, _yaw(quat)
 
     def last_pose_age(self, now_s: float) -> float:
         """Seconds since the newest accepted sample of any source arrived (inf if none yet)."""

@@ -197,10 +197,10 @@ _BURST = float(RATE_BURST)
 _EWMA_KEEP = 1.0 - RATE_EWMA_ALPHA
 _VELOCITY_BASELINE_NS = int(VELOCITY_BASELINE_S * 1e9)
 _PI = math.pi
+_TWO_PI = 2.0 * math.pi
 # sqrt(s) > MAX_SPEED_MPS needs s > this (sqrt is monotonic and exact here), which saves the sqrt.
 _MAX_SPEED2 = MAX_SPEED_MPS * MAX_SPEED_MPS
 assert math.sqrt(_MAX_SPEED2) == MAX_SPEED_MPS
-_TWO_PI = 2.0 * math.pi
 
 
 def _no_unpack(payload: bytes) -> tuple[Any, ...]:
@@ -377,11 +377,10 @@ class Fusion:
             src.token_t = arrival_s
         else:
             elapsed = arrival_s - token_t
-            if elapsed > 0.0:  # a clock going backwards (or NaN) refills nothing
+            if elapsed > 0.0:  # a clock going backwards (or NaN) refills nothing and stays behind
                 tokens += elapsed * self._rate_hz
                 if not tokens < _BURST:
                     tokens = _BURST
-            if arrival_s > token_t:
                 src.token_t = arrival_s
         if tokens < 1.0:
             src.tokens = tokens

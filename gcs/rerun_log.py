@@ -594,6 +594,7 @@ class RerunLog:
         u: Mapping[str, float],
         *,
         scalars: Mapping[str, float] | None = None,
+        loop: tuple[float, int] | None = None,
     ) -> None:
         """One control tick at ``t_s`` (s since the trajectory started).
 
@@ -601,11 +602,13 @@ class RerunLog:
         NaN and the vehicle is not moved); ``ref``: the reference sample; ``u``: the
         applied command by channel (``"x"``, ``"y"``, ``"z"`` m/s ENU, ``"yaw"`` rad/s;
         missing channels are NaN); ``scalars``: extra values logged under
-        ``telemetry/<name>``. Never raises.
+        ``telemetry/<name>``; ``loop``: ``(latency_ms, overruns)``, the same as a
+        :meth:`log_loop` call at ``t_s`` (one lock and one clock read fewer). Never raises.
 
-        About 2 us: it only reads the numbers into one flat tuple and queues it; the writer thread
-        checks them (a row that is not numbers, or has a NaN time, is rejected and counted in
-        ``rejected["log_tick"]``) and derives the errors.
+        About 2-3 us when the caches are warm (several vehicles logged back to back), ~8-12 us for a
+        lone vehicle whose loop sleeps between ticks: it only reads the numbers into one flat tuple and
+        queues it; the writer thread checks them (a row that is not numbers, or has a NaN time, is
+        rejected and counted in ``rejected["log_tick"]``) and derives the errors.
         """
         try:
             rp = ref.pos_enu_m
@@ -624,6 +627,12 @@ class RerunLog:
         except Exception as exc:
             self._reject("log_tick", exc)
             return
+        loop_row = None
+        if loop is not None:
+            try:
+                loop_row = (t_s, wall, *loop)  # a wrong length or a non-number: rejected by the writer
+            except TypeError as exc:
+                self._reject("log_loop", exc)
         with self._lock:
             if not self.enabled or len(self._ticks) >= MAX_QUEUED:
                 self.dropped += 1
@@ -631,6 +640,11 @@ class RerunLog:
             self._ticks.append(row)
             if extra:
                 self._telemetry.append((t_s, wall, extra))
+            if loop_row is not None:
+                if len(self._loops) >= MAX_QUEUED:
+                    self.dropped += 1
+                else:
+                    self._loops.append(loop_row)
 
     def log_health(self, t_s: float, health: Sequence[_Health]) -> None:
         """Fusion health per source at ``t_s`` (a list of :class:`gcs.fusion.SourceHealth`; call it at

@@ -86,8 +86,10 @@ def synthetic_ticks(n: int, *, missing: Callable[[int], bool] = lambda k: False,
 
 
 def feed(log: Any, ticks: list[Tick], *, per_flush: int | None = 12, paced: bool = False,
-         health: list[Health] | None = None, wait: Callable[..., None] | None = None) -> dict[str, float]:
-    """Feed ``log`` as the flight loop does (log_tick + log_loop every tick, log_health every 12th).
+         health: list[Health] | None = None, wait: Callable[..., None] | None = None,
+         combined: bool = False) -> dict[str, float]:
+    """Feed ``log`` as the flight loop does (log_tick + log_loop every tick, log_health every 12th;
+    ``combined``: the loop series passed to log_tick as ``loop=``).
 
     ``per_flush``: after every so many ticks wait (condition, deadline) until the writer has taken
     them, so that each flush holds that many ticks, as at 120 Hz with batch_s = per_flush / 120 s;
@@ -103,8 +105,11 @@ def feed(log: Any, ticks: list[Tick], *, per_flush: int | None = 12, paced: bool
             yaw_rad=tk.yaw_rad, age_s=0.0, sources_used=(0,), seq=k)
         ref = SimpleNamespace(pos_enu_m=np.array(tk.ref_enu_m), yaw_rad=tk.ref_yaw_rad)
         w0, c0 = time.perf_counter(), time.thread_time()
-        log.log_tick(tk.t_s, pose, ref, tk.u)
-        log.log_loop(tk.t_s, tk.latency_ms, tk.overruns)
+        if combined:
+            log.log_tick(tk.t_s, pose, ref, tk.u, loop=(tk.latency_ms, tk.overruns))
+        else:
+            log.log_tick(tk.t_s, pose, ref, tk.u)
+            log.log_loop(tk.t_s, tk.latency_ms, tk.overruns)
         cpu += time.thread_time() - c0
         wall += time.perf_counter() - w0
         if k % 12 == 0:
@@ -191,7 +196,8 @@ def _same(got: list[float], want: list[float]) -> bool:
 @pytest.mark.parametrize("prefix", ["", "vehicles/drone7"])
 def test_every_tick_reads_back_at_twelve_ticks_per_flush(tmp_path: Path, prefix: str) -> None:
     """20 s at 120 Hz, a flush per 12 ticks (what batch_s 0.1 s gives): every value of every tick is in
-    the file at its tick's flight time, the sparse entities only where they have data."""
+    the file at its tick's flight time, the sparse entities only where they have data. The fleet
+    vehicle passes its loop series with log_tick (``loop=``)."""
     from gcs import rerun_log
     from tests.helpers import wait_for
 
@@ -203,7 +209,7 @@ def test_every_tick_reads_back_at_twelve_ticks_per_flush(tmp_path: Path, prefix:
     wall_open = time.time_ns()
     log.open()
     try:
-        costs = feed(log, ticks, per_flush=12, wait=wait_for)
+        costs = feed(log, ticks, per_flush=12, wait=wait_for, combined=bool(prefix))
     finally:
         log.close()
     wall_closed = time.time_ns()
@@ -286,14 +292,16 @@ def test_malformed_rows_are_rejected_by_name_and_the_rest_kept(tmp_path: Path) -
         log.log_tick(0.28, None, ref, {"x": 0.1}, scalars={"battery_v": "low"})  # type: ignore[dict-item]
         log.log_loop(0.28, "slow", 0)  # type: ignore[arg-type]
         log.log_loop(math.inf, 1.0, 0)                     # no flight time
+        log.log_tick(0.29, None, ref, {}, loop=(1.0,))  # type: ignore[arg-type]  # the tick kept, loop short
+        log.log_tick(0.30, None, ref, {}, loop=5)  # type: ignore[arg-type]  # the tick kept, no loop tuple
         feed(log, ticks[30:], per_flush=None)
     finally:
         log.close()
-    assert log.rejected == {"log_tick": 4, "log_loop": 2}, log.rejected
-    assert len(log.errors) == 6 and all("bad input" in e for e in log.errors), log.errors
+    assert log.rejected == {"log_tick": 4, "log_loop": 4}, log.rejected
+    assert len(log.errors) == 8 and all("bad input" in e for e in log.errors), log.errors
     assert log.failures == 0
     rows = entity_rows(path)
-    assert len(rows["/channels/z/ref"]["flight_time"]) == 61  # 60 good ticks and the one with bad scalars
+    assert len(rows["/channels/z/ref"]["flight_time"]) == 63  # 60 good ticks, the one with bad scalars, two loop
     assert round(0.28e9) in rows["/channels/x/cmd"]["flight_time"]
     assert "/telemetry/battery_v" not in rows
     assert len(rows["/loop/overruns"]["flight_time"]) == 60
@@ -301,6 +309,22 @@ def test_malformed_rows_are_rejected_by_name_and_the_rest_kept(tmp_path: Path) -
         for name, values in cols.items():
             if name.endswith("Scalars:scalars"):
                 assert all(v is None or not math.isinf(v[0]) for v in values), name
+
+
+class _NullLog:
+    """The feed's own cost: a log that keeps nothing (``--baseline``)."""
+
+    ticks_logged = 0
+    rejected: dict[str, int] = {}
+
+    def log_tick(self, *_args: Any, **_kwargs: Any) -> None:
+        self.ticks_logged += 1
+
+    def log_loop(self, *_args: Any) -> None:
+        pass
+
+    def log_health(self, *_args: Any) -> None:
+        pass
 
 
 def _load(path: str | None) -> ModuleType:
@@ -325,8 +349,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--module", help="a copy of gcs/rerun_log.py to measure instead (e.g. the previous version)")
     ap.add_argument("--unpaced", action="store_true", help="a flush per 120*batch_s ticks, without real time")
     ap.add_argument("--out", default="/tmp", help="where the recordings go")
+    ap.add_argument("--baseline", action="store_true", help="the feed alone (no logging): its process CPU")
     args = ap.parse_args(argv)
     from tests.helpers import wait_for
+
+    if args.baseline:
+        ticks = synthetic_ticks(round(args.seconds * RATE_HZ))
+        cpu = []
+        for _ in range(args.repeats):
+            p0 = time.process_time()
+            feed(_NullLog(), ticks, per_flush=None, paced=True)
+            cpu.append((time.process_time() - p0) / len(ticks) * 1e6)
+        print(f"the feed alone, real time: {min(cpu):.1f} us of process CPU per tick (all: "
+              f"{', '.join(f'{c:.1f}' for c in cpu)})")
+        return
 
     module = _load(args.module)
     n = round(args.seconds * RATE_HZ)

@@ -259,6 +259,8 @@ class FleetFlight:
                 raise FlightAborted(f"vehicle {name!r}: {exc}") from None
             self.flights.append(flight)
         self.claim_owner = claim_owner
+        #: The shared loop's figures once run (also in fleet.json ``loop``).
+        self.loop_stats: dict[str, Any] = {}
         self._ran = False
 
     def _dashboard(self) -> tuple[Any, list[str]]:
@@ -339,8 +341,10 @@ class FleetFlight:
         # flush less often the bigger the fleet: a thread each and 10 flushes a second each
         # cost more than the control of 50 vehicles.
         pool = WriterPool("fleet-recorders").start() if n > 1 else None
+        rerun_pool = WriterPool("fleet-rerun", duty=0.5).start() if n > 1 else None
         for f in self.flights:
             f.writer_pool = pool
+            f.rerun_pool = rerun_pool
             if n > 1:
                 f.rerun_batch_s = rerun_batch_s(n)
         child: Any = None
@@ -403,8 +407,9 @@ class FleetFlight:
                         sess.close()
                     except Exception:  # closing a session that lost its peer; nothing to release
                         pass
-            if pool is not None:
-                pool.close()
+            for p in (pool, rerun_pool):
+                if p is not None:
+                    p.close()
             if child is not None:
                 # After every flight: the plant's truth logs are complete once it has stopped.
                 child.stop()
@@ -419,7 +424,10 @@ class FleetFlight:
                                             VehicleResult(self.names[i], self.vehicle_dir(self.names[i]), "aborted",
                                                           "the flight did not start")
                                             for i, r in enumerate(results)])
-        write_fleet_json(out)
+        self.loop_stats = {"passes": loop.passes, "ticks": loop.ticks, "overruns": loop.overruns,
+                           "law_batches": loop.control.calls,
+                           "ticks_per_pass": loop.ticks / loop.passes if loop.passes else None}
+        write_fleet_json(out, loop=self.loop_stats)
         return out
 
     def _aborted(self, results: list[VehicleResult | None], i: int, message: str, *, kind: str = "abort") -> None:
@@ -455,11 +463,14 @@ def compact_progress(line: str) -> str:
     return " ".join(out)
 
 
-def write_fleet_json(result: FleetResult) -> Path:
-    """``<record_dir>/fleet.json``: the vehicles in order, whether all completed, and each one's headline."""
+def write_fleet_json(result: FleetResult, *, loop: Mapping[str, Any] | None = None) -> Path:
+    """``<record_dir>/fleet.json``: the vehicles in order, whether all completed, each one's headline
+    and (``loop``) the shared loop's figures: passes, vehicle ticks, overruns, batched law calls."""
     path = result.record_dir / FLEET_FILE
-    data = {"vehicles": [v.name for v in result.vehicles], "completed": result.completed,
-            "results": {v.name: v.headline() for v in result.vehicles}}
+    data: dict[str, Any] = {"vehicles": [v.name for v in result.vehicles], "completed": result.completed,
+                            "results": {v.name: v.headline() for v in result.vehicles}}
+    if loop is not None:
+        data["loop"] = dict(loop)
     path.write_text(json.dumps(data, indent=2, default=str) + "\n", encoding="utf-8")
     return path
 

@@ -35,6 +35,7 @@ from __future__ import annotations
 import gc
 import math
 import queue
+import select
 import sys
 import threading
 import time
@@ -222,6 +223,7 @@ class FleetLoop:
         #: Flight index -> why it ended in an internal error (the others flew on).
         self.failures: dict[int, str] = {}
         self.passes = 0
+        self.ticks = 0
         self.overruns = 0
         self._deferred: dict[int, list[tuple[Any, ...]]] = {}
         self._closer_q: queue.SimpleQueue[int | None] = queue.SimpleQueue()
@@ -350,6 +352,9 @@ class FleetLoop:
         """The ticks that run now: first halves, the laws in one batch, second halves."""
         started = time.monotonic()
         self.passes += 1
+        self.ticks += len(ticks)
+        if self.mode != "lockstep":
+            self._mark_quiet_links(ticks)
         pending: list[tuple[int, PendingTick]] = []
         for i, now in ticks:
             f = self.flights[i]
@@ -371,6 +376,25 @@ class FleetLoop:
             self._guard(i, self.flights[i].tick_end, p)
         if self.mode != "timer" and time.monotonic() - started > self.period_s:
             self._overrun([i for i, _ in ticks])
+
+    def _mark_quiet_links(self, ticks: list[tuple[int, float]]) -> None:
+        """One poll(2) over the ticking vehicles' MAVLink sockets: a link with nothing to read skips
+        its poll this tick (most of 50 links, most ticks; a poll that finds nothing still costs the
+        parser's Python)."""
+        fds: dict[int, Flight] = {}
+        for i, _now in ticks:
+            f = self.flights[i]
+            fd = f._link.quiet_fileno() if f._link is not None else None
+            if fd is not None:
+                fds[fd] = f
+        if not fds:
+            return
+        poller = select.poll()
+        for fd in fds:
+            poller.register(fd, select.POLLIN)
+        readable = {fd for fd, _ev in poller.poll(0)}
+        for fd, f in fds.items():
+            f.link_quiet = fd not in readable
 
     def _overrun(self, flights: Sequence[int]) -> None:
         self.overruns += 1

@@ -412,10 +412,14 @@ class Flight:
         self._subs: list[Any] = []
         #: The Rerun writer's flush period, s (None: RerunLog's default); a big fleet flushes less often.
         self.rerun_batch_s: float | None = None
-        #: A fleet's shared writer thread for the recorder (gcs.writer_pool; None: its own thread).
+        #: A fleet's shared writer threads for the recorder and the Rerun log (gcs.writer_pool;
+        #: None: a thread of their own).
         self.writer_pool: Any = None
+        self.rerun_pool: Any = None
         #: Driven by gcs.fleet_loop (one thread for many vehicles): the driver counts overruns.
         self.shared_loop = False
+        #: Set by that driver for one tick when the link has nothing to read (the poll is skipped).
+        self.link_quiet = False
         #: True once the loop runs (Ctrl-C then lands instead of stopping the start-up).
         self.loop_started = False
         # loop state
@@ -563,6 +567,8 @@ class Flight:
             fleet_kw["blueprint"] = self.blueprint
         if self.rerun_batch_s is not None:
             fleet_kw["batch_s"] = self.rerun_batch_s
+        if self.rerun_pool is not None:
+            fleet_kw["pool"] = self.rerun_pool
         self._rerun = RerunLog(self.record_dir / "flight.rrd", mode=cfg.viewer, url=cfg.viewer_url,
                                recording_id=self.recording_id or self.record_dir.name,
                                controller=cfg.controller, sources=[s.label for s in cfg.sources],
@@ -988,8 +994,11 @@ class Flight:
         self._ticks += 1
         if self.mode == "lockstep" and self._tick_info is not None:
             events = self._drain(self._tick_info.mavlink_tx_count)
+        elif self.link_quiet:
+            events = []  # a fleet's poller saw nothing to read on the link (gcs.fleet_loop)
         else:
             events = link.poll()
+        self.link_quiet = False
         acts: list[Any] = []
         for ev in events:
             acts += seq.on_event(now, ev)

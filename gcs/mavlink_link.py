@@ -214,6 +214,19 @@ class MavlinkLink:
         except (OSError, ValueError):
             time.sleep(min(timeout_s, 0.001))
 
+    def quiet_fileno(self) -> int | None:
+        """The UDP socket's descriptor when nothing is half-read: a poller that sees it unreadable
+        may skip :meth:`poll` (a fleet polls 50 links a tick; most have nothing). None: always poll
+        (not UDP, not open, or frames of the last datagram still to parse)."""
+        conn = self._conn
+        if conn is None or not self._udp or self._datagram_open:
+            return None
+        try:
+            fd: int = conn.port.fileno()
+        except (AttributeError, OSError, ValueError):
+            return None
+        return fd
+
     def poll(self, max_messages: int = 10_000) -> list[VehicleEvent]:
         """Read every message waiting, without blocking; return the vehicle's as events."""
         conn = self._require()

@@ -389,7 +389,7 @@ class Fusion:
 
         # 2. the CDR decoder; a payload shaped as the source's first accepted one in one unpack.
         try:
-            if len(payload) == src.whole_size and type(payload) is bytes:
+            if type(payload) is bytes and len(payload) == src.whole_size:
                 encap, sec, nsec, slen, raw, px, py, pz, qx, qy, qz, qw = src.whole_unpack(payload)
                 if encap != _ENCAP_LE or slen != src.whole_slen or nsec >= 1_000_000_000:
                     sec, nsec, raw, px, py, pz, qx, qy, qz, qw = _decode_fields(payload)  # its verdict

@@ -286,3 +286,20 @@ def test_fusion_matches_the_reference_on_random_flights(setup: str, seed: int) -
     assert poses > 1000
     assert sum(h.reanchors for h in health) > 0
     assert len(sources) == 1 or sum(h.excluded for h in health) > 0
+
+
+def test_payloads_that_are_not_bytes_are_handled_as_before() -> None:
+    """Transports hand over bytearray or memoryview; anything bytes() takes is decoded from its bytes,
+    anything it refuses raises as it did (a caller bug, not a payload)."""
+    fast, ref = Fusion([SourceConfig(key="a")], FusionConfig()), reference.Fusion([SourceConfig(key="a")], FusionConfig())
+    good = [cdr.encode_pose_stamped(k * DT, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0, 1.0)) for k in range(1, 4)]
+    odd: list[object] = [good[0], bytearray(good[1]), memoryview(good[2]), 5, list(good[2]), b"", bytearray(3)]
+    for k, payload in enumerate(odd):
+        got, want = fast.add_sample(0, k * DT, payload), ref.add_sample(0, k * DT, payload)  # type: ignore[arg-type]
+        assert (got and got.value) == (want and want.value)
+    for bad in (None, "text", 1.5):
+        with pytest.raises(TypeError):
+            ref.add_sample(0, 1.0, bad)  # type: ignore[arg-type]
+        with pytest.raises(TypeError):
+            fast.add_sample(0, 1.0, bad)  # type: ignore[arg-type]
+    assert _health_tuple(fast.health(1.0)) == _health_tuple(ref.health(1.0))

@@ -2,10 +2,12 @@
 
 One :class:`RerunLog` per flight, on its own ``rerun.RecordingStream`` (never the
 global one). It never raises into the caller: the public methods only queue
-data; a background thread builds Arrow batches and hands them to Rerun every
+tuples of numbers; a background thread checks them, builds Arrow record batches
+with numpy and hands each flush to Rerun in one ``send_chunks`` call every
 ``batch_s`` (0.1 s), which keeps the control loop's cost per tick to a few
-microseconds (Rerun's per-call overhead is ~0.1 ms, too much for 16 series at
-120 Hz). Failures are caught, counted (``failures``, ``errors``) and after
+microseconds (one ``rec.log`` is ~0.1 ms, too much for 16 series at 120 Hz).
+Malformed input is rejected, counted by call in ``rejected`` and named in
+``errors``. Failures are caught, counted (``failures``, ``errors``) and after
 :data:`MAX_FAILURES` in a row the log disables itself. The queues are bounded
 (:data:`MAX_QUEUED`): if the writer falls behind (a stalled viewer), new data is
 dropped and counted in ``dropped`` rather than growing memory without end.
@@ -19,7 +21,8 @@ What the flight loop calls (all thread-safe, never raising, a few microseconds e
 * :meth:`RerunLog.log_tick` — once per control tick: reference, pose and command (``channels/...``,
   ``world/vehicle``, the flown path);
 * :meth:`RerunLog.log_health` — at ~10 Hz: ``gcs.fusion.Fusion.health(now)`` (``health/<source>/...``);
-* :meth:`RerunLog.log_loop` — per tick: latency and the overrun count (``loop/...``);
+* :meth:`RerunLog.log_loop` — per tick: latency and the overrun count (``loop/...``), or
+  ``log_tick(..., loop=(latency_ms, overruns))``, one call instead of two;
 * :meth:`RerunLog.log_event` — connection, modes, arming, take-off, disturbances, failsafes, landing;
 * :meth:`RerunLog.log_reference_path`, :meth:`RerunLog.log_geofence` — once, before the flight.
 
@@ -52,12 +55,17 @@ rewrites flight.rrd with its chunks merged (about 4x smaller; ``rerun rrd optimi
 process, so the recording's passage through memory does not stay in the station's heap; through a
 temporary file, so the streamed file survives if that fails), blueprint and footer included.
 
-Cost, measured on the 2-core CI machine at 120 Hz: in a lockstep circle flight (``gcs fly`` writes
-the figures to metrics.json, ``rerun``) ~20 us per tick in the loop and ~0.09 ms per tick amortised
-in the writer thread (about 1 % of one core); fed synthetically with ticks paced like the loop's,
-~30 us in the caller (log_tick ~25 us, log_loop ~4 us, log_health every 12th tick ~1.5 us per tick)
-and ~0.15 ms in the writer. tests/test_dashboard.py prints the figures of an unpaced burst (higher:
-the caller then competes with the writer for the GIL).
+Cost (``python tests/test_rerun_fast.py``: a synthetic feed, real time at 120 Hz, 20 s, best of 3, on
+the shared 2-core machine under load). In the caller, log_tick + log_loop: ~3-6 us of CPU with warm
+caches (vehicles logged back to back), ~13 us for a lone vehicle whose loop sleeps between ticks (was
+~26). The writer's CPU is set by Rerun's cost per chunk: one chunk per entity and flush (~26: 16
+channel series, 2 loop, 3 per mocap source, vehicle, reference marker, path), ~20-40 us each in this
+thread plus ~30-40 us in Rerun's own threads, and ~0.4 ms of Python per flush; so it shrinks with
+``batch_s``, not with the rows. Writer CPU per tick: 150 us at batch_s 0.1 (was 305), 65 us at 0.25,
+39 us at 0.5 (was 78), 23 us at 1.0; the whole process, Rerun's threads included, less the feed:
+~285 us at 0.1 (was ~430), ~76 us at 0.5, ~50 us at 1.0. A fleet of many vehicles needs batch_s ~1 s
+(the live view then lags by up to a second). ``write_s`` is the writer's wall time (GIL waits
+included), ``write_cpu_s`` its CPU time.
 """
 
 from __future__ import annotations

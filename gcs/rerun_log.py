@@ -176,6 +176,9 @@ class _Health(Protocol):
 _ROW_T, _ROW_WALL, _ROW_REF, _ROW_POSE, _ROW_QUAT, _ROW_CMD, _ROW_LEN = 0, 1, 2, 6, 10, 14, 18
 #: The tick row's column of each channel of CHANNELS in the (x, y, z, yaw) blocks above.
 _CHANNEL_COL = tuple("xyzw".index("w" if ch == "yaw" else ch) for ch in CHANNELS)
+#: The column of each channel series (CHANNELS x SERIES, channel-major) in a tick row extended by the
+#: four errors (x, y, z, yaw at _ROW_LEN..): ref, actual, error, cmd.
+_SERIES_COL = tuple(col for c in _CHANNEL_COL for col in (_ROW_REF + c, _ROW_POSE + c, _ROW_LEN + c, _ROW_CMD + c))
 _NO_POSE = (math.nan,) * 8
 _INDEX = ["flight_time", "wall_time"]
 
@@ -395,7 +398,7 @@ class RerunLog:
         self._path_logged_t = -math.inf
         self._path_last: tuple[float, int] | None = None  # flight time s and wall ns of the newest point
         self._fields: dict[tuple[str, str], Any] = {}  # (entity, component) -> Arrow field
-        self._schemas: dict[tuple[tuple[str, str], ...], Any] = {}
+        self._schemas: dict[tuple[str, ...], list[Any]] = {}  # column names -> the batch's fields
         self._health_parts: dict[str, str] = {}
         self._styled = False
 
@@ -885,19 +888,20 @@ class RerunLog:
         """A record batch of ``cols`` (field, array) on the two timelines: ``t_s`` flight time (s,
         float64 array) and ``wall_ns`` (ns since the epoch, int64 array)."""
         key = tuple(f.name for f, _ in cols)
-        schema = self._schemas.get(key)
-        if schema is None:
+        fields = self._schemas.get(key)
+        if fields is None:
             if len(self._schemas) > 256:  # column sets vary only with telemetry names; stay bounded
                 self._schemas.clear()
-            schema = self._schemas[key] = pa.schema(
-                [pa.field("flight_time", pa.duration("ns")), pa.field("wall_time", pa.timestamp("ns"))]
-                + [f for f, _ in cols])
+            fields = self._schemas[key] = [pa.field("flight_time", pa.duration("ns")),
+                                           pa.field("wall_time", pa.timestamp("ns"))] + [f for f, _ in cols]
         n = len(t_s)
         t_ns = np.ascontiguousarray(np.rint(np.asarray(t_s) * 1e9), dtype=np.int64)
         wall = np.ascontiguousarray(wall_ns, dtype=np.int64)
         arrays = [pa.Array.from_buffers(pa.duration("ns"), n, [None, pa.py_buffer(t_ns)]),
                   pa.Array.from_buffers(pa.timestamp("ns"), n, [None, pa.py_buffer(wall)])]
-        return pa.RecordBatch.from_arrays(arrays + [a for _, a in cols], schema=schema)
+        # Through a StructArray: a third cheaper than RecordBatch.from_arrays with a schema (its checks).
+        return pa.RecordBatch.from_struct_array(pa.StructArray.from_arrays(arrays + [a for _, a in cols],
+                                                                           fields=fields))
 
     def _scalar_cols(self, pa: Any, entities: Sequence[str], values: Any) -> list[tuple[Any, Any]]:
         """Scalar columns of ``entities`` from ``values`` (len(entities), n), one Arrow array sliced."""
@@ -925,24 +929,18 @@ class RerunLog:
         # log_loop follows log_tick with the same time: the loop series then share the ticks' rows.
         aligned = n > 0 and len(lm) == n and bool(np.array_equal(lm[:, 0], t))
         latency_ok = np.isfinite(lm[:, 2])  # NaN (no new pose this tick) is not plotted
-        entities: list[str] = []
-        rows: list[Any] = []
-        if n:
-            ref = m[:, _ROW_REF:_ROW_REF + 4]
-            act = m[:, _ROW_POSE:_ROW_POSE + 4]
-            err = ref - act
-            err[:, 3] = _wrap_rad(err[:, 3])
-            idx = list(_CHANNEL_COL)
-            # (n, channel, series) -> (channel x series, n): the order of self._channel_entities.
-            rows.append(np.stack((ref[:, idx], act[:, idx], err[:, idx], m[:, _ROW_CMD:_ROW_CMD + 4][:, idx]),
-                                 axis=2).reshape(n, len(CHANNELS) * len(SERIES)).T)
-            entities += self._channel_entities
+        entities = list(self._channel_entities)
+        parts = [m, m[:, _ROW_REF:_ROW_REF + 4] - m[:, _ROW_POSE:_ROW_POSE + 4]]  # the rows and their errors
+        parts[1][:, 3] = _wrap_rad(parts[1][:, 3])
+        order = list(_SERIES_COL)
         if aligned:
             entities.append(f"{root}/loop/overruns")
-            rows.append(lm[:, 3][None, :])
+            parts.append(lm[:, 3:4])
+            order.append(_ROW_LEN + 4)
             if latency_ok.all():
                 entities.append(f"{root}/loop/latency_ms")
-                rows.append(lm[:, 2][None, :])
+                parts.append(lm[:, 2:3])
+                order.append(_ROW_LEN + 5)
         elif len(lm):
             batches.append(self._batch(pa, lm[:, 0], loop_wall,
                                        self._scalar_cols(pa, [f"{root}/loop/overruns"], lm[:, 3][None, :])))
@@ -952,7 +950,8 @@ class RerunLog:
                                                          lm[latency_ok, 2][None, :])))
         if not n:
             return
-        cols = self._scalar_cols(pa, entities, np.concatenate(rows, axis=0))
+        # One gather puts every scalar series in entity order: (n, series) -> (series, n).
+        cols = self._scalar_cols(pa, entities, np.concatenate(parts, axis=1)[:, order].T)
         pos = m[:, _ROW_POSE:_ROW_POSE + 3]
         quat = m[:, _ROW_QUAT:_ROW_QUAT + 4]
         posed = np.isfinite(pos).all(axis=1) & np.isfinite(quat).all(axis=1)  # else the vehicle stays put

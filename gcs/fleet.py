@@ -424,9 +424,7 @@ class FleetFlight:
                                             VehicleResult(self.names[i], self.vehicle_dir(self.names[i]), "aborted",
                                                           "the flight did not start")
                                             for i, r in enumerate(results)])
-        self.loop_stats = {"passes": loop.passes, "ticks": loop.ticks, "overruns": loop.overruns,
-                           "law_batches": loop.control.calls,
-                           "ticks_per_pass": loop.ticks / loop.passes if loop.passes else None}
+        self.loop_stats = loop.stats()
         write_fleet_json(out, loop=self.loop_stats)
         return out
 

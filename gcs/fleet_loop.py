@@ -51,6 +51,10 @@ from gcs.flight import _CHANNELS, MOCAP_FALLBACK_PERIODS, CommandEnu, Flight, La
 POLL_S = 0.05
 #: The interpreter's thread switch interval while a fleet flies, s (see FleetLoop.run).
 SWITCH_INTERVAL_S = 0.0005
+#: Real-time fleets: how often the loop takes the mocap samples waiting in Zenoh's channels, s.
+CHANNEL_POLL_S = 0.0005
+#: Samples each mocap subscriber's ring channel holds (the oldest goes when it is full).
+CHANNEL_CAPACITY = 64
 #: Every vehicle's watchdogs (plant alive, lockstep clock) are checked this often, s (wall).
 WATCHDOG_PERIOD_S = 0.05
 
@@ -66,6 +70,74 @@ class _TaggedQueue:
 
     def put(self, item: tuple[Any, ...]) -> None:
         self._put((self._i, item))
+
+
+class ChannelHub:
+    """Mocap subscribers whose samples wait in Zenoh's own queues until the loop takes them.
+
+    In a real-time fleet (``mocap`` and ``timer`` modes) every mocap subscriber is declared with a
+    :class:`zenoh.handlers.RingChannel` instead of a Python callback, and the loop drains all of
+    them every :data:`CHANNEL_POLL_S` (:meth:`drain`, calling each subscriber's own handler). A
+    callback needs the GIL for every sample on Zenoh's thread; with 50 vehicles (6000 samples a
+    second) and a busy loop, measured on this 2-core machine with a trivial subscriber: callbacks on
+    Zenoh's thread p99 103 ms of delivery delay, a Python thread per subscriber (zenoh-python's
+    default) p99 1.8 s, channels drained every 0.5 ms p99 16 ms (p50 1.05 ms). A ring drops its
+    oldest sample when full (:data:`CHANNEL_CAPACITY`, about half a second at 120 Hz): a loop that
+    fell that far behind wants the newest poses, and a full FIFO would stall Zenoh for every vehicle.
+    Lockstep keeps callbacks: there a step's poses must reach the loop before the step's clock tick.
+    """
+
+    def __init__(self) -> None:
+        self._pairs: tuple[tuple[Any, Callable[[Any], None]], ...] = ()
+        self._lock = threading.Lock()
+        self.drained = 0
+
+    def session(self, session: Any) -> Any:
+        """``session`` as the subscriber adapters see it: declare_subscriber makes a channel here."""
+        return _ChannelSession(session, self)
+
+    def add(self, sub: Any, handler: Callable[[Any], None]) -> None:
+        with self._lock:
+            self._pairs = (*self._pairs, (sub, handler))
+
+    def _drop(self, sub: Any) -> None:
+        with self._lock:
+            self._pairs = tuple(p for p in self._pairs if p[0] is not sub)
+
+    def drain(self) -> int:
+        """Hand every waiting sample to its subscriber's handler; how many there were."""
+        n = 0
+        for sub, handler in self._pairs:
+            while True:
+                try:
+                    sample = sub.try_recv()
+                except Exception:  # undeclared (its vehicle ended): forget it
+                    self._drop(sub)
+                    break
+                if sample is None:
+                    break
+                n += 1
+                handler(sample)
+        self.drained += n
+        return n
+
+
+class _ChannelSession:
+    """A Zenoh session whose ``declare_subscriber`` puts the samples in a ring channel of the hub."""
+
+    def __init__(self, session: Any, hub: ChannelHub) -> None:
+        self._session = session
+        self._hub = hub
+
+    def declare_subscriber(self, key: str, handler: Any, **kw: Any) -> Any:
+        import zenoh
+
+        sub = self._session.declare_subscriber(key, zenoh.handlers.RingChannel(CHANNEL_CAPACITY), **kw)
+        self._hub.add(sub, handler)
+        return sub
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._session, name)
 
 
 class BatchControl:
@@ -217,14 +289,20 @@ class FleetLoop:
         self.control = BatchControl(self.flights)
         self._closed_cb = closed
         self._q: queue.SimpleQueue[tuple[int, tuple[Any, ...]]] = queue.SimpleQueue()
+        #: Real-time modes: the mocap subscribers' channels (None in lockstep: callbacks keep the order).
+        self.hub: ChannelHub | None = None if self.mode == "lockstep" else ChannelHub()
         for i, f in enumerate(self.flights):
             f._q = _TaggedQueue(self._q, i)  # type: ignore[assignment]
             f.shared_loop = True
+            f.mocap_hub = self.hub
         #: Flight index -> why it ended in an internal error (the others flew on).
         self.failures: dict[int, str] = {}
         self.passes = 0
         self.ticks = 0
         self.overruns = 0
+        #: CPU time of the loop thread, s: the ticks' first halves, the batched laws, the second
+        #: halves (in passes), and taking the input (the queue, the channels, the samples' fusion).
+        self.cpu_s = {"begin": 0.0, "laws": 0.0, "end": 0.0, "input": 0.0}
         self._deferred: dict[int, list[tuple[Any, ...]]] = {}
         self._closer_q: queue.SimpleQueue[int | None] = queue.SimpleQueue()
         self._closer: threading.Thread | None = None
@@ -284,16 +362,23 @@ class FleetLoop:
             ready: dict[int, float] = {}
             triggers: set[int] = set()
             self._take_deferred(ready)
+            if self.hub is not None:
+                # The poses wait in Zenoh's channels: look every CHANNEL_POLL_S.
+                timeout = min(timeout, CHANNEL_POLL_S)
             if not ready:
                 try:
                     self._dispatch(*self._q.get(timeout=max(0.0, timeout)), ready, triggers)
                 except queue.Empty:
                     pass
+            cpu0 = time.thread_time()
+            if self.hub is not None:
+                self.hub.drain()
             while True:
                 try:
                     self._dispatch(*self._q.get_nowait(), ready, triggers)
                 except queue.Empty:
                     break
+            self.cpu_s["input"] += time.thread_time() - cpu0
             mono = time.monotonic()
             if self.mode == "timer" and mono >= next_timer:
                 if mono - next_timer > self.period_s:
@@ -351,6 +436,7 @@ class FleetLoop:
     def _pass(self, ticks: list[tuple[int, float]]) -> None:
         """The ticks that run now: first halves, the laws in one batch, second halves."""
         started = time.monotonic()
+        cpu0 = time.thread_time()
         self.passes += 1
         self.ticks += len(ticks)
         if self.mode != "lockstep":
@@ -361,6 +447,7 @@ class FleetLoop:
             p = self._guard(i, f.tick_begin, now)
             if p is not None:
                 pending.append((i, p))
+        cpu1 = time.thread_time()
         work = [(i, p) for i, p in pending if p.law is not None]
         if work:
             try:
@@ -368,12 +455,16 @@ class FleetLoop:
             except Exception as exc:  # a bug in the batch: every vehicle in it lands
                 for i, _p in work:
                     self._fail(i, exc)
+        cpu2 = time.thread_time()
+        self.cpu_s["begin"] += cpu1 - cpu0
+        self.cpu_s["laws"] += cpu2 - cpu1
         for i, p in pending:
             if i in self.failures:
                 continue
             if p.law is not None and p.cmd is None:  # the batch gave it nothing (cannot happen)
                 p.cmd = CommandEnu((0.0, 0.0, 0.0), 0.0)
             self._guard(i, self.flights[i].tick_end, p)
+        self.cpu_s["end"] += time.thread_time() - cpu2
         if self.mode != "timer" and time.monotonic() - started > self.period_s:
             self._overrun([i for i, _ in ticks])
 
@@ -395,6 +486,14 @@ class FleetLoop:
         readable = {fd for fd, _ev in poller.poll(0)}
         for fd, f in fds.items():
             f.link_quiet = fd not in readable
+
+    def stats(self) -> dict[str, Any]:
+        """The loop's figures: passes, vehicle ticks, overruns, batched law calls, ticks per pass and
+        the loop thread's CPU per vehicle tick (µs) by part."""
+        per = {f"{k}_us": v / self.ticks * 1e6 if self.ticks else None for k, v in self.cpu_s.items()}
+        return {"passes": self.passes, "ticks": self.ticks, "overruns": self.overruns,
+                "law_batches": self.control.calls, "ticks_per_pass": self.ticks / self.passes if self.passes else None,
+                "cpu_per_vehicle_tick": per}
 
     def _overrun(self, flights: Sequence[int]) -> None:
         self.overruns += 1

@@ -420,6 +420,8 @@ class Flight:
         self.shared_loop = False
         #: Set by that driver for one tick when the link has nothing to read (the poll is skipped).
         self.link_quiet = False
+        #: Set by that driver in real time: the mocap subscribers are its channels, not callbacks.
+        self.mocap_hub: Any = None
         #: True once the loop runs (Ctrl-C then lands instead of stopping the start-up).
         self.loop_started = False
         # loop state
@@ -593,7 +595,9 @@ class Flight:
         elif self._rerun.viewer_url:
             self._say_raw("viewer", f"Rerun viewer at {self._rerun.viewer_url}")
         ordered = _InOrderSession(session)
-        self._subs.append(MocapSubscriber(ordered, [s.key for s in cfg.sources], self.on_sample))
+        # A real-time fleet's loop takes the poses from Zenoh's channels (gcs.fleet_loop.ChannelHub).
+        mocap_session = self.mocap_hub.session(session) if self.mocap_hub is not None else ordered
+        self._subs.append(MocapSubscriber(mocap_session, [s.key for s in cfg.sources], self.on_sample))
         if self.mode == "lockstep":
             self._subs.append(ClockSubscriber(ordered, cfg.vehicle, self.on_clock))
         # On the in-order session too: the plant publishes an applied disturbance before the clock

@@ -252,8 +252,16 @@ def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, loc
     show_progress = not quiet and err.is_terminal
     live: Live | None = None
 
+    plain = not err.is_terminal
+
     def log(name: str, kind: str, line: str) -> None:
         if quiet:
+            return
+        if plain:
+            # To a file or pipe: one plain line each, unwrapped. rich's rendering costs about a
+            # millisecond a line, in the thread that flies every vehicle; a fleet of 50 under
+            # stress logs hundreds of lines a second.
+            sys.stderr.write(f"[{name}] {line}\n")
             return
         style = {"error": "bold red", "abort": "bold red", "warning": "yellow", "failsafe": "yellow",
                  "disturbance": "magenta"}.get(kind, "")

@@ -90,8 +90,8 @@ class WriterPool:
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout_s)
 
-    def _next(self) -> tuple[int, _Writer] | None:
-        """The next due writer (waits for it), or None once the pool stops."""
+    def _next(self, *, wait: bool) -> tuple[int, _Writer] | None:
+        """The next due writer (with ``wait``: waits for one), or None (none due, or stopping)."""
         with self._cond:
             while not self._stop:
                 while self._heap and self._heap[0][1] not in self._writers:
@@ -101,35 +101,47 @@ class WriterPool:
                     _, wid = heapq.heappop(self._heap)
                     self._busy = wid
                     return wid, self._writers[wid]
+                if not wait:
+                    return None
                 self._cond.wait(self._heap[0][0] - now if self._heap else None)
             return None
 
     def _run(self) -> None:
         while True:
-            nxt = self._next()
+            nxt = self._next(wait=True)
             if nxt is None:
                 return
-            wid, w = nxt
-            started = time.perf_counter()
-            try:
-                interval = float(w.flush())
-            except Exception as exc:  # one writer's failure is its own; the others go on
-                interval = w.interval_s
-                msg = f"{w.name}: {type(exc).__name__}: {exc}"
-                if len(w.errors) < 20:
-                    w.errors.append(msg)
-                if len(self.errors) < 100:
-                    self.errors.append(msg)
-            took = time.perf_counter() - started
-            w.flushes += 1
-            w.busy_s += took
-            self.busy_s += took
+            # Every writer due now, back to back, then one rest: a wake-up per flush (a fleet's
+            # 100 writers) costs more than the flushes' own GIL hand-overs.
+            took = 0.0
+            while nxt is not None:
+                took += self._flush(*nxt)
+                nxt = self._next(wait=False)
             with self._cond:
-                self._busy = None
-                if wid in self._writers:
-                    heapq.heappush(self._heap, (time.monotonic() + max(interval, 0.0), wid))
-                self._cond.notify_all()
                 # The duty cap: rest in proportion to the work just done (woken early only to stop).
                 until = time.monotonic() + took * (1.0 / self.duty - 1.0)
                 while not self._stop and (left := until - time.monotonic()) > 0.0:
                     self._cond.wait(left)
+
+    def _flush(self, wid: int, w: _Writer) -> float:
+        """One writer's flush (marked busy by _next); rescheduled after its interval. Seconds taken."""
+        started = time.perf_counter()
+        try:
+            interval = float(w.flush())
+        except Exception as exc:  # one writer's failure is its own; the others go on
+            interval = w.interval_s
+            msg = f"{w.name}: {type(exc).__name__}: {exc}"
+            if len(w.errors) < 20:
+                w.errors.append(msg)
+            if len(self.errors) < 100:
+                self.errors.append(msg)
+        took = time.perf_counter() - started
+        w.flushes += 1
+        w.busy_s += took
+        self.busy_s += took
+        with self._cond:
+            self._busy = None
+            if wid in self._writers:
+                heapq.heappush(self._heap, (time.monotonic() + max(interval, 0.0), wid))
+            self._cond.notify_all()
+        return took

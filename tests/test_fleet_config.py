@@ -175,7 +175,14 @@ def test_build_fleet_makes_named_vehicles_on_consecutive_ports_inside_the_geofen
     assert [(s.key, s.frame) for s in build_fleet(custom, 2)[1].sources] == [("mocap/drone2/body", "yup")]
     with pytest.raises(ConfigError, match=r"--vehicles 4: 4 vehicles flying figure8 1 m apart do not fit"):
         build_fleet(load_config(None, {"trajectory.name": "figure8"}), 4)
-    with pytest.raises(ConfigError, match=r"--vehicles 0: must be 1\.\.16"):
+    with pytest.raises(ConfigError, match=r"--vehicles 0: must be 1\.\.64"):
         build_fleet(base, 0)
+    with pytest.raises(ConfigError, match=r"--vehicles 65: must be 1\.\.64"):
+        build_fleet(base, 65)
+    # 50 hovering on a grid fit the default 6 x 6 m geofence 0.8 m apart (49 would at 1 m); each has
+    # its own port and keys.
+    fifty = build_fleet(load_config(None, {"mavlink.connection": "udpin:127.0.0.1:15500"}), 50, spacing_m=0.8)
+    assert len({f.mavlink.connection for f in fifty}) == 50 and fifty[49].vehicle == "drone50"
+    assert len({f.sources[0].key for f in fifty}) == 50
     with pytest.raises(ConfigError, match="not a serial device"):
         build_fleet(load_config(None, {"mavlink.connection": "/dev/ttyACM0,921600"}), 2)

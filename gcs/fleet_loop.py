@@ -493,7 +493,8 @@ class FleetLoop:
         per = {f"{k}_us": v / self.ticks * 1e6 if self.ticks else None for k, v in self.cpu_s.items()}
         return {"passes": self.passes, "ticks": self.ticks, "overruns": self.overruns,
                 "law_batches": self.control.calls, "ticks_per_pass": self.ticks / self.passes if self.passes else None,
-                "cpu_per_vehicle_tick": per}
+                "cpu_per_vehicle_tick": per,
+                "channel_samples": self.hub.drained if self.hub is not None else None}
 
     def _overrun(self, flights: Sequence[int]) -> None:
         self.overruns += 1

@@ -299,3 +299,34 @@ sim = {{ sources = [{{ key = "vrpn_mocap/cut/pose", dropouts = [[10.0, 1000.0]] 
     steady = events(rec / "steady")
     assert not {e["kind"] for e in steady} & {"error", "abort", "failsafe", "warning"}
     assert not any("hold" in e["text"] for e in steady if e["kind"] == "phase")
+
+
+def test_a_real_time_fleet_takes_its_mocap_from_zenohs_channels_and_hovers_in_place(tmp_path: Path) -> None:
+    """Real time (mocap mode, no lockstep): one loop for three vehicles of one plant, the poses taken
+    from Zenoh's ring channels (gcs.fleet_loop.ChannelHub), the laws of all three in one batch."""
+    port, zen = consecutive_udp_ports(3), free_tcp_port()
+    rec = tmp_path / "rec"
+    r = gcs_fly("--sim", "--vehicles", "3", "--traj", "hover", "--duration", "2", "--mavlink",
+                f"udpin:127.0.0.1:{port}", "--zenoh-connect", f"tcp/127.0.0.1:{zen}", "--record", str(rec))
+    assert r.returncode == 0, r.stderr + r.stdout
+    fleet = json.loads((rec / "fleet.json").read_text())
+    loop = fleet["loop"]
+    accepted = 0
+    for name in fleet["vehicles"]:
+        assert fleet["results"][name]["outcome"] == "completed"
+        metrics = json.loads((rec / name / "metrics.json").read_text())
+        assert metrics["loop_mode"] == "mocap"
+        accepted += sum(src["accepted"] for src in metrics["sources"])
+        truth = read_truth(rec / name / "truth.csv")
+        assert_landed_and_disarmed(truth)
+        s = read_samples(rec / name / "samples.parquet")
+        track = s["phase"] == "track"
+        assert track.sum() > 50
+        # Real time: the truth at each tracking tick's mocap stamp is within 5 cm of the hover point.
+        ref = np.column_stack([s["x_ref"][track], s["y_ref"][track], s["z_ref"][track]])
+        true = np.column_stack([truth_at(truth, s["stamp"][track], c) for c in ("x", "y", "z")])
+        assert float(np.max(np.linalg.norm(true - ref, axis=1))) < 0.05
+    # Every accepted pose came through the channels, and the three vehicles' ticks were batched.
+    assert loop["channel_samples"] >= accepted > 0
+    assert loop["ticks"] >= loop["passes"] > 0 and loop["law_batches"] > 0
+    assert all(v is not None and v > 0 for v in loop["cpu_per_vehicle_tick"].values())

@@ -1,14 +1,16 @@
 """Many vehicles from one ground station, and who owns which vehicle when several stations share Zenoh.
 
 :class:`FleetFlight` flies a fleet (``gcs.config.load_fleet`` / ``build_fleet``: one
-:class:`gcs.config.FlightConfig` per vehicle) as one :class:`gcs.flight.Flight` per vehicle, each in
-its own thread with its own MAVLink link and Zenoh session, in one process. The vehicles are
-independent: one that fails (link lost, mocap lost, refused) fails safe on its own exactly as a
+:class:`gcs.config.FlightConfig` per vehicle) as one :class:`gcs.flight.Flight` per vehicle, each
+with its own MAVLink link, all driven by one thread (:class:`gcs.fleet_loop.FleetLoop`: every
+vehicle's laws stepped in one batch) on one shared Zenoh session, their recorders and Rerun logs
+flushed by two shared writer threads (:mod:`gcs.writer_pool`). The vehicles are independent: one that fails (link lost, mocap lost, refused) fails safe on its own exactly as a
 single flight does, and the others go on. :meth:`FleetFlight.interrupt` (signal-safe) passes the
 operator's Ctrl-C to every flight: the first lands them all, a second leaves them all holding and
 ends. With ``sim`` one ``plant_sim`` process simulates every vehicle
 (:func:`gcs.sim_child.plant_config_for_fleet`); it starts once every vehicle's MAVLink link is
-open, so that no vehicle misses the plant's first messages.
+open, so that no vehicle misses the plant's first messages. The fleet claims every vehicle's
+ownership token with one query (:func:`claim_vehicles`).
 
 Recording (docs/FLEET.md): ``<record_dir>/fleet.json`` (vehicles, each one's outcome and headline
 metrics) and one ordinary single-vehicle recording per vehicle in ``<record_dir>/<vehicle>/``, so

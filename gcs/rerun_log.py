@@ -70,6 +70,7 @@ included), ``write_cpu_s`` its CPU time.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import importlib.util
 import math
@@ -208,6 +209,11 @@ def _scalar_field(entity: str, *, as_list: bool = True) -> Any:
 def _vec_type(pa: Any, size: int) -> Any:
     """Rerun's Vec3D / Quaternion datatype: ``size`` non-null float32."""
     return pa.list_(pa.field("item", pa.float32(), nullable=False), size)
+
+
+def _drain(queue: collections.deque[Any]) -> list[Any]:
+    """What ``queue`` holds now, popped (a thread appending meanwhile leaves its item for the next drain)."""
+    return [queue.popleft() for _ in range(len(queue))]
 
 
 def _wrap_rad(a: Any) -> Any:
@@ -375,10 +381,14 @@ class RerunLog:
         #: Queued items the writer turned away as malformed (a non-number, a NaN flight time), by call;
         #: each also leaves a "bad input" line in ``errors``.
         self.rejected: dict[str, int] = {}
-        # The queues: the loop only appends tuples under the lock; the writer swaps the lists out.
-        self._ticks: list[tuple[Any, ...]] = []  # _ROW_* layout
-        self._telemetry: list[tuple[Any, int, dict[str, float]]] = []  # t_s, wall ns since open, scalars
-        self._loops: list[tuple[Any, int, Any, Any]] = []  # t_s, wall ns since open, latency_ms, overruns
+        # The per-tick queues: deques, whose append and popleft are atomic, so that the loop appends
+        # without taking the lock (a lock costs ~4 us in a loop that sleeps between ticks: cold caches);
+        # the writer pops what it finds. The rare queues below swap under the lock.
+        self._ticks: collections.deque[tuple[Any, ...]] = collections.deque()  # _ROW_* layout
+        #: t_s, wall ns since open, scalars
+        self._telemetry: collections.deque[tuple[Any, int, dict[str, float]]] = collections.deque()
+        #: t_s, wall ns since open, latency_ms, overruns
+        self._loops: collections.deque[tuple[Any, int, Any, Any]] = collections.deque()
         self._events: list[tuple[float, int, str, str]] = []
         self._series: list[tuple[str, float, int, float]] = []  # entity, t_s, wall_ns, value
         self._static: list[tuple[str, Any]] = []
@@ -644,18 +654,17 @@ class RerunLog:
                 loop_row = (t_s, wall, *loop)  # a wrong length or a non-number: rejected by the writer
             except TypeError as exc:
                 self._reject("log_loop", exc)
-        with self._lock:
-            if not self.enabled or len(self._ticks) >= MAX_QUEUED:
-                self.dropped += 1
-                return
-            self._ticks.append(row)
-            if extra:
-                self._telemetry.append((t_s, wall, extra))
-            if loop_row is not None:
-                if len(self._loops) >= MAX_QUEUED:
-                    self.dropped += 1
-                else:
-                    self._loops.append(loop_row)
+        if not self.enabled or len(self._ticks) >= MAX_QUEUED:
+            self._drop()
+            return
+        self._ticks.append(row)
+        if extra:
+            self._telemetry.append((t_s, wall, extra))
+        if loop_row is not None:
+            if len(self._loops) >= MAX_QUEUED:
+                self._drop()
+            else:
+                self._loops.append(loop_row)
 
     def log_health(self, t_s: float, health: Sequence[_Health]) -> None:
         """Fusion health per source at ``t_s`` (a list of :class:`gcs.fusion.SourceHealth`; call it at
@@ -689,12 +698,14 @@ class RerunLog:
         no new pose this tick — is not plotted) and ``loop/overruns`` (count so far). About 1 us (queued
         as it comes; the writer rejects what is not a number, counted in ``rejected["log_loop"]``).
         Never raises."""
-        item = (t_s, time.time_ns() - self._wall0_ns, latency_ms, overruns)
+        if not self.enabled or len(self._loops) >= MAX_QUEUED:
+            self._drop()
+            return
+        self._loops.append((t_s, time.time_ns() - self._wall0_ns, latency_ms, overruns))
+
+    def _drop(self) -> None:
         with self._lock:
-            if not self.enabled or len(self._loops) >= MAX_QUEUED:
-                self.dropped += 1
-                return
-            self._loops.append(item)
+            self.dropped += 1
 
     def log_reference_path(self, points_enu_m: ArrayLike) -> None:
         """The full planned path, (N, 3) ENU m, as a static line strip. Never raises."""
@@ -757,9 +768,9 @@ class RerunLog:
         with self._wake:
             if wait and not self._stop:
                 self._wake.wait(self.batch_s)
-            ticks, self._ticks = self._ticks, []
-            telemetry, self._telemetry = self._telemetry, []
-            loops, self._loops = self._loops, []
+            ticks = _drain(self._ticks)
+            telemetry = _drain(self._telemetry)
+            loops = _drain(self._loops)
             events, self._events = self._events, []
             series, self._series = self._series, []
             static, self._static = self._static, []

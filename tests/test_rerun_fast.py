@@ -145,7 +145,7 @@ def _writer_cpu(module: ModuleType) -> list[float]:
 
 
 def measure(module: ModuleType, path: Path, ticks: list[Tick], *, batch_s: float, per_flush: int | None,
-            paced: bool, wait: Callable[..., None] | None = None) -> dict[str, float]:
+            paced: bool, wait: Callable[..., None] | None = None, combined: bool = False) -> dict[str, float]:
     """Caller and writer cost per tick of one RerunLog of ``module`` fed ``ticks``, us; and the whole
     process's CPU per tick over the feed and close (Rerun's own threads included)."""
     acc = _writer_cpu(module)
@@ -154,7 +154,7 @@ def measure(module: ModuleType, path: Path, ticks: list[Tick], *, batch_s: float
     log.open()
     p0 = time.process_time()
     try:
-        costs = feed(log, ticks, per_flush=per_flush, paced=paced, wait=wait)
+        costs = feed(log, ticks, per_flush=per_flush, paced=paced, wait=wait, combined=combined)
     finally:
         log.close()
     n = len(ticks)
@@ -193,25 +193,34 @@ def _same(got: list[float], want: list[float]) -> bool:
     return g.shape == w.shape and bool(np.all((np.isnan(g) & np.isnan(w)) | np.isclose(g, w, rtol=0, atol=1e-12)))
 
 
-@pytest.mark.parametrize("prefix", ["", "vehicles/drone7"])
-def test_every_tick_reads_back_at_twelve_ticks_per_flush(tmp_path: Path, prefix: str) -> None:
+@pytest.mark.parametrize(("prefix", "pooled"), [("", False), ("vehicles/drone7", False), ("vehicles/drone8", True)])
+def test_every_tick_reads_back_at_twelve_ticks_per_flush(tmp_path: Path, prefix: str, pooled: bool) -> None:
     """20 s at 120 Hz, a flush per 12 ticks (what batch_s 0.1 s gives): every value of every tick is in
     the file at its tick's flight time, the sparse entities only where they have data. The fleet
-    vehicle passes its loop series with log_tick (``loop=``)."""
+    vehicles pass their loop series with log_tick (``loop=``); one is flushed by a shared writer
+    thread (gcs.writer_pool)."""
     from gcs import rerun_log
+    from gcs.writer_pool import WriterPool
     from tests.helpers import wait_for
 
     n = 2400 if not prefix else 600
     ticks = synthetic_ticks(n, missing=lambda k: 500 <= k < 530 or k % 97 == 5, no_latency=lambda k: k % 6 == 1)
     path = tmp_path / "flight.rrd"
+    pool = WriterPool("test-writers", duty=1.0) if pooled else None
     log = rerun_log.RerunLog(path, recording_id="fast", controller="hodfc", sources=["vicon", "vrpn"],
-                             entity_prefix=prefix, batch_s=0.002)
+                             entity_prefix=prefix, batch_s=0.002, pool=pool)
     wall_open = time.time_ns()
-    log.open()
     try:
-        costs = feed(log, ticks, per_flush=12, wait=wait_for, combined=bool(prefix))
+        log.open()
+        try:
+            costs = feed(log, ticks, per_flush=12, wait=wait_for, combined=bool(prefix))
+        finally:
+            log.close()
     finally:
-        log.close()
+        if pool is not None:
+            pool.close()
+    if pool is not None:
+        assert pool.errors == []
     wall_closed = time.time_ns()
     assert log.errors == [] and log.failures == 0 and log.dropped == 0 and log.rejected == {}
     assert log.ticks_logged == n
@@ -350,6 +359,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--unpaced", action="store_true", help="a flush per 120*batch_s ticks, without real time")
     ap.add_argument("--out", default="/tmp", help="where the recordings go")
     ap.add_argument("--baseline", action="store_true", help="the feed alone (no logging): its process CPU")
+    ap.add_argument("--combined", action="store_true", help="log_tick(..., loop=...) instead of log_tick + log_loop")
     args = ap.parse_args(argv)
     from tests.helpers import wait_for
 
@@ -369,11 +379,12 @@ def main(argv: list[str] | None = None) -> None:
     ticks = synthetic_ticks(n)
     runs = [measure(module, Path(args.out) / f"rerun_fast_{i}.rrd", ticks, batch_s=args.batch_s,
                     per_flush=round(RATE_HZ * args.batch_s) if args.unpaced else None, paced=not args.unpaced,
-                    wait=wait_for)
+                    wait=wait_for, combined=args.combined)
             for i in range(args.repeats)]
     best = {k: min(r[k] for r in runs) for k in runs[0]}
     print(f"{module.__file__}: {n} ticks at {RATE_HZ:g} Hz, batch_s {args.batch_s:g}, "
-          f"{'unpaced' if args.unpaced else 'real time'}; best of {args.repeats}, us per tick:")
+          f"{'unpaced' if args.unpaced else 'real time'}{', loop= in log_tick' if args.combined else ''}; "
+          f"best of {args.repeats}, us per tick:")
     for k, v in best.items():
         print(f"  {k:16s} {v:8.1f}   (all: {', '.join(f'{r[k]:.1f}' for r in runs)})")
 

@@ -55,6 +55,8 @@ SWITCH_INTERVAL_S = 0.0005
 CHANNEL_POLL_S = 0.0005
 #: Samples each mocap subscriber's ring channel holds (the oldest goes when it is full).
 CHANNEL_CAPACITY = 64
+#: Mocap mode: how long the vehicles triggered by one mocap frame wait for the rest of it, s.
+GATHER_S = 0.001
 #: Every vehicle's watchdogs (plant alive, lockstep clock) are checked this often, s (wall).
 WATCHDOG_PERIOD_S = 0.05
 
@@ -304,6 +306,9 @@ class FleetLoop:
         #: halves (in passes), and taking the input (the queue, the channels, the samples' fusion).
         self.cpu_s = {"begin": 0.0, "laws": 0.0, "end": 0.0, "input": 0.0}
         self._deferred: dict[int, list[tuple[Any, ...]]] = {}
+        # Mocap mode: vehicles whose new sample wants a tick, gathered since (monotonic s).
+        self._armed: set[int] = set()
+        self._gather_since: float | None = None
         self._closer_q: queue.SimpleQueue[int | None] = queue.SimpleQueue()
         self._closer: threading.Thread | None = None
 
@@ -359,6 +364,8 @@ class FleetLoop:
             elif self.mode == "mocap":
                 timeout = min([timeout] + [self.flights[i]._last_tick_mono + MOCAP_FALLBACK_PERIODS * self.period_s
                                            - mono for i in live])
+                if self._gather_since is not None:
+                    timeout = min(timeout, self._gather_since + GATHER_S - mono)
             ready: dict[int, float] = {}
             triggers: set[int] = set()
             self._take_deferred(ready)
@@ -389,11 +396,7 @@ class FleetLoop:
                 for i in live:
                     ready[i] = mono - mono0
             elif self.mode == "mocap":
-                for i in live:
-                    f = self.flights[i]
-                    since = mono - f._last_tick_mono
-                    if (i in triggers and since >= 0.5 * self.period_s) or since >= MOCAP_FALLBACK_PERIODS * self.period_s:
-                        ready[i] = mono - mono0
+                self._gather(live, triggers, ready, mono, mono - mono0)
             if mono >= next_watchdogs:
                 next_watchdogs = mono + WATCHDOG_PERIOD_S
                 for i in live:
@@ -404,6 +407,31 @@ class FleetLoop:
             for i in list(live):
                 if self._ended(i):
                     live.remove(i)
+
+    def _gather(self, live: list[int], triggers: set[int], ready: dict[int, float], mono: float, now: float) -> None:
+        """Mocap mode: which vehicles tick now. A mocap system publishes every body of a camera frame
+        at once, so the samples of one frame arrive within a millisecond or so; the vehicles
+        triggered by them wait for each other (until every vehicle is in, or :data:`GATHER_S` after
+        the first) and tick in ONE pass: the same flight clock, the same law step for all, one
+        batch. Ticking each as its sample came split a frame over several passes, and vehicles
+        stepping by different dts cost the batch a step matrix per vehicle (13 of 20 vehicles: 0.2
+        -> 0.9 ms). The fallback timer ticks a vehicle without samples, as alone."""
+        half = 0.5 * self.period_s
+        for i in triggers:
+            if mono - self.flights[i]._last_tick_mono >= half:  # as alone: at most one tick per half period
+                self._armed.add(i)
+        self._armed.intersection_update(live)
+        if self._armed and self._gather_since is None:
+            self._gather_since = mono
+        due = self._gather_since is not None and (len(self._armed) == len(live)
+                                                  or mono - self._gather_since >= GATHER_S)
+        fallback = MOCAP_FALLBACK_PERIODS * self.period_s
+        for i in live:
+            if (due and i in self._armed) or mono - self.flights[i]._last_tick_mono >= fallback:
+                ready[i] = now
+        if due:
+            self._armed.clear()
+            self._gather_since = None
 
     def _dispatch(self, i: int, item: tuple[Any, ...], ready: dict[int, float], triggers: set[int]) -> None:
         f = self.flights[i]

@@ -95,6 +95,10 @@ HEALTH_PERIOD_S = 0.1
 #: tick instead of 0.12 ms); on the grid a jittering loop reuses a few hundred cached step lengths.
 #: The law's clock advances by the rounded steps, so the rounding never accumulates.
 LAW_DT_GRID_S = 2.0**-17
+#: Real-time fleets: the laws' clock is the flight clock rounded to this grid, s (2^-14 s, 61 us: at
+#: most 0.37 % of an 8.33 ms step, never accumulating), coarse enough that a jittering loop's step
+#: lengths stay within the batched laws' cache of step matrices.
+FLEET_LAW_DT_GRID_S = 2.0**-14
 #: A kind of mocap rejection (source, reason) is shown at once, then summed at most this often, s
 #: (monotonic): a source sending garbage at 120 Hz must not drown the event log.
 REJECTION_EVENT_PERIOD_S = 1.0
@@ -1118,6 +1122,23 @@ class Flight:
         p = fused.pos_enu_m
         pos = (float(p[0]), float(p[1]), float(p[2]))
         reset = self._prev_output is not Output.CONTROL or self._last_law_t is None
+        fleet_grid = self.shared_loop and self.mode != "lockstep"
+        if fleet_grid:
+            # A real-time fleet: the laws' clock is the flight clock on FLEET_LAW_DT_GRID_S itself, so
+            # every vehicle ticking in the same passes steps by bit-for-bit the same dt and the batch
+            # takes one step length for all (a dt per vehicle costs it a step matrix per vehicle).
+            g = FLEET_LAW_DT_GRID_S
+            now_q = round(now / g) * g
+            if reset:
+                self._last_law_t = now_q - round(self.period_s / g) * g
+            elif not new_pose:
+                return self._last_cmd
+            assert self._last_law_t is not None
+            dt = now_q - self._last_law_t
+            if dt <= 0.0:
+                return self._last_cmd
+            offset = self.disturber.offset(now) if self.disturber.any_active else None
+            return LawStep(ref, pos, float(fused.yaw_rad), dt, reset, offset)
         if reset:
             # A bumpless restart on this tick's reference and pose, one period after the laws' clock.
             self._last_law_t = now - self.period_s

@@ -55,17 +55,17 @@ rewrites flight.rrd with its chunks merged (about 4x smaller; ``rerun rrd optimi
 process, so the recording's passage through memory does not stay in the station's heap; through a
 temporary file, so the streamed file survives if that fails), blueprint and footer included.
 
-Cost (``python tests/test_rerun_fast.py``: a synthetic feed, real time at 120 Hz, 20 s, best of 3, on
-the shared 2-core machine under load). In the caller, log_tick + log_loop: ~3-6 us of CPU with warm
-caches (vehicles logged back to back), ~13 us for a lone vehicle whose loop sleeps between ticks (was
-~26). The writer's CPU is set by Rerun's cost per chunk: one chunk per entity and flush (~26: 16
-channel series, 2 loop, 3 per mocap source, vehicle, reference marker, path), ~20-40 us each in this
-thread plus ~30-40 us in Rerun's own threads, and ~0.4 ms of Python per flush; so it shrinks with
-``batch_s``, not with the rows. Writer CPU per tick: 150 us at batch_s 0.1 (was 305), 65 us at 0.25,
-39 us at 0.5 (was 78), 23 us at 1.0; the whole process, Rerun's threads included, less the feed:
-~285 us at 0.1 (was ~430), ~76 us at 0.5, ~50 us at 1.0. A fleet of many vehicles needs batch_s ~1 s
-(the live view then lags by up to a second). ``write_s`` is the writer's wall time (GIL waits
-included), ``write_cpu_s`` its CPU time.
+Cost (``python tests/test_rerun_fast.py``: a synthetic feed in real time at 120 Hz for 20 s, best of
+3, on the shared 2-core machine; us per tick, before this design -> now). In the caller, log_tick +
+log_loop: ~11 us of CPU for a lone vehicle whose loop sleeps between ticks (its caches cold; was ~26),
+~5 us when vehicles are logged back to back (was ~16). The writer is set by Rerun's cost per chunk,
+one per entity and flush (~26: 16 channel series, 2 loop, 3 per mocap source, vehicle, reference
+marker, path): ~20-40 us each in this thread plus ~30-40 us in Rerun's own threads, and ~0.5 ms of
+Python per flush; so it shrinks with ``batch_s``, hardly with the rows. Writer CPU: 139 us at batch_s
+0.1 (was 322), 40 us at 0.5 (was 78), 23 us at 1.0 (was 53); the whole process, Rerun's threads and
+the caller included, less the feed itself: ~256 us at 0.1 (was ~488), ~74 us at 0.5 (was ~131),
+~53 us at 1.0 (was ~140). A fleet of many vehicles needs batch_s ~1 s (the live view then lags by up
+to a second). ``write_s`` is the writer's wall time (GIL waits included), ``write_cpu_s`` its CPU time.
 """
 
 from __future__ import annotations

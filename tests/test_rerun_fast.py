@@ -121,7 +121,7 @@ def feed(log: Any, ticks: list[Tick], *, per_flush: int | None = 12, paced: bool
                 time.sleep(delay)  # pacing the feed, not sequencing: nothing waits on it
         elif per_flush and (k + 1) % per_flush == 0 and wait is not None:
             done = k + 1
-            wait(lambda done=done: log.ticks_logged >= done or bool(log.rejected), 30.0,
+            wait(lambda done=done: log.ticks_logged >= done or bool(getattr(log, "rejected", None)), 30.0,
                  f"the writer to take {done} ticks", poll_s=0.0005)
     n = max(1, len(ticks))
     return {"caller_wall_us": wall / n * 1e6, "caller_cpu_us": cpu / n * 1e6}

@@ -291,8 +291,10 @@ class FleetLoop:
         self.control = BatchControl(self.flights)
         self._closed_cb = closed
         self._q: queue.SimpleQueue[tuple[int, tuple[Any, ...]]] = queue.SimpleQueue()
-        #: Real-time modes: the mocap subscribers' channels (None in lockstep: callbacks keep the order).
-        self.hub: ChannelHub | None = None if self.mode == "lockstep" else ChannelHub()
+        #: Real-time fleets: the mocap subscribers' channels. None in lockstep (callbacks keep the
+        #: order) and for one vehicle (its callbacks never queue behind other vehicles' samples, and
+        #: the 0.5 ms polling would add to its latency: stand-in p50 0.70 -> 0.99 ms).
+        self.hub: ChannelHub | None = None if self.mode == "lockstep" or len(self.flights) == 1 else ChannelHub()
         for i, f in enumerate(self.flights):
             f._q = _TaggedQueue(self._q, i)  # type: ignore[assignment]
             f.shared_loop = True

@@ -695,7 +695,7 @@ class RerunLog:
 
     def log_loop(self, t_s: float, latency_ms: float, overruns: int) -> None:
         """The loop at ``t_s``: ``loop/latency_ms`` (newest pose's arrival to setpoint sent, ms; NaN —
-        no new pose this tick — is not plotted) and ``loop/overruns`` (count so far). About 1 us (queued
+        no new pose this tick — is not plotted) and ``loop/overruns`` (count so far). About 1-3 us (queued
         as it comes; the writer rejects what is not a number, counted in ``rejected["log_loop"]``).
         Never raises."""
         if not self.enabled or len(self._loops) >= MAX_QUEUED:

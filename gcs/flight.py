@@ -1353,8 +1353,7 @@ class Flight:
         self._recorder.log_tick(row)
         self._check_recording()
         started = time.perf_counter()
-        self._rerun.log_tick(t, fused, ref, u)
-        self._rerun.log_loop(t, latency_ms, self._overruns)
+        self._rerun.log_tick(t, fused, ref, u, loop=(latency_ms, self._overruns))
         if now >= self._next_health_s:
             self._next_health_s = now + HEALTH_PERIOD_S
             self._rerun.log_health(t, self.fusion.health(now))

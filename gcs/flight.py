@@ -125,8 +125,7 @@ class CommandEnu:
 
     def to_ned(self) -> tuple[tuple[float, float, float], float]:
         """``(vel_ned_mps (north, east, down), yaw_rate_ned_radps (clockwise positive))``."""
-        v = frames.enu_to_ned(self.vel_enu_mps)
-        return (float(v[0]), float(v[1]), float(v[2])), frames.yaw_rate_enu_to_ned(self.yaw_rate_radps)
+        return frames.enu_to_ned_floats(*self.vel_enu_mps), frames.yaw_rate_enu_to_ned(self.yaw_rate_radps)
 
     def by_channel(self) -> dict[str, float]:
         return {"x": self.vel_enu_mps[0], "y": self.vel_enu_mps[1], "z": self.vel_enu_mps[2],

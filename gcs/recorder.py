@@ -134,20 +134,25 @@ class _Columns:
     def append(self, row: Mapping[str, Any]) -> list[str]:
         """Append one row; returns problems (values that could not be stored as their column's type)."""
         problems: list[str] = []
-        for name, value in row.items():
-            if name not in self.is_string:
-                self._add_column(name, name in STRING_COLUMNS or isinstance(value, str))
         i = self.n % CHUNK_ROWS
-        for name, col in self.open.items():
-            v = row.get(name)
-            if self.is_string[name]:
+        open_, is_string = self.open, self.is_string
+        # Only the row's own columns are written: a chunk starts as NaN / null in every row, so a
+        # column this row lacks already reads NaN here (a tick costs its own columns, not all).
+        for name, v in row.items():
+            col = open_.get(name)
+            if col is None:
+                self._add_column(name, name in STRING_COLUMNS or isinstance(v, str))
+                col = open_[name]
+            if is_string[name]:
                 col[i] = None if v is None else str(v)
-                continue
-            try:
-                col[i] = math.nan if v is None else float(v)
-            except (TypeError, ValueError):
-                col[i] = math.nan
-                problems.append(f"column {name!r}: {v!r} is not a number")
+            elif type(v) is float:
+                col[i] = v
+            else:
+                try:
+                    col[i] = math.nan if v is None else float(v)
+                except (TypeError, ValueError):
+                    col[i] = math.nan
+                    problems.append(f"column {name!r}: {v!r} is not a number")
         self.n += 1
         if self.n % CHUNK_ROWS == 0:
             for name, col in self.open.items():

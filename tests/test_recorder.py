@@ -421,6 +421,35 @@ def test_rows_are_stored_in_chunks_a_rewrite_never_copies(tmp_path: Path, meta: 
     assert set(table.column("phase").to_pylist()) == {"track"}
 
 
+def test_a_row_without_some_columns_reads_nan_and_null_there_across_chunks() -> None:
+    """Each row writes only its own columns (the chunks start as NaN / null): a column a row lacks
+    reads NaN (numbers) or null (text) in that row, also in chunks opened after the column's first."""
+    from gcs.recorder import CHUNK_ROWS, _Columns
+
+    cols = _Columns()
+    n = CHUNK_ROWS + 50
+    for k in range(n):
+        row: dict[str, Any] = {"t": float(k), "phase": "track"}
+        if k % 3 == 0:
+            row["x"] = k * 0.5
+            row["note"] = f"n{k}"
+        if k == 10:
+            row["x"] = 7  # an int is stored as a number too
+        cols.append(row)
+    _n, snap = cols.snapshot()
+    table = cols.arrow(snap)
+    x = table["x"].to_numpy()
+    note = table["note"].to_pylist()
+    for k in range(n):
+        if k == 10:
+            assert x[k] == 7.0 and note[k] is None
+        elif k % 3 == 0:
+            assert x[k] == k * 0.5 and note[k] == f"n{k}"
+        else:
+            assert math.isnan(x[k]) and note[k] is None
+    assert cols.append({"t": 1.0, "x": "abc"}) == ["column 'x': 'abc' is not a number"]
+
+
 def test_flight_rrd_streams_without_a_footer_and_closes_with_one(tmp_path: Path) -> None:
     """While streaming, flight.rrd has no footer (Rerun's footer manifest keeps metadata of every chunk
     in memory until the sink closes, ~0.3 MiB per flight second); the compacted file written at close has

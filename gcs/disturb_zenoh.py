@@ -120,11 +120,9 @@ class CommandDisturbServer:
     def take(self) -> list[tuple[simproto.Disturbance, Any]]:
         """Every request queued since the last call (the loop's thread)."""
         out = []
-        while True:
-            try:
-                out.append(self._pending.get_nowait())
-            except queue.Empty:
-                return out
+        while not self._pending.empty():  # the loop's thread is the only one taking from it
+            out.append(self._pending.get_nowait())
+        return out
 
     def ack(self, query: Any, dist: simproto.Disturbance, *, sim_time_s: float, step: int) -> None:
         """Reply that ``dist`` took effect at flight-clock time ``sim_time_s`` (tick ``step``)."""

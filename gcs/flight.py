@@ -1174,18 +1174,16 @@ class Flight:
 
     def _disturbances(self, now: float) -> None:
         """What arrived since the last tick (plant events, answers, command requests) and what is due."""
-        from gcs.disturbances import describe
-
-        while True:
-            try:
-                item = self._side_q.get_nowait()
-            except queue.Empty:
-                break
+        # empty() first: an exception per tick for an empty queue cost more than the rest of this.
+        while not self._side_q.empty():  # this thread is the only one taking from it
+            item = self._side_q.get_nowait()
             if item[0] == "plant_event":
                 self._plant_event(now, item[1])
             else:
                 _, dist, ack, error = item
                 if error is not None:
+                    from gcs.disturbances import describe
+
                     self._event(now, "warning", f"scheduled {describe(dist)}: {error}")
         seq = self.seq
         assert seq is not None

@@ -468,7 +468,7 @@ def config_from_dict(data: Mapping[str, Any]) -> FlightConfig:
 #: ``gcs fly --vehicles N``: the clearance between neighbouring vehicles' paths, m.
 DEFAULT_SPACING_M = 1.0
 #: The most vehicles one ground station process flies (one loop for all: gcs.fleet_loop). 50
-#: stand-in vehicles fly at about 50 Hz each on the 2-core benchmark machine (README, Performance);
+#: stand-in vehicles fly at about 60 Hz each on the 2-core benchmark machine (README, Performance);
 #: beyond that, split the fleet across station processes (docs/FLEET.md).
 MAX_FLEET = 64
 _NAME_RE = r"^[A-Za-z0-9_\-]+$"

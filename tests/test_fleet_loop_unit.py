@@ -14,8 +14,8 @@ from gcs.config import build_fleet, load_config
 from gcs.fleet import FleetFlight
 from gcs.fleet_loop import GATHER_S, BatchControl, FleetLoop
 from gcs.flight import FLEET_LAW_DT_GRID_S, ControlCore, LawStep, PendingTick, _RefPose
-from gcs.sequencer import Output
 from gcs.fusion import FusedPose
+from gcs.sequencer import Output
 
 
 def _loop(tmp_path: Path, n: int, **overrides: object) -> FleetLoop:

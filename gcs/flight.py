@@ -1106,7 +1106,8 @@ class Flight:
     def _command_plan(self, now: float, output: Output, ref: _RefPose, fused: FusedPose | None,
                       new_pose: bool) -> CommandEnu | LawStep | None:
         """What this tick commands: nothing (None), a command decided without the laws (zero, the
-        last one riding through), or a :class:`LawStep` for the laws to take. Changes no law state."""
+        last one riding through), or a :class:`LawStep` for the laws to take. Changes no law state
+        (a restart sets the laws' clock; the laws themselves restart when they take the step)."""
         if output is Output.NONE:
             self._last_law_t = None
             return None
@@ -1121,31 +1122,24 @@ class Flight:
         p = fused.pos_enu_m
         pos = (float(p[0]), float(p[1]), float(p[2]))
         reset = self._prev_output is not Output.CONTROL or self._last_law_t is None
-        fleet_grid = self.shared_loop and self.mode != "lockstep"
-        if fleet_grid:
+        if not reset and not new_pose:
+            return self._last_cmd
+        if self.shared_loop and self.mode != "lockstep":
             # A real-time fleet: the laws' clock is the flight clock on FLEET_LAW_DT_GRID_S itself, so
             # every vehicle ticking in the same passes steps by bit-for-bit the same dt and the batch
             # takes one step length for all (a dt per vehicle costs it a step matrix per vehicle).
             g = FLEET_LAW_DT_GRID_S
             now_q = round(now / g) * g
-            if reset:
+            if reset:  # a bumpless restart, one (gridded) period after the laws' clock
                 self._last_law_t = now_q - round(self.period_s / g) * g
-            elif not new_pose:
-                return self._last_cmd
             assert self._last_law_t is not None
             dt = now_q - self._last_law_t
-            if dt <= 0.0:
-                return self._last_cmd
-            offset = self.disturber.offset(now) if self.disturber.any_active else None
-            return LawStep(ref, pos, float(fused.yaw_rad), dt, reset, offset)
-        if reset:
-            # A bumpless restart on this tick's reference and pose, one period after the laws' clock.
-            self._last_law_t = now - self.period_s
-        elif not new_pose:
-            return self._last_cmd
-        assert self._last_law_t is not None
-        # Lockstep steps are exact already; in real time the step goes on the grid.
-        dt = law_step_s(self._last_law_t, now, grid_s=None if self.mode == "lockstep" else LAW_DT_GRID_S)
+        else:
+            if reset:  # a bumpless restart on this tick's reference and pose, one period after the laws' clock
+                self._last_law_t = now - self.period_s
+            assert self._last_law_t is not None
+            # Lockstep steps are exact already; in real time the step goes on the grid.
+            dt = law_step_s(self._last_law_t, now, grid_s=None if self.mode == "lockstep" else LAW_DT_GRID_S)
         if dt <= 0.0:
             return self._last_cmd
         offset = self.disturber.offset(now) if self.disturber.any_active else None

@@ -87,32 +87,23 @@ def claim_vehicle(session: Any, vehicle: str, *, timeout_s: float = OWNER_QUERY_
     station's query); each then refuses, which is safe — two stations never both command the
     vehicle. Raises :class:`VehicleOwned` naming the other token.
     """
-    station = str(session.info.zid())
-    key = owner_key(vehicle, station)
-    token = session.liveliness().declare_token(key)
-    try:
-        replies = session.liveliness().get(owner_pattern(vehicle), timeout=timeout_s)
-        others = sorted({str(r.ok.key_expr) for r in replies if r.ok is not None} - {key})
-    except BaseException:
-        token.undeclare()
-        raise
-    if others:
-        token.undeclare()
-        raise VehicleOwned(
-            f"vehicle {vehicle!r} is already flown by another ground station (its Zenoh liveliness token "
-            f"{others[0]} is alive): refused before arming; two stations must never command one vehicle")
-    return OwnerClaim(token, key)
+    claim = claim_vehicles(session, [vehicle], timeout_s=timeout_s)[vehicle]
+    if isinstance(claim, VehicleOwned):
+        raise claim
+    return claim
 
 
 def claim_vehicles(session: Any, vehicles: Sequence[str], *,
                    timeout_s: float = OWNER_QUERY_TIMEOUT_S) -> dict[str, OwnerClaim | VehicleOwned]:
     """:func:`claim_vehicle` for many vehicles at once (one query for all of them, so a fleet of 50
     does not wait 50 query round trips): each vehicle's claim, or the refusal naming the other
-    station's token. Tokens of refused vehicles are released."""
+    station's token. Tokens of refused vehicles are released. As there, every token is declared
+    before the query."""
     station = str(session.info.zid())
     tokens = {v: session.liveliness().declare_token(owner_key(v, station)) for v in vehicles}
     try:
-        replies = session.liveliness().get("gcs/*/owner/*", timeout=timeout_s)
+        pattern = owner_pattern(vehicles[0]) if len(vehicles) == 1 else "gcs/*/owner/*"
+        replies = session.liveliness().get(pattern, timeout=timeout_s)
         alive = {str(r.ok.key_expr) for r in replies if r.ok is not None}
     except BaseException:
         for token in tokens.values():

@@ -36,7 +36,8 @@ MAX_INPUT = 1e6
 Commit = Callable[[], None]
 
 
-def _checked(what: str, value: float) -> float:
+def checked_input(what: str, value: float) -> float:
+    """A runtime input as float: finite (NonFiniteInput) and within +-MAX_INPUT (ControllerInputError)."""
     v = P.finite_input(what, value)
     if abs(v) > MAX_INPUT:
         raise ControllerInputError(f"{what} = {value}: must be within +-{MAX_INPUT:g}")
@@ -94,8 +95,8 @@ class ChannelLaw(abc.ABC):
 
         The first tick after construction starts the law as ``reset(y_ref, y)`` would.
         """
-        r = _checked(f"{self.name}.update y_ref", y_ref)
-        m = _checked(f"{self.name}.update y", y)
+        r = checked_input(f"{self.name}.update y_ref", y_ref)
+        m = checked_input(f"{self.name}.update y", y)
         dt = P.time_step(dt_s)
         if not self._ready:
             self.reset(r, m)
@@ -113,7 +114,7 @@ class ChannelLaw(abc.ABC):
 
     def applied(self, u_applied: float) -> None:
         """Report the command actually sent after the caller's limits (m/s or rad/s)."""
-        self._u_applied = _checked(f"{self.name}.applied u", u_applied)
+        self._u_applied = checked_input(f"{self.name}.applied u", u_applied)
 
     def reset(self, y_ref0: float, y0: float, *, u0: float = 0.0) -> None:
         """Bumpless restart on reference ``y_ref0`` and measurement ``y0``.
@@ -122,9 +123,9 @@ class ChannelLaw(abc.ABC):
         filter, PID integrator, ADRC disturbance estimate) restarts so that a zero error
         gives the command ``u0`` (default 0: hover under a velocity-command autopilot).
         """
-        r = _checked(f"{self.name}.reset y_ref0", y_ref0)
-        m = _checked(f"{self.name}.reset y0", y0)
-        u = self._clip(_checked(f"{self.name}.reset u0", u0))
+        r = checked_input(f"{self.name}.reset y_ref0", y_ref0)
+        m = checked_input(f"{self.name}.reset y0", y0)
+        u = self._clip(checked_input(f"{self.name}.reset u0", u0))
         self._reset(self._ref_unwrap.reset(r), self._meas_unwrap.reset(m), u)
         self._u_applied = u
         self._ready = True

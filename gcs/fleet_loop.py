@@ -33,7 +33,6 @@ hold them within 1e-12), so a vehicle flies the same flight in a fleet as alone.
 from __future__ import annotations
 
 import gc
-import math
 import queue
 import select
 import sys
@@ -254,30 +253,28 @@ class BatchControl:
 
 
 def _raise_input_error(step: LawStep | None) -> None:
-    """Raise the error the scalar laws give for this step's input (the batch only says which vehicle)."""
-    from controllers.errors import ControllerInputError, InvalidTimeStep, NonFiniteInput
-    from controllers.law import MAX_INPUT
+    """Raise the error the scalar laws give for this step's input, by their own checks (the batch
+    only says which vehicle): each channel's reference and measurement, then the step length."""
+    from controllers.errors import ControllerInputError
+    from controllers.law import checked_input
+    from controllers.params import time_step
 
     assert step is not None
-    values = {"x_ref": step.ref.pos_enu_m[0], "y_ref": step.ref.pos_enu_m[1], "z_ref": step.ref.pos_enu_m[2],
-              "yaw_ref": step.ref.yaw_rad, "x": step.pos_enu_m[0], "y": step.pos_enu_m[1], "z": step.pos_enu_m[2],
-              "yaw": step.yaw_rad}
-    for what, v in values.items():
-        if not math.isfinite(v):
-            raise NonFiniteInput(f"{what} = {v}: must be finite")
-        if abs(v) > MAX_INPUT:
-            raise ControllerInputError(f"{what} = {v}: must be within +-{MAX_INPUT:g}")
-    raise InvalidTimeStep(f"dt_s = {step.dt_s}: must be finite and > 0 s")
+    (rx, ry, rz), (mx, my, mz) = step.ref.pos_enu_m, step.pos_enu_m
+    for what, v in (("x_ref", rx), ("y_ref", ry), ("z_ref", rz), ("yaw_ref", step.ref.yaw_rad),
+                    ("x", mx), ("y", my), ("z", mz), ("yaw", step.yaw_rad)):
+        checked_input(what, v)
+    time_step(step.dt_s)
+    raise ControllerInputError(f"the batched laws refused the input (dt_s = {step.dt_s})")  # they agree; kept safe
 
 
 class FleetLoop:
     """Fly ``flights`` (each opened: :meth:`Flight.open_link` and :meth:`Flight.open_rest`) from this
     thread until every one has ended. See the module docstring.
 
-    ``closed(i)`` is called (from a background thread) once flight ``i``'s recording is closed.
     """
 
-    def __init__(self, flights: Sequence[Flight], *, closed: Callable[[int], None] | None = None) -> None:
+    def __init__(self, flights: Sequence[Flight]) -> None:
         if not flights:
             raise FlightAborted("a fleet loop needs at least one vehicle")
         modes = {f.mode for f in flights}
@@ -289,7 +286,6 @@ class FleetLoop:
         self.mode = flights[0].mode
         self.period_s = flights[0].period_s
         self.control = BatchControl(self.flights)
-        self._closed_cb = closed
         self._q: queue.SimpleQueue[tuple[int, tuple[Any, ...]]] = queue.SimpleQueue()
         #: Real-time fleets: the mocap subscribers' channels. None in lockstep (callbacks keep the
         #: order) and for one vehicle (its callbacks never queue behind other vehicles' samples, and
@@ -552,8 +548,6 @@ class FleetLoop:
                 self.flights[i].close()
             except Exception as exc:  # one vehicle's files must not stop the others' closing
                 self.failures.setdefault(i, f"closing failed: {type(exc).__name__}: {exc}")
-            if self._closed_cb is not None:
-                self._closed_cb(i)
 
     def _guard(self, i: int, fn: Callable[..., Any], *args: Any) -> Any:
         """``fn(*args)`` for flight ``i``; a bug in it lands that vehicle and ends it (None returned)."""

@@ -138,3 +138,21 @@ def test_the_batch_gives_each_vehicle_what_its_own_scalar_laws_give(tmp_path: Pa
             assert got == pytest.approx(want, abs=1e-9), (k, i)
             limited += abs(math.hypot(got[0], got[1]) - flights[i].cfg.limits.max_xy_speed_mps) < 1e-9
     assert control.calls == 200 and limited > 0  # the limits were exercised too
+
+
+def test_a_vehicle_whose_input_the_laws_refuse_gets_zero_and_the_others_their_commands(tmp_path: Path) -> None:
+    cfgs = build_fleet(load_config(None, {"trajectory.duration_s": 5.0}), 2)
+    flights = FleetFlight(cfgs, record_dir=tmp_path / "r").flights
+    control = BatchControl(flights)
+    ref = _RefPose((0.0, 0.0, 1.0), 0.0)
+    work = []
+    for i, pos in enumerate(((0.1, 0.0, 1.0), (math.nan, 0.0, 1.0))):
+        f = flights[i]
+        f._last_tick_now, f._last_law_t = 1.0, 1.0 - 1 / 120
+        work.append((i, PendingTick(0.0, 0.0, None, ref, 0.0, 1 / 120, None, LawStep(ref, pos, 0.0, 1 / 120, True, None))))
+    control.step(work)
+    good, bad = work[0][1].cmd, work[1][1].cmd
+    assert good is not None and good.vel_enu_mps[0] < 0.0  # back towards x = 0
+    assert bad is not None and bad.vel_enu_mps == (0.0, 0.0, 0.0) and bad.yaw_rate_radps == 0.0
+    assert flights[1].counters["law_errors"] == 1 and flights[1]._last_law_t is None
+    assert "law_errors" not in flights[0].counters

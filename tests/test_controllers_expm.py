@@ -1,7 +1,9 @@
-"""The numpy-only matrix exponential and the first-order-hold discretisation, against scipy."""
+"""The numpy-only matrix exponential and the first-order-hold discretisation, against an 80-digit
+mpmath oracle and scipy."""
 
 from __future__ import annotations
 
+import mpmath
 import numpy as np
 import pytest
 import scipy.linalg
@@ -13,13 +15,22 @@ from controllers.hod import hod_gains
 
 
 @pytest.mark.parametrize("scale", [0.0, 1e-6, 0.1, 1.0, 5.0, 30.0, 300.0])
-def test_expm_matches_scipy(scale: float) -> None:
+def test_expm_matches_the_exact_exponential(scale: float) -> None:
+    """Within 1e-12 (relative to the largest entry) of exp(a) computed with 80 significant digits.
+
+    The oracle is mpmath rather than scipy: at scale 300 the entries reach 1e227 and two double
+    precision implementations each within 1e-12 of the truth differ from each other by more."""
     rng = np.random.default_rng(int(scale * 1000) + 1)
+    mpmath.mp.dps = 80
     for n in (1, 2, 5, 9):
         a = scale * rng.standard_normal((n, n))
-        ref = scipy.linalg.expm(a)
+        exact = np.array(mpmath.expm(mpmath.matrix(a.tolist())).tolist(), dtype=np.float64)
         got = expm(a)
-        assert np.abs(got - ref).max() <= 1e-12 * max(1.0, np.abs(ref).max()), (n, scale)
+        assert np.abs(got - exact).max() <= 1e-12 * max(1.0, np.abs(exact).max()), (n, scale)
+        # and scipy agrees on the well-conditioned ones
+        if scale <= 30.0:
+            ref = scipy.linalg.expm(a)
+            assert np.abs(got - ref).max() <= 1e-12 * max(1.0, np.abs(ref).max()), (n, scale)
 
 
 def test_expm_of_known_matrices() -> None:

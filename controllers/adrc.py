@@ -18,8 +18,10 @@ control with controller bandwidth ω_c (the closed loop is dy/dt ≈ ω_c (y_ref
 
     u = (ω_c e + kff dy_ref/dt - z2) / b0,   e = y_ref - z1 (wrapped on yaw).
 
-dy_ref/dt comes from a HOD on the reference (``a_ref``), the same differentiator HODFC uses,
-so the two laws see the same reference information. The observer is discretised exactly
+dy_ref/dt is the caller's ``ref_rate`` (the trajectory's analytic derivative) when given, else
+a HOD on the reference (``a_ref``), the same differentiator HODFC uses, so the laws see the same
+reference information. ``kff`` (0..1, default 1) weighs it: 0 turns the feed-forward off, for
+comparisons with the paper's laws without one. The observer is discretised exactly
 (matrix exponential) with u held over the tick and y linear between samples; the held u is
 the *applied* command, so under saturation the observer keeps modelling the true plant
 input and z2 does not wind up.
@@ -117,12 +119,15 @@ class ADRC(ChannelLaw):
         self._hod_ref.reset(y_ref0)
         self._last = (self._error(y_ref0, y0), 0.0)
 
-    def _step(self, y_ref: float, y: float, dt_s: float) -> tuple[float, Commit]:
+    def _restart_reference(self, y_ref0: float, ref_rate: float, ref_acc: float) -> None:
+        self._hod_ref.reset(y_ref0, rate=ref_rate, acc=ref_acc)
+
+    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None) -> tuple[float, Commit]:
         ad, bd0, bd1 = self._eso.matrices(dt_s)
         u_held = self._u_applied
         z = ad @ self._z + bd0 @ np.array([u_held, self._prev_meas]) + bd1 @ np.array([u_held, y])
         ref = self._hod_ref.propose(y_ref, dt_s)
-        rate = ref.values[1]
+        rate = ref.values[1] if ref_rate is None else ref_rate
         e = self._error(y_ref, float(z[0]))
         u = (self._omega_c * e + self._kff * rate - float(z[1])) / self._b0
 

@@ -18,6 +18,9 @@ and unwrapping, the same first-tick start, output clip and anti-windup feedback:
 Arrays are ``(N, C)`` with the columns in ``batch.channels`` order (default "z", "yaw",
 "x", "y"): positions in m (yaw in rad) in, speed commands in m/s (rad/s) out, as the scalar
 laws. ``dt_s`` (s) is one step length for all vehicles or one per vehicle (shape ``(N,)``).
+``ref_rate`` (``(N, C)``, m/s and rad/s, optional) is the references' rate for the feed-forward
+(``kff``), as the scalar laws' ``ref_rate``; :meth:`BatchLaw.restart_reference` is the scalar
+``restart_reference`` for the vehicles of a mask.
 ``mask`` (``(N,)`` bools) steps only some vehicles: the others keep their state and get
 their last applied command back (a vehicle without a new pose this tick). Refused inputs
 (NaN/inf, a magnitude above ``MAX_INPUT``, dt <= 0) of a stepped vehicle raise the scalar
@@ -141,7 +144,7 @@ class _HodBank:
         self._started = False  # every loop past the start-up: the restraints are exactly 1
         self.x = np.zeros((self.m, k, self.n))
         self.z_prev = np.zeros((self.m, k))
-        self.t_s = np.zeros(col)
+        self.t_s = np.zeros((self.m, k))  # per HOD: a reference HOD restarts on its own
         self._cache = _LruCache()
 
     def _group_matrix(self, g: int, dt_s: float) -> F64:
@@ -163,9 +166,21 @@ class _HodBank:
         self.t_s[rows] = 0.0
         self._started = False
 
+    def restart(self, rows: Mask, col: int, z0: F64, rate: F64, acc: F64) -> None:
+        """HOD ``col`` of the loops in ``rows`` restarts on ``z0`` with derivatives ``rate``, ``acc``
+        (each (M,)): x = [z0, rate, acc, 0, ...] in scaled coordinates, t = 0 (``HOD.reset``)."""
+        a = self.a[:, 0]
+        self.x[rows, col] = 0.0
+        self.x[rows, col, 0] = z0[rows]
+        self.x[rows, col, 1] = (rate / a)[rows]
+        self.x[rows, col, 2] = (acc / self.a2[:, 0])[rows]
+        self.z_prev[rows, col] = z0[rows]
+        self.t_s[rows, col] = 0.0
+        self._started = False
+
     def propose(self, z: F64, dt: float | F64) -> tuple[F64, F64, F64, F64, F64]:
         """The step every HOD would take from sample ``z`` (M, k) after ``dt`` (s, scalar or (M, 1)):
-        (x, t, z_hat, zdot_hat, zddot_hat), the estimates (M, k)."""
+        (x, t, z_hat, zdot_hat, zddot_hat), t and the estimates (M, k)."""
         n = self.n
         v = np.concatenate((self.x, self.z_prev[:, :, None], z[:, :, None]), axis=2)
         if isinstance(dt, float):
@@ -282,16 +297,20 @@ class BatchLaw(abc.ABC):
             good &= np.isfinite(dt) & (dt > 0.0)
         return good
 
-    def update(self, y_ref: ArrayLike, y: ArrayLike, dt_s: ArrayLike, *, mask: ArrayLike | None = None) -> F64:
+    def update(self, y_ref: ArrayLike, y: ArrayLike, dt_s: ArrayLike, *, ref_rate: ArrayLike | None = None,
+               mask: ArrayLike | None = None) -> F64:
         """One tick of the vehicles in ``mask`` (default: all): the (N, C) commands.
 
-        Vehicles not in ``mask`` are untouched and get their last applied commands back. A
-        loop's first tick after construction starts it as ``reset(y_ref, y)`` would.
+        ``ref_rate``: the references' (N, C) rates for the feed-forward (None: estimated, as the
+        scalar laws do). Vehicles not in ``mask`` are untouched and get their last applied
+        commands back. A loop's first tick after construction starts it as ``reset(y_ref, y)`` would.
         """
         r, m = self._in(y_ref, "y_ref"), self._in(y, "y")
+        rate = None if ref_rate is None else self._in(ref_rate, "ref_rate")
         loops = self._loops(mask)
         dt = self._dt(dt_s, loops)
-        self._check(loops, (("update y_ref", r), ("update y", m)))
+        self._check(loops, (("update y_ref", r), ("update y", m)) + ((("update ref_rate", rate),)
+                                                                       if rate is not None else ()))
         if loops is not None:
             # Loops not stepped compute on harmless stand-ins; their results are dropped.
             r = np.where(loops, r, self._ref_last)
@@ -306,7 +325,7 @@ class BatchLaw(abc.ABC):
             last_r, last_m = self._ref_last[sl], self._meas_last[sl]
             r[sl] = last_r + wrap_pi(r[sl] - last_r)
             m[sl] = last_m + wrap_pi(m[sl] - last_m)
-        u_raw, commit = self._step(r, m, dt, loops)
+        u_raw, commit = self._step(r, m, dt, loops, rate)
         u = self._clip(u_raw) if self._limited else u_raw
         if not _all_within(u if loops is None else u[loops], math.inf):
             bad = ~np.isfinite(u) if loops is None else loops & ~np.isfinite(u)
@@ -332,16 +351,40 @@ class BatchLaw(abc.ABC):
         else:
             self._u_applied[loops] = u[loops]
 
-    def reset(self, y_ref0: ArrayLike, y0: ArrayLike, *, u0: ArrayLike = 0.0,
-              mask: ArrayLike | None = None) -> None:
+    def reset(self, y_ref0: ArrayLike, y0: ArrayLike, *, u0: ArrayLike = 0.0, ref_rate: ArrayLike = 0.0,
+              ref_acc: ArrayLike = 0.0, mask: ArrayLike | None = None) -> None:
         """Bumpless restart of the vehicles in ``mask`` (default: all) on (N, C) references and
-        measurements; a zero error then gives the command ``u0`` (clipped to the law's limits)."""
+        measurements; a zero error then gives the command ``u0`` (clipped to the law's limits).
+        ``ref_rate``/``ref_acc``: the references' derivatives the reference HODs restart on
+        (the scalar laws' ``reset``)."""
         r, m, u = self._in(y_ref0, "y_ref0"), self._in(y0, "y0"), self._in(u0, "u0")
+        rate, acc = self._in(ref_rate, "ref_rate"), self._in(ref_acc, "ref_acc")
         loops = self._loops(mask)
-        self._check(loops, (("reset y_ref0", r), ("reset y0", m), ("reset u0", u)))
+        self._check(loops, (("reset y_ref0", r), ("reset y0", m), ("reset u0", u), ("reset ref_rate", rate),
+                            ("reset ref_acc", acc)))
         rows = np.ones(self._m, dtype=bool) if loops is None else loops
         self._reset_loops(rows, r, m, self._clip(u))
+        moving = rows & ((rate != 0.0) | (acc != 0.0))
+        if moving.any():
+            self._restart_ref_state(moving, r, rate, acc)
         self._all_ready = bool(self._ready.all())
+
+    def restart_reference(self, y_ref0: ArrayLike, *, ref_rate: ArrayLike = 0.0, ref_acc: ArrayLike = 0.0,
+                          mask: ArrayLike | None = None) -> None:
+        """A new reference segment for the vehicles in ``mask`` (default: all), as the scalar laws'
+        ``restart_reference``: (N, C) references and their rates and accelerations. Loops that have
+        not ticked yet are left alone (their first tick starts them)."""
+        r = self._in(y_ref0, "y_ref0")
+        rate, acc = self._in(ref_rate, "ref_rate"), self._in(ref_acc, "ref_acc")
+        loops = self._loops(mask)
+        self._check(loops, (("restart_reference y_ref0", r), ("restart_reference ref_rate", rate),
+                            ("restart_reference ref_acc", acc)))
+        rows = self._ready.copy() if loops is None else loops & self._ready
+        for sl in self._wrap_runs:  # yaw: placed within pi of the last reference, as update does
+            last = self._ref_last[sl]
+            r[sl] = last + wrap_pi(r[sl] - last)
+        self._restart_ref_state(rows, r, rate, acc)
+        self._ref_last[rows] = r[rows]
 
     # --- what a batch law implements -----------------------------------------------------
 
@@ -358,10 +401,16 @@ class BatchLaw(abc.ABC):
     def _reset_state(self, rows: Mask, r: F64, m: F64, u0: F64) -> None: ...
 
     @abc.abstractmethod
-    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None) -> tuple[F64, Commit]:
+    def _restart_ref_state(self, rows: Mask, r: F64, rate: F64, acc: F64) -> None:
+        """The reference side of ``rows`` restarts on ``r`` (unwrapped on yaw), ``rate``, ``acc``."""
+
+    @abc.abstractmethod
+    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None,
+              rate: F64 | None) -> tuple[F64, Commit]:
         """Unclipped commands (M,) of every loop (``r``, ``m`` unwrapped on yaw; ``dt`` s, a float
-        or (M,)) and ``commit(rows)`` that stores the new state of ``rows`` (None: all).
-        Changes no state itself; ``loops`` (None: all) are the loops stepped, for error checks."""
+        or (M,); ``rate`` the caller's reference rates or None) and ``commit(rows)`` that stores
+        the new state of ``rows`` (None: all). Changes no state itself; ``loops`` (None: all) are
+        the loops stepped, for error checks."""
 
     # --- shared helpers -----------------------------------------------------------------
 
@@ -486,9 +535,12 @@ class BatchHODFC(BatchLaw):
         self._k1 = np.array([law.k[1] for law in hodfc])
         self._k3 = np.array([law.k[2] for law in hodfc])
         self._neg_lam = -np.array([law.lam for law in hodfc])
+        self._kff = np.array([law.kff for law in hodfc])
+        self._any_ff = bool(self._kff.any())
         # HOD column 0 differentiates the reference, column 1 the measurement (same parameters).
         self._hods = _HodBank([law.hods[0] for law in hodfc], k=2)
         self._u_hat = np.zeros(self._m)
+        self._ff = np.zeros(self._m)  # kff · ṙ of the last tick per loop
         self._decay = _LruCache()
 
     @property
@@ -501,9 +553,15 @@ class BatchHODFC(BatchLaw):
         z[:, 0], z[:, 1] = r, m
         self._hods.reset(rows, z)
         self._u_hat[rows] = u0[rows]
+        self._ff[rows] = 0.0
 
-    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None) -> tuple[F64, Commit]:
-        # The filter first absorbs the command held over the interval that just ended.
+    def _restart_ref_state(self, rows: Mask, r: F64, rate: F64, acc: F64) -> None:
+        self._hods.restart(rows, 0, r, rate, acc)
+
+    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None,
+              rate: F64 | None) -> tuple[F64, Commit]:
+        # The filter first absorbs the command held over the interval that just ended, less its
+        # feed-forward share.
         if isinstance(dt, float):
             factors = self._decay.get(_key(dt))
             if factors is None:
@@ -514,7 +572,7 @@ class BatchHODFC(BatchLaw):
         else:
             decay = np.exp(self._neg_lam * dt)
             rest = 1.0 - decay
-        u_hat = decay * self._u_hat + rest * self._u_applied
+        u_hat = decay * self._u_hat + rest * (self._u_applied - self._ff if self._any_ff else self._u_applied)
         z = np.empty((self._m, 2))
         z[:, 0], z[:, 1] = r, m
         x, t, est0, est1, est2 = self._hods.propose(z, dt if isinstance(dt, float) else dt[:, None])
@@ -527,13 +585,17 @@ class BatchHODFC(BatchLaw):
         e1 = est1[:, 0] - est1[:, 1]
         e2 = est2[:, 0] - est2[:, 1]
         u = self._k2 * e0 + self._k1 * e1 + self._k3 * e2 + u_hat
+        ff = self._ff
+        if self._any_ff:
+            ff = self._kff * (est1[:, 0] if rate is None else rate)
+            u = u + ff
 
         def commit(rows: Mask | None) -> None:
             self._hods.accept(rows, x, z, t)
-            if rows is None:
-                self._u_hat[...] = u_hat
-            else:
-                self._u_hat[rows] = u_hat[rows]
+            sel: Any = Ellipsis if rows is None else rows
+            self._u_hat[sel] = u_hat[sel]
+            if self._any_ff:
+                self._ff[sel] = ff[sel]
 
         return u, commit
 
@@ -553,6 +615,9 @@ class BatchPID(BatchLaw):
         self._tt = np.array([law.tt_s for law in pid])
         self._tf = np.array([float(law.params["tf_s"]) for law in pid])
         self._dw = np.array([float(law.params["d_weight"]) for law in pid])
+        self._kff = np.array([float(law.params["kff"]) for law in pid])
+        self._any_ff = bool(self._kff.any())
+        self._ref_deriv = np.zeros(self._m)
         self._integral = np.zeros(self._m)
         self._deriv = np.zeros(self._m)
         self._prev_ref = np.zeros(self._m)
@@ -566,8 +631,14 @@ class BatchPID(BatchLaw):
         self._prev_ref[rows] = r[rows]
         self._prev_meas[rows] = m[rows]
         self._prev_v[rows] = u0[rows]
+        self._ref_deriv[rows] = 0.0
 
-    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None) -> tuple[F64, Commit]:
+    def _restart_ref_state(self, rows: Mask, r: F64, rate: F64, acc: F64) -> None:
+        self._prev_ref[rows] = r[rows]
+        self._ref_deriv[rows] = rate[rows]
+
+    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None,
+              rate: F64 | None) -> tuple[F64, Commit]:
         factors = self._factors.get(_key(dt)) if isinstance(dt, float) else None
         if factors is None:
             # The back-calculation bleed 1 - e^{-dt/tt} and the derivative filter's e^{-dt/tf}.
@@ -585,9 +656,15 @@ class BatchPID(BatchLaw):
         slope = (self._dw * (r - self._prev_ref) - (m - self._prev_meas)) / dt
         deriv = keep * self._deriv + (1.0 - keep) * slope
         v = self._kp * e + integral + self._kd * deriv
+        ref_deriv = self._ref_deriv
+        if self._any_ff:
+            ref_deriv = keep * ref_deriv + (1.0 - keep) * (r - self._prev_ref) / dt
+            v = v + self._kff * (ref_deriv if rate is None else rate)
 
         def commit(rows: Mask | None) -> None:
             sel: Any = Ellipsis if rows is None else rows
+            if self._any_ff:
+                self._ref_deriv[sel] = ref_deriv[sel]
             self._integral[sel] = integral[sel]
             self._deriv[sel] = deriv[sel]
             self._prev_ref[sel] = r[sel]
@@ -636,7 +713,11 @@ class BatchADRC(BatchLaw):
         self._prev_meas[rows] = m[rows]
         self._hods.reset(rows, r[:, None])
 
-    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None) -> tuple[F64, Commit]:
+    def _restart_ref_state(self, rows: Mask, r: F64, rate: F64, acc: F64) -> None:
+        self._hods.restart(rows, 0, r, rate, acc)
+
+    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None,
+              rate: F64 | None) -> tuple[F64, Commit]:
         v = np.empty((self._m, 6))
         v[:, :2] = self._z
         v[:, 2] = self._u_applied
@@ -669,7 +750,7 @@ class BatchADRC(BatchLaw):
             if bad.any():
                     raise NonFiniteInput(f"adrc batch {self._where(bad)}: too large, the estimates overflow")
         e = self._error(r, z[:, 0])
-        u = (self._wc * e + self._kff * rate_k[:, 0] - z[:, 1]) / self._b0
+        u = (self._wc * e + self._kff * (rate_k[:, 0] if rate is None else rate) - z[:, 1]) / self._b0
 
         def commit(rows: Mask | None) -> None:
             self._hods.accept(rows, x, r[:, None], t)

@@ -180,10 +180,24 @@ class HOD:
         (``controllers.batch``) and must take exactly the steps this HOD takes."""
         return self._disc.matrices(P.time_step(dt_s))
 
-    def reset(self, z0: float) -> None:
-        """Restart at rest on ``z0``: x = [z0, 0, ..., 0], t = 0."""
+    def reset(self, z0: float, *, rate: float = 0.0, acc: float = 0.0) -> None:
+        """Restart on ``z0`` with the signal's first two derivatives ``rate`` and ``acc`` (input
+        units per s and per s^2; default 0: at rest): x = [z0, rate, acc, 0, ..., 0], t = 0.
+
+        x_i = z^(i-1) is the state eq. (6) holds while it tracks a polynomial of degree < n0
+        exactly (then every l_i (z - x_1) term is zero), so a HOD restarted on a signal's known
+        derivatives starts where it would be had it been running all along, and its estimates
+        have no start-up transient to restrain. The restraint sigma_i (eq. 15) counts from here
+        all the same, as at the start of the paper's experiments.
+        """
         z = P.finite_input("hod.reset z0", z0)
-        self._x = self._at_rest(z)
+        zdot = P.finite_input("hod.reset rate", rate)
+        zddot = P.finite_input("hod.reset acc", acc)
+        x = self._at_rest(z)
+        # Scaled coordinates x~_i = x_i / a^(i-1) (see the module docstring).
+        x[1] = zdot / self._a
+        x[2] = zddot / self._a2
+        self._x = x
         self._z_prev = z
         self._t_s = 0.0
         self._ready = True

@@ -1,21 +1,42 @@
-"""High-order differential feedback control (HODFC), the paper's eqs. (16)-(25).
+"""High-order differential feedback control (HODFC), the paper's eqs. (16)-(25), with an optional
+reference feed-forward (a two-degree-of-freedom HODFC).
 
-    u = K̄ · ê + û,    K̄ = [k2, k1, k3],    ê = [e1, e2, e3],             (eq. 25)
-    û = λ / (s + λ) · u_applied                                            (eq. 21)
+    u = K̄ · ê + û + kff · ṙ,    K̄ = [k2, k1, k3],    ê = [e1, e2, e3],       (eq. 25, + kff ṙ)
+    û = λ / (s + λ) · (u_applied - kff · ṙ)                                   (eq. 21)
 
 ê holds the HOD estimates of reference minus measured position and its first two
-derivatives (one HOD on each signal). The closed loop behaves like s^2 + k1 s + k2 (eq. 17),
-so k1 > 0 and k2 > 0 (Hurwitz) are required; k3 weighs the second-derivative error (the paper
-sets it to 0 on yaw and height, whose second derivatives are mostly noise).
+derivatives (one HOD on each signal). k1 > 0 and k2 > 0 are required; k3 weighs the
+second-derivative error (the paper sets it to 0 on yaw and height, whose second derivatives
+are mostly noise).
 
 Why no model is needed: u - û = K̄ê, and λ/(s+λ) makes û the recent past of u, so û
 absorbs whatever command the plant needed to hold its current state (the unknown
 f(·) of eq. 3 and any disturbance), and K̄ê only has to steer the error. Equivalently
-u = (s+λ)/s · K̄ê: an integrating law whose integral acts on what the plant really got.
+u = (1 + λ/s) K̄ê: a PID on the error, Kp = k2 + λ k1, Ki = λ k2, Kd = k1 + λ k3, plus k3 ë,
+whose integral acts on what the plant really got.
+
+The closed loop. The paper's eq. (17) gives the error dynamics s^2 + k1 s + k2 of its model
+eq. (3), where the command is an acceleration. Behind a semi-autopilot (Section 3.1) the
+command is a *speed*: on ẏ = u the error obeys
+
+    k3 s^3 + (1 + k1 + λ k3) s^2 + (k2 + λ k1) s + λ k2 = 0,
+
+which for λ -> ∞ (eq. 24's limit) becomes k3 s^2 + k1 s + k2. Table 1's x gains put the
+poles of that limit at -1.2358 and -0.1615 rad/s, the paper's own λ1, λ2 (the 0.05 "scale" is
+k3, the leading coefficient), and with λ = 25 the cubic's slow poles are -0.19 and -0.57 rad/s:
+a vehicle that lags a moving reference by seconds. The reference enters only through ê, so
+every metre per second the reference moves is an error before it is a command.
+
+The feed-forward. ``kff`` (0..1, default 0: the paper's law exactly) adds kff·ṙ, the
+reference's rate (the trajectory's analytic derivative when the caller passes ``ref_rate``,
+else the reference HOD's estimate), so the command leads the error instead of following it;
+on ẏ = u with kff = 1 the error no longer sees the reference at all. The control filter is fed
+the feedback share only (u_applied - kff·ṙ), so û does not integrate the feed-forward and the
+law without feed-forward is unchanged.
 
 The filter is discretised exactly for a command held constant between ticks,
-û_{k+1} = e^{-λ dt} û_k + (1 - e^{-λ dt}) u_applied_k, and is fed the command actually
-applied after the caller's limits: under saturation û stays at the saturated value
+û_{k+1} = e^{-λ dt} û_k + (1 - e^{-λ dt}) (u_applied_k - kff ṙ_k), and is fed the command
+actually applied after the caller's limits: under saturation û stays at the saturated value
 instead of winding up (the filter's natural anti-windup).
 """
 
@@ -36,9 +57,9 @@ def _check_gains(k: object) -> tuple[float, float, float]:
     k2, k1, k3 = P.vector(_LAW, "k", k, 3)
     gains = [k2, k1, k3]
     if not k1 > 0.0:
-        raise P.fail(_LAW, "k", gains, "k1 (the second entry) must be > 0 so that s^2 + k1 s + k2 is Hurwitz")
+        raise P.fail(_LAW, "k", gains, "k1 (the second entry) must be > 0 so that the closed-loop polynomial is Hurwitz")
     if not k2 > 0.0:
-        raise P.fail(_LAW, "k", gains, "k2 (the first entry) must be > 0 so that s^2 + k1 s + k2 is Hurwitz")
+        raise P.fail(_LAW, "k", gains, "k2 (the first entry) must be > 0 so that the closed-loop polynomial is Hurwitz")
     if k3 < 0.0:
         raise P.fail(_LAW, "k", gains, "k3 (the third entry) must be >= 0")
     if max(gains) > 1e3:
@@ -47,11 +68,13 @@ def _check_gains(k: object) -> tuple[float, float, float]:
 
 
 def gains_from_poles(poles: Sequence[complex | float], scale: float = 1.0) -> tuple[float, float]:
-    """(k2, k1) = scale * (s1 s2, -(s1 + s2)) for closed-loop poles s1, s2 (eq. 17's pole placement).
+    """(k2, k1) = scale * (s1 s2, -(s1 + s2)) for poles s1, s2 of s^2 + k1 s + k2 (eq. 17's pole placement).
 
     The poles are locations in the s-plane: two negative reals, or a complex-conjugate pair
     with negative real part (e.g. Table 1's x gains come from s = -1.2358, -0.1615 and a
-    scale of 0.05). The scale is the paper's "reduce K̄ by an equivalent multiple".
+    scale of 0.05). The scale is the paper's "reduce K̄ by an equivalent multiple". On a
+    velocity-commanded plant these are the closed-loop poles only in the limit λ -> ∞ with
+    k3 = scale (see the module docstring); ``gcs tune`` places the poles of the real loop.
     """
     sc = P.real(_LAW, "scale", scale, lo=0.0, hi=1e3)
     if isinstance(poles, (str, bytes)) or len(poles) != 2:
@@ -71,13 +94,14 @@ class HODFC(ChannelLaw):
 
     ``k`` = K̄ = [k2, k1, k3] in Table 1's order (per m, per m/s, per m/s^2 of error, giving
     m/s of command; rad for yaw). ``a`` is both HODs' zero location (1/s), ``lam`` the
-    control filter's λ (1/s), ``order``/``beta`` the HODs' n0 and restraint β.
+    control filter's λ (1/s), ``kff`` the reference feed-forward weight (0..1; 0 is the paper's
+    law), ``order``/``beta`` the HODs' n0 and restraint β.
     ``u_min``/``u_max`` optional own output limits (None: the caller limits and reports
     through ``applied``).
     """
 
     name = _LAW
-    PARAM_KEYS = ("k", "a", "lam", "order", "beta", "u_min", "u_max")
+    PARAM_KEYS = ("k", "a", "lam", "kff", "order", "beta", "u_min", "u_max")
     # Alternative to "k" in from_params: K̄ from poles (see gains_from_poles).
     POLE_KEYS = ("poles", "scale", "k3")
 
@@ -88,6 +112,7 @@ class HODFC(ChannelLaw):
         lam: float,
         *,
         channel: str = "z",
+        kff: float = 0.0,
         order: int = 5,
         beta: float = 100.0,
         u_min: float | None = None,
@@ -95,6 +120,8 @@ class HODFC(ChannelLaw):
     ) -> None:
         super().__init__(channel, u_min, u_max)
         self._k = _check_gains(k)
+        self._kff = P.real(_LAW, "kff", kff, lo=0.0, lo_open=False, hi=1.0,
+                           hint="reference feed-forward weight; 0 is the paper's law")
         a_ = P.real(_LAW, "a", a, lo=0.0, hi=100.0, hint="the paper uses 2..30")
         self._lam = P.real(_LAW, "lam", lam, lo=0.0, hi=1000.0, hint="the paper uses 5..50")
         order_ = P.integer(_LAW, "order", order, lo=3, hi=10)
@@ -102,6 +129,7 @@ class HODFC(ChannelLaw):
         self._hod_ref = HOD(a_, order_, beta_)
         self._hod_meas = self._hod_ref.twin()
         self._u_hat = 0.0
+        self._ff = 0.0  # kff · ṙ of the last tick: the feed-forward share of the applied command
         self._e_hat = (0.0, 0.0, 0.0)
 
     @classmethod
@@ -114,6 +142,7 @@ class HODFC(ChannelLaw):
         scale: float = 1.0,
         k3: float = 0.0,
         channel: str = "z",
+        kff: float = 0.0,
         order: int = 5,
         beta: float = 100.0,
         u_min: float | None = None,
@@ -121,7 +150,8 @@ class HODFC(ChannelLaw):
     ) -> HODFC:
         """HODFC with K̄ = [scale s1 s2, -scale (s1 + s2), k3] from closed-loop poles s1, s2."""
         k2, k1 = gains_from_poles(poles, scale)
-        return cls((k2, k1, k3), a, lam, channel=channel, order=order, beta=beta, u_min=u_min, u_max=u_max)
+        return cls((k2, k1, k3), a, lam, channel=channel, kff=kff, order=order, beta=beta, u_min=u_min,
+                   u_max=u_max)
 
     @classmethod
     def from_params(cls, channel: str, params: Mapping[str, Any]) -> HODFC:
@@ -151,6 +181,11 @@ class HODFC(ChannelLaw):
         return self._lam
 
     @property
+    def kff(self) -> float:
+        """The reference feed-forward weight f (0: the paper's law)."""
+        return self._kff
+
+    @property
     def hods(self) -> tuple[HOD, HOD]:
         """(reference HOD, measurement HOD); read them, do not feed them."""
         return self._hod_ref, self._hod_meas
@@ -162,6 +197,7 @@ class HODFC(ChannelLaw):
             "k": list(self._k),
             "a": h.a,
             "lam": self._lam,
+            "kff": self._kff,
             "order": h.order,
             "beta": h.beta,
             **self._base_params(),
@@ -170,29 +206,40 @@ class HODFC(ChannelLaw):
     @property
     def diagnostics(self) -> dict[str, float]:
         e1, e2, e3 = self._e_hat
-        return {"e1": e1, "e2": e2, "e3": e3, "u_hat": self._u_hat}
+        return {"e1": e1, "e2": e2, "e3": e3, "u_hat": self._u_hat, "u_ff": self._ff}
 
     def _reset(self, y_ref0: float, y0: float, u0: float) -> None:
         self._hod_ref.reset(y_ref0)
         self._hod_meas.reset(y0)
         self._u_hat = u0
+        self._ff = 0.0
         self._e_hat = (self._error(y_ref0, y0), 0.0, 0.0)
 
-    def _step(self, y_ref: float, y: float, dt_s: float) -> tuple[float, Commit]:
-        # The filter first absorbs the command held over the interval that just ended.
+    def _restart_reference(self, y_ref0: float, ref_rate: float, ref_acc: float) -> None:
+        self._hod_ref.reset(y_ref0, rate=ref_rate, acc=ref_acc)
+
+    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None) -> tuple[float, Commit]:
+        # The filter first absorbs the command held over the interval that just ended, less its
+        # feed-forward share (kff = 0: the applied command itself).
         decay = math.exp(-self._lam * dt_s)
-        u_hat = decay * self._u_hat + (1.0 - decay) * self._u_applied
+        held = self._u_applied - self._ff if self._kff else self._u_applied
+        u_hat = decay * self._u_hat + (1.0 - decay) * held
         ref = self._hod_ref.propose(y_ref, dt_s)
         meas = self._hod_meas.propose(y, dt_s)
         r_est, y_est = ref.values, meas.values
         e_hat = (self._error(r_est[0], y_est[0]), r_est[1] - y_est[1], r_est[2] - y_est[2])
         k2, k1, k3 = self._k
         u = k2 * e_hat[0] + k1 * e_hat[1] + k3 * e_hat[2] + u_hat
+        ff = 0.0
+        if self._kff:
+            ff = self._kff * (r_est[1] if ref_rate is None else ref_rate)
+            u += ff
 
         def commit() -> None:
             self._hod_ref.accept(ref)
             self._hod_meas.accept(meas)
             self._u_hat = u_hat
+            self._ff = ff
             self._e_hat = e_hat
 
         return u, commit

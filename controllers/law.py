@@ -8,6 +8,13 @@ not, the returned ``u`` counts as applied. The applied value is what the law's i
 part sees over the next interval (HODFC's control filter, PID's back-calculation, ADRC's
 observer), which is what keeps them from winding up under saturation.
 
+The reference may come with its rate, ``update(..., ref_rate=r_dot)`` (m/s or rad/s): the
+trajectory's analytic derivative, which a law's reference feed-forward (``kff``, a
+two-degree-of-freedom law) uses instead of estimating it. ``restart_reference`` starts the
+reference side of a law anew at the start of a trajectory segment (the paper starts its
+differentiators with the experiment), leaving the measurement side and the integrating part
+running.
+
 Inputs are refused (``ControllerInputError`` subclasses, all ValueError) before any state
 changes: NaN/inf -> ``NonFiniteInput``, dt <= 0 -> ``InvalidTimeStep``, a magnitude above
 ``MAX_INPUT`` -> ``ControllerInputError``. A returned command is always finite.
@@ -90,19 +97,23 @@ class ChannelLaw(abc.ABC):
     def diagnostics(self) -> dict[str, float]:
         """Internal signals of the last tick (errors, estimates, filter states) for telemetry."""
 
-    def update(self, y_ref: float, y: float, dt_s: float) -> float:
+    def update(self, y_ref: float, y: float, dt_s: float, *, ref_rate: float | None = None) -> float:
         """One tick: the command for reference ``y_ref`` and measurement ``y``, ``dt_s`` after the last.
 
+        ``ref_rate``: the reference's rate at this tick (m/s, rad/s), e.g. the trajectory's analytic
+        derivative; ``None``: the law estimates it where it needs it (its reference HOD). Only the
+        feed-forward uses it (``kff``; ADRC's reference rate), so with ``kff = 0`` it changes nothing.
         The first tick after construction starts the law as ``reset(y_ref, y)`` would.
         """
         r = checked_input(f"{self.name}.update y_ref", y_ref)
         m = checked_input(f"{self.name}.update y", y)
+        rate = None if ref_rate is None else checked_input(f"{self.name}.update ref_rate", ref_rate)
         dt = P.time_step(dt_s)
         if not self._ready:
             self.reset(r, m)
         r_u = self._ref_unwrap.peek(r)
         m_u = self._meas_unwrap.peek(m)
-        u_raw, commit = self._step(r_u, m_u, dt)
+        u_raw, commit = self._step(r_u, m_u, dt, rate)
         u = self._clip(u_raw)
         if not math.isfinite(u):
             raise NonFiniteInput(f"{self.name}.update: the command overflowed (y_ref = {y_ref}, y = {y})")
@@ -116,32 +127,66 @@ class ChannelLaw(abc.ABC):
         """Report the command actually sent after the caller's limits (m/s or rad/s)."""
         self._u_applied = checked_input(f"{self.name}.applied u", u_applied)
 
-    def reset(self, y_ref0: float, y0: float, *, u0: float = 0.0) -> None:
+    def reset(self, y_ref0: float, y0: float, *, u0: float = 0.0, ref_rate: float = 0.0,
+              ref_acc: float = 0.0) -> None:
         """Bumpless restart on reference ``y_ref0`` and measurement ``y0``.
 
-        Differentiators restart at rest on the given values; the integrating part (HODFC
-        filter, PID integrator, ADRC disturbance estimate) restarts so that a zero error
-        gives the command ``u0`` (default 0: hover under a velocity-command autopilot).
+        The measurement's differentiator restarts at rest on ``y0``, the reference's on ``y_ref0``
+        with its rate and acceleration ``ref_rate``/``ref_acc`` (units/s, units/s^2; default 0: at
+        rest; see :meth:`restart_reference`); the integrating part (HODFC filter, PID integrator,
+        ADRC disturbance estimate) restarts so that a zero error gives the command ``u0``
+        (default 0: hover under a velocity-command autopilot).
         """
         r = checked_input(f"{self.name}.reset y_ref0", y_ref0)
         m = checked_input(f"{self.name}.reset y0", y0)
         u = self._clip(checked_input(f"{self.name}.reset u0", u0))
-        self._reset(self._ref_unwrap.reset(r), self._meas_unwrap.reset(m), u)
+        rate = checked_input(f"{self.name}.reset ref_rate", ref_rate)
+        acc = checked_input(f"{self.name}.reset ref_acc", ref_acc)
+        r_u = self._ref_unwrap.reset(r)
+        self._reset(r_u, self._meas_unwrap.reset(m), u)
+        if rate != 0.0 or acc != 0.0:
+            self._restart_reference(r_u, rate, acc)
         self._u_applied = u
         self._ready = True
+
+    def restart_reference(self, y_ref0: float, *, ref_rate: float = 0.0, ref_acc: float = 0.0) -> None:
+        """A new reference segment starts at ``y_ref0`` (with rate ``ref_rate`` and acceleration
+        ``ref_acc``, units/s and units/s^2, when known): the start of a trajectory.
+
+        The reference HOD (HODFC, ADRC) restarts on the reference's value and derivatives and its
+        restraint sigma counts from now, as in the paper, where both HODs start with the
+        experiment: fed a step into a HOD that has run for minutes, the eq. (13) HOD's overshoot
+        becomes a command that first goes the wrong way. The measurement HOD, the control filter
+        and the integrators keep running, so the command does not jump. PID forgets the previous
+        reference (no derivative kick through ``d_weight``). Before the first tick it changes
+        nothing: the first tick starts the whole law (:meth:`reset`).
+        """
+        r = checked_input(f"{self.name}.restart_reference y_ref0", y_ref0)
+        rate = checked_input(f"{self.name}.restart_reference ref_rate", ref_rate)
+        acc = checked_input(f"{self.name}.restart_reference ref_acc", ref_acc)
+        if not self._ready:
+            return
+        r_u = self._ref_unwrap.peek(r)
+        self._restart_reference(r_u, rate, acc)
+        self._ref_unwrap.commit(r_u)
 
     # --- what a law implements -------------------------------------------------------
 
     @abc.abstractmethod
-    def _step(self, y_ref: float, y: float, dt_s: float) -> tuple[float, Commit]:
+    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None) -> tuple[float, Commit]:
         """The unclipped command and a callable that commits the new state.
 
-        ``y_ref``/``y`` are unwrapped on the yaw channel; ``self._u_applied`` is the command
-        held over the interval that just ended. Must not change state itself.
+        ``y_ref``/``y`` are unwrapped on the yaw channel; ``ref_rate`` is the caller's reference
+        rate or None; ``self._u_applied`` is the command held over the interval that just ended.
+        Must not change state itself.
         """
 
     @abc.abstractmethod
     def _reset(self, y_ref0: float, y0: float, u0: float) -> None: ...
+
+    @abc.abstractmethod
+    def _restart_reference(self, y_ref0: float, ref_rate: float, ref_acc: float) -> None:
+        """Restart the reference side on ``y_ref0`` (unwrapped on yaw) and its derivatives."""
 
     # --- shared helpers --------------------------------------------------------------
 

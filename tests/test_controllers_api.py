@@ -63,6 +63,7 @@ def test_overrides_replace_defaults() -> None:
         "k": [0.1, 0.2, 0.0],
         "a": 3.0,
         "lam": 20.0,
+        "kff": 0.0,
         "order": 5,
         "beta": 100.0,
         "u_min": None,

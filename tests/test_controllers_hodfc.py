@@ -89,7 +89,7 @@ def test_reset_u0_is_bumpless() -> None:
     [
         (
             (0.1, -0.2, 0.0),
-            "hodfc.k = [0.1, -0.2, 0]: k1 (the second entry) must be > 0 so that s^2 + k1 s + k2 is Hurwitz",
+            "hodfc.k = [0.1, -0.2, 0]: k1 (the second entry) must be > 0 so that the closed-loop polynomial is Hurwitz",
         ),
         ((0.1, 0.0, 0.0), "hodfc.k = [0.1, 0, 0]: k1 (the second entry) must be > 0"),
         ((0.0, 0.2, 0.0), "hodfc.k = [0, 0.2, 0]: k2 (the first entry) must be > 0"),

@@ -69,16 +69,16 @@ def scalar_tick_us(law: str, ticks: int, warmup: int = 200) -> float:
 
 def control_core_tick_us(law: str, ticks: int, warmup: int = 200) -> float:
     from gcs.config import load_config
-    from gcs.flight import ControlCore
+    from gcs.flight import ControlCore, RefPose
 
     cfg = load_config(None, {"controller": law})
-    core = ControlCore.build(law, cfg.gains, cfg.limits, cfg.geofence)
+    core = ControlCore.build(law, cfg.gains_for(law), cfg.limits, cfg.geofence)
     ref, meas = _signals(ticks + warmup, 1)
     r, m = ref[:, 0, :].tolist(), meas[:, 0, :].tolist()
 
     def step(k: int) -> None:
         rk, mk = r[k], m[k]
-        core.step((rk[2], rk[3], rk[0]), rk[1], (mk[2], mk[3], mk[0]), mk[1], PERIOD_S)
+        core.step(RefPose((rk[2], rk[3], rk[0]), rk[1]), (mk[2], mk[3], mk[0]), mk[1], PERIOD_S)
 
     return _time_per_call(step, ticks, warmup) * 1e6
 

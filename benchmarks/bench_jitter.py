@@ -37,11 +37,11 @@ FIFO_PRIORITY = 10
 def timer_run(seconds: float, record_dir: Path) -> dict[str, list[float]]:
     """Run ``gcs fly``'s timer loop for ``seconds``; interval deviations and lateness, s."""
     from gcs.config import load_config
-    from gcs.flight import ControlCore, Flight
+    from gcs.flight import ControlCore, Flight, RefPose
 
     cfg = load_config(None, {"loop.mode": "timer", "loop.rate_hz": RATE_HZ, "trajectory.name": "hover"})
     flight = Flight(cfg, record_dir=record_dir)
-    core = ControlCore.build("hodfc", cfg.gains, cfg.limits, cfg.geofence)
+    core = ControlCore.build("hodfc", cfg.gains_for("hodfc"), cfg.limits, cfg.geofence)
     period = 1.0 / RATE_HZ
     n = max(2, round(seconds * RATE_HZ))
     starts: list[float] = []
@@ -61,8 +61,8 @@ def timer_run(seconds: float, record_dir: Path) -> dict[str, list[float]]:
         late.append(start - scheduled)
         k += 1
         t = k * period
-        core.step((math.sin(0.4 * t), math.cos(0.4 * t), 1.0), 0.0, (math.sin(0.4 * t), math.cos(0.4 * t), 0.99),
-                  0.0, period)
+        core.step(RefPose((math.sin(0.4 * t), math.cos(0.4 * t), 1.0), 0.0),
+                  (math.sin(0.4 * t), math.cos(0.4 * t), 0.99), 0.0, period)
     busy = busy_between(cpu0, cpu_times())
     intervals = np.diff(np.asarray(starts))
     return {"deviation": np.abs(intervals - period).tolist(), "late": late, "overruns": [float(flight._overruns)],

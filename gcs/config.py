@@ -80,11 +80,15 @@ class TrajectoryConfig(BaseModel):
     offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     #: The trajectory is flown this much ahead, s (spreads a fleet's vehicles along one closed path).
     time_shift_s: float = Field(default=0.0, ge=0.0, le=1e6, allow_inf_nan=False)
+    #: Wait at this pose before t = 0 instead of the trajectory's own start (ENU m, rad; ``None``:
+    #: the trajectory's): the jump to the trajectory at t = 0 is then part of the flight.
+    start_pos_enu_m: tuple[float, float, float] | None = None
+    start_yaw_rad: float | None = Field(default=None, allow_inf_nan=False)
 
-    @field_validator("offset_enu_m")
+    @field_validator("offset_enu_m", "start_pos_enu_m")
     @classmethod
-    def _finite_offset(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
-        if not all(math.isfinite(c) for c in v):
+    def _finite_offset(cls, v: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+        if v is not None and not all(math.isfinite(c) for c in v):
             raise ValueError("must be three finite numbers (m)")
         return v
 
@@ -95,11 +99,13 @@ class TrajectoryConfig(BaseModel):
         return self
 
     def build(self) -> Trajectory:
-        """The trajectory to fly: ``name`` with ``params``, moved by ``offset_enu_m`` and shifted by
-        ``time_shift_s`` (:func:`gcs.trajectories.in_formation`)."""
-        from gcs.trajectories import in_formation, make_trajectory
+        """The trajectory to fly: ``name`` with ``params``, waiting at ``start_pos_enu_m`` /
+        ``start_yaw_rad`` when given (:func:`gcs.trajectories.with_start_pose`), moved by
+        ``offset_enu_m`` and shifted by ``time_shift_s`` (:func:`gcs.trajectories.in_formation`)."""
+        from gcs.trajectories import in_formation, make_trajectory, with_start_pose
 
-        return in_formation(make_trajectory(self.name, self.params), self.offset_enu_m, self.time_shift_s)
+        base = with_start_pose(make_trajectory(self.name, self.params), self.start_pos_enu_m, self.start_yaw_rad)
+        return in_formation(base, self.offset_enu_m, self.time_shift_s)
 
 
 class SourceConfig(BaseModel):
@@ -333,9 +339,17 @@ class FlightConfig(BaseModel):
 
     vehicle: str = Field(default=simproto.DEFAULT_VEHICLE, min_length=1, pattern=r"^[A-Za-z0-9_\-]+$")
     controller: ControllerName = "hodfc"
-    #: Per-channel gain overrides for the chosen controller, e.g. ``{"z": {"a": 3.0}}``;
-    #: checked by building each law with ``controllers.make_law``.
-    gains: dict[Channel, dict[str, Any]] = Field(default_factory=dict)
+    #: Gain overrides on top of the controllers' defaults (the paper's Tables 1-2), checked by
+    #: building each law with ``controllers.make_law``. Two forms, which may be combined: a gain set
+    #: per controller, ``{"hodfc": {"z": {"a": 3.0}}, "pid": {...}}`` (what ``gcs tune`` writes), and
+    #: per-channel overrides for the chosen controller, ``{"z": {"a": 3.0}}``, applied on top.
+    gains: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    #: Which gain set the flight uses, in words, for the flight summary and metrics.json (``gcs fly
+    #: --gains`` sets it: "paper", "tuned: <file>", ...); ``None``: said from ``gains`` itself.
+    gain_set: str | None = None
+    #: What ``gcs tune`` identified and designed (model, fit quality, bandwidth, predicted poles per
+    #: channel); kept with the gains it made so that a recording says where its gains came from.
+    tune: dict[str, Any] = Field(default_factory=dict)
     trajectory: TrajectoryConfig = Field(default_factory=TrajectoryConfig)
     #: Mocap sources; default: one ENU source on ``vrpn_mocap/<vehicle>/pose``.
     sources: list[SourceConfig] = Field(default_factory=list)
@@ -388,6 +402,25 @@ class FlightConfig(BaseModel):
             raise ConfigError(problems)
         return self
 
+    def gains_for(self, controller: str | None = None) -> dict[str, dict[str, Any]]:
+        """The per-channel parameter overrides of ``controller`` (default: the chosen one): its
+        gain set ``gains.<controller>.<channel>``, then, for the chosen controller, the channel
+        tables ``gains.<channel>`` on top."""
+        name = self.controller if controller is None else controller
+        out = {ch: dict(p) for ch, p in self.gains.get(name, {}).items()}
+        if name == self.controller:
+            for ch in CHANNELS:
+                if ch in self.gains:
+                    out[ch] = {**out.get(ch, {}), **self.gains[ch]}
+        return out
+
+    def describe_gains(self) -> str:
+        """The gain set in words: ``gain_set`` when given, else "the paper's (Tables 1-2)" without
+        overrides, "the configuration's" with them."""
+        if self.gain_set is not None:
+            return self.gain_set
+        return "the configuration's" if self.gains_for() else "paper"
+
     def resolved_dict(self) -> dict[str, Any]:
         """Every setting, defaults included, as plain JSON-able values (paths as strings).
 
@@ -398,37 +431,58 @@ class FlightConfig(BaseModel):
         return out
 
 
-def _gain_problems(controller: str, gains: Mapping[Channel, Mapping[str, Any]]) -> list[str]:
+_CONTROLLER_NAMES: tuple[str, ...] = ("hodfc", "pid", "adrc")
+_GAIN_KEYS = "must be one of 'z', 'yaw', 'x' or 'y' (the chosen controller's channels) or 'hodfc', 'pid' or 'adrc' " \
+             "(a controller's gain set)"
+
+
+def _gain_problems(controller: str, gains: Mapping[str, Mapping[str, Any]]) -> list[str]:
     if not gains:
         return []
     from controllers import make_law
 
     problems: list[str] = []
-    for channel, overrides in gains.items():
+    tables: list[tuple[str, str, str, Mapping[str, Any]]] = []  # (key prefix, law, channel, overrides)
+    for key, value in gains.items():
+        if key in CHANNELS:
+            tables.append((f"gains.{key}", controller, key, value))
+        elif key in _CONTROLLER_NAMES:
+            for ch, params in value.items():
+                if ch not in CHANNELS:
+                    problems.append(f"config: unknown key 'gains.{key}.{ch}': must be one of 'z', 'yaw', 'x' or 'y'")
+                elif not isinstance(params, Mapping):
+                    problems.append(f"config: gains.{key}.{ch} = {_fmt_value(params)}: must be a table of "
+                                    f"{key} parameters")
+                else:
+                    tables.append((f"gains.{key}.{ch}", key, ch, params))
+        else:
+            problems.append(f"config: unknown key 'gains.{key}': {_GAIN_KEYS}")
+    for prefix, law, channel, overrides in tables:
         try:
-            make_law(controller, channel, dict(overrides))
+            make_law(law, channel, dict(overrides))
         except ValueError as exc:  # ControllerParamError is a ValueError
-            problems.append(_gain_sentence(channel, overrides, exc))
+            problems.append(_gain_sentence(prefix, overrides, exc))
         except TypeError as exc:
-            problems.append(f"config: gains.{channel} = {dict(overrides)!r}: {exc}")
+            problems.append(f"config: {prefix} = {dict(overrides)!r}: {exc}")
     return problems
 
 
-def _gain_sentence(channel: str, overrides: Mapping[str, Any], exc: ValueError) -> str:
-    """Rephrase a ControllerParamError so it names the config key ``gains.<channel>.<param>``."""
+def _gain_sentence(prefix: str, overrides: Mapping[str, Any], exc: ValueError) -> str:
+    """Rephrase a ControllerParamError so it names the config key ``<prefix>.<param>`` (``gains.z.a``,
+    ``gains.pid.x.kp``)."""
     msg = str(exc)
     unknown = re.match(r"^\w+: unknown parameter '([^']+)'; allowed: (.*)$", msg)
     if unknown:
-        return f"config: unknown key 'gains.{channel}.{unknown.group(1)}' (known: {unknown.group(2)})"
+        return f"config: unknown key '{prefix}.{unknown.group(1)}' (known: {unknown.group(2)})"
     ranged = re.match(r"^\w+\.(\w+) = .*?: (.*)$", msg)
     if ranged and ranged.group(1) in overrides:
         param = ranged.group(1)
-        return f"config: gains.{channel}.{param} = {_fmt_value(overrides[param])}: {ranged.group(2)}"
+        return f"config: {prefix}.{param} = {_fmt_value(overrides[param])}: {ranged.group(2)}"
     for name in overrides:
         # Otherwise name the first override the message mentions.
         if re.search(rf"\b{re.escape(str(name))}\b", msg):
-            return f"config: gains.{channel}.{name} = {_fmt_value(overrides[name])}: {msg}"
-    return f"config: gains.{channel} = {_fmt_value(dict(overrides))}: {msg}"
+            return f"config: {prefix}.{name} = {_fmt_value(overrides[name])}: {msg}"
+    return f"config: {prefix} = {_fmt_value(dict(overrides))}: {msg}"
 
 
 # --- loading -------------------------------------------------------------------

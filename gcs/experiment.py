@@ -65,7 +65,6 @@ UNITS = {"x": "m", "y": "m", "z": "m", "yaw": "rad", "xy": "m"}
 RATIO_PAIRS: tuple[tuple[str, str], ...] = (("pid", "hodfc"), ("pid", "adrc"), ("hodfc", "adrc"))
 BUILTIN_SUITES: dict[str, Path] = {"paper": Path(__file__).parent / "data" / "scenarios" / "paper.toml"}
 FLIGHT_CONFIG_FILE = "experiment_flight.toml"
-REFERENCE_CSV = "reference.csv"
 #: Keys the runner sets for every flight; a scenario file may not set them.
 RUNNER_KEYS: tuple[str, ...] = (
     "controller", "record", "viewer", "viewer_url", "loop.mode", "trajectory.duration_s",
@@ -383,16 +382,18 @@ def _config_problem(path: Path, where: str, exc: Exception) -> ScenarioError:
 
 
 def flight_data(suite: Suite, scenario: Scenario, *, controller: str, seed: int, duration_s: float,
-                run_dir: Path, trajectory_name: str | None = None) -> dict[str, Any]:
+                run_dir: Path) -> dict[str, Any]:
     """The FlightConfig data of one flight, without ports: [defaults], the scenario's config, then
-    the runner's keys. Disturbances due at or after ``duration_s`` are left out (they would never fire)."""
+    the runner's keys (a start-pose override becomes ``trajectory.start_pos_enu_m`` /
+    ``start_yaw_rad``). Disturbances due at or after ``duration_s`` are left out (they would never fire)."""
     data = _merge(suite.model.defaults, scenario.config)
     data["controller"] = controller
     traj = dict(data.get("trajectory") or {})
     traj["duration_s"] = float(duration_s)
-    if trajectory_name is not None:
-        traj["name"] = trajectory_name
-        traj["params"] = {}
+    if scenario.start_pos_enu_m is not None:
+        traj["start_pos_enu_m"] = list(scenario.start_pos_enu_m)
+    if scenario.start_yaw_rad is not None:
+        traj["start_yaw_rad"] = float(scenario.start_yaw_rad)
     data["trajectory"] = traj
     data["viewer"] = "none"
     data["loop"] = {**dict(data.get("loop") or {}), "mode": "lockstep"}
@@ -414,14 +415,13 @@ def _check_flight(path: Path, where: str, data: Mapping[str, Any]) -> Any:
     from gcs.errors import FlightAborted
     from gcs.flight import check_plan
     from gcs.sim_child import plant_config_for_flight
-    from gcs.trajectories import make_trajectory
 
     probe = _merge(data, {"mavlink": {"connection": "udpin:127.0.0.1:14550"},
                           "zenoh": {"connect": ["tcp/127.0.0.1:7447"]}})
     try:
         cfg = config_from_dict(probe)
         plant_config_for_flight(cfg, lockstep=True, truth_log=None)
-        traj = make_trajectory(cfg.trajectory.name, cfg.trajectory.params)
+        traj = cfg.trajectory.build()
         check_plan(traj, float(cfg.trajectory.duration_s or traj.default_duration_s), cfg)
     except (ValueError, FlightAborted) as exc:
         raise _config_problem(path, where, exc) from None
@@ -453,8 +453,7 @@ def _disturbance_ends(data: Mapping[str, Any], duration_s: float) -> tuple[tuple
 def plan_runs(suite: Suite, *, controllers: Sequence[str], seeds: int, out_dir: Path, short: bool = False,
               only: Sequence[str] | None = None) -> list[RunSpec]:
     """Every flight of the experiment, checked before anything flies (a bad scenario is a
-    :class:`ScenarioError` naming the file, the scenario and the key). Writes the reference CSV of
-    scenarios with a start-pose override into ``OUT/runs/<id>/reference.csv``."""
+    :class:`ScenarioError` naming the file, the scenario and the key). Writes nothing."""
     if seeds < 1:
         raise ScenarioError(f"--seeds = {seeds}: must be >= 1")
     controllers = parse_controllers(controllers)
@@ -464,68 +463,19 @@ def plan_runs(suite: Suite, *, controllers: Sequence[str], seeds: int, out_dir: 
         idx = suite.scenarios.index(scenario)
         where = f"scenarios[{idx}] (scenario {scenario.id!r}) config"
         scen_dir = out_dir / "runs" / scenario.id
-        traj_name: str | None = None
         for controller in controllers:
             _check_flight(suite.path, where, flight_data(suite, scenario, controller=controller, seed=0,
                                                           duration_s=duration, run_dir=scen_dir / "probe"))
-        if scenario.start_pos_enu_m is not None or scenario.start_yaw_rad is not None:
-            base = flight_data(suite, scenario, controller=controllers[0], seed=0, duration_s=duration,
-                               run_dir=scen_dir / "probe")
-            csv_path = scen_dir / REFERENCE_CSV
-            write_reference_csv(csv_path, base["trajectory"]["name"], base["trajectory"].get("params") or {},
-                                duration_s=duration, start_pos_enu_m=scenario.start_pos_enu_m,
-                                start_yaw_rad=scenario.start_yaw_rad)
-            traj_name = f"csv:{csv_path}"
         for seed in range(seeds):
             for controller in controllers:
                 run_dir = scen_dir / f"{controller}_seed{seed}"
                 data = flight_data(suite, scenario, controller=controller, seed=seed, duration_s=duration,
-                                   run_dir=run_dir, trajectory_name=traj_name)
-                if traj_name is not None and seed == 0:
-                    _check_flight(suite.path, where, data)
+                                   run_dir=run_dir)
                 specs.append(RunSpec(scenario, controller, seed, run_dir, float(duration), data,
                                      _describe_disturbances(data), _disturbance_ends(data, duration)))
     if not specs:
         raise ScenarioError(f"{suite.path}: nothing to fly (no scenario selected)")
     return specs
-
-
-# --- a trajectory with another start pose, as a CSV --------------------------------------------------
-
-# The CSV interpolant (gcs.trajectories.CsvTrajectory) is a cubic Hermite with finite-difference
-# tangents. A start pose away from the trajectory is a jump between the first two rows; the jump row
-# sits JUMP_S after the start, and the next row only JUMP_S / 100 later, so that the large tangent
-# the jump gives that row only bends a 20 us stretch nobody samples. From GRID_S on, rows follow the
-# trajectory every GRID_S: a uniform grid, so every later tangent is a central difference (a circle
-# of 1.8 m at 0.4 rad/s is then reproduced at every 120 Hz tick to better than 1e-6 m).
-JUMP_S = 0.002
-GRID_S = 0.005
-
-
-def write_reference_csv(path: Path, name: str, params: Mapping[str, float], *, duration_s: float,
-                        start_pos_enu_m: Sequence[float] | None, start_yaw_rad: float | None) -> Path:
-    """Write trajectory ``name`` (with ``params``) as ``t,x,y,z,yaw`` rows over ``[0, duration_s]``
-    (ENU m, rad), starting at the given pose instead of its own: the reference is the start pose at
-    t = 0 and the trajectory itself from ``JUMP_S`` (< one 120 Hz tick) on."""
-    from gcs.trajectories import make_trajectory
-
-    traj = make_trajectory(name, params)
-    own_pos, own_yaw = traj.start_pose()
-    p0 = [float(c) for c in (start_pos_enu_m if start_pos_enu_m is not None else own_pos)]
-    yaw0 = float(start_yaw_rad if start_yaw_rad is not None else own_yaw)
-    times = [JUMP_S, JUMP_S * 1.01]
-    n = int(math.ceil(duration_s / GRID_S))
-    times += [k * GRID_S for k in range(1, n + 2)]
-    rows = [f"0,{p0[0]!r},{p0[1]!r},{p0[2]!r},{yaw0!r}"]
-    for t in times:
-        s = traj.sample(t)
-        p = s.pos_enu_m
-        rows.append(f"{t!r},{float(p[0])!r},{float(p[1])!r},{float(p[2])!r},{s.yaw_rad!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    header = (f"# {name} {dict(params)} starting at {p0} yaw {yaw0} (gcs experiment; jump at t = {JUMP_S} s)\n"
-              "t,x,y,z,yaw\n")
-    path.write_text(header + "\n".join(rows) + "\n", encoding="utf-8")
-    return path
 
 
 # --- flying -----------------------------------------------------------------------------------------

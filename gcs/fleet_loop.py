@@ -184,24 +184,31 @@ class BatchControl:
 
         r_arr = np.zeros((n, 4))
         m_arr = np.zeros((n, 4))
+        rate = np.zeros((n, 4))
+        acc = np.zeros((n, 4))
         dt = np.ones(n)
         mask = np.zeros(n, dtype=bool)
         reset = np.zeros(n, dtype=bool)
+        restart = np.zeros(n, dtype=bool)
         for _i, r, pending in items:
             s = pending.law
             assert s is not None
-            rp, p = s.ref.pos_enu_m, s.pos_enu_m
+            ref, p = s.ref, s.pos_enu_m
+            rp, rv, ra = ref.pos_enu_m, ref.vel_enu_mps, ref.acc_enu_mps2
             # Columns in _CHANNELS order: z, yaw, x, y.
-            r_arr[r] = (rp[2], s.ref.yaw_rad, rp[0], rp[1])
+            r_arr[r] = (rp[2], ref.yaw_rad, rp[0], rp[1])
+            rate[r] = (rv[2], ref.yaw_rate_radps, rv[0], rv[1])
+            acc[r] = (ra[2], ref.yaw_acc_radps2, ra[0], ra[1])
             m_arr[r] = (p[2], s.yaw_rad, p[0], p[1])
             dt[r] = s.dt_s
             mask[r] = True
             reset[r] = s.reset
+            restart[r] = s.restart_ref
         good = batch.valid(r_arr, m_arr, dt)
         for i, r, pending in items:
             if not good[r]:
                 # The laws refuse this vehicle's input, as its scalar laws would: zero this tick.
-                mask[r] = reset[r] = False
+                mask[r] = reset[r] = restart[r] = False
                 try:
                     _raise_input_error(pending.law)
                 except ControllerInputError as exc:
@@ -209,28 +216,37 @@ class BatchControl:
         if not mask.any():
             return
         self.calls += 1
+        arrays = (r_arr, m_arr, rate, acc, dt)
         try:
-            if reset.any():
-                batch.reset(r_arr, m_arr, mask=reset)
-            u = batch.update(r_arr, m_arr, dt, mask=mask)
+            self._step_masked(batch, arrays, mask, reset, restart)
+            u = batch.update(r_arr, m_arr, dt, ref_rate=rate, mask=mask)
         except ValueError:
             # An overflow in one vehicle's laws (valid() passed its input): find it, one vehicle at
             # a time, so that the others still get their commands this tick.
-            self._step_one_by_one(batch, n, items, r_arr, m_arr, dt, mask, reset)
+            self._step_one_by_one(batch, n, items, arrays, mask, reset, restart)
             return
         self._finish(batch, items, u, mask)
 
-    def _step_one_by_one(self, batch: Any, n: int, items: list[tuple[int, int, PendingTick]], r_arr: Any,
-                         m_arr: Any, dt: Any, mask: Any, reset: Any) -> None:
+    @staticmethod
+    def _step_masked(batch: Any, arrays: tuple[Any, ...], mask: Any, reset: Any, restart: Any) -> None:
+        """The restarts before the step: bumpless resets, then new reference segments."""
+        r_arr, m_arr, rate, acc, _ = arrays
+        if reset.any():
+            batch.reset(r_arr, m_arr, ref_rate=rate, ref_acc=acc, mask=reset & mask)
+        if restart.any():
+            batch.restart_reference(r_arr, ref_rate=rate, ref_acc=acc, mask=restart & mask)
+
+    def _step_one_by_one(self, batch: Any, n: int, items: list[tuple[int, int, PendingTick]],
+                         arrays: tuple[Any, ...], mask: Any, reset: Any, restart: Any) -> None:
+        r_arr, m_arr, rate, _acc, dt = arrays
         for i, r, pending in items:
             if not mask[r]:
                 continue
             one = np.zeros(n, dtype=bool)
             one[r] = True
             try:
-                if reset[r]:
-                    batch.reset(r_arr, m_arr, mask=one)
-                u = batch.update(r_arr, m_arr, dt, mask=one)
+                self._step_masked(batch, arrays, one, reset, restart)
+                u = batch.update(r_arr, m_arr, dt, ref_rate=rate, mask=one)
             except ValueError as exc:
                 pending.cmd = self.flights[i].law_refused(exc)
                 continue

@@ -57,7 +57,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from gcs import frames, simproto
 from gcs.config import FlightConfig, GeofenceConfig, LimitsConfig
@@ -77,7 +77,7 @@ from gcs.sequencer import (
     SequencerConfig,
     TrackRef,
 )
-from gcs.trajectories import Trajectory, make_trajectory
+from gcs.trajectories import RefSample, Trajectory
 
 LOCKSTEP_DRAIN_DEADLINE_S = 0.5
 WALL_WATCHDOG_S = 5.0
@@ -134,6 +134,41 @@ class CommandEnu:
 
 ZERO_COMMAND = CommandEnu((0.0, 0.0, 0.0), 0.0)
 
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class RefPose:
+    """The reference of one tick: position (ENU m) and yaw (ENU rad), with their first and second
+    derivatives (m/s, m/s^2, rad/s, rad/s^2; zero for a hold). The derivatives are the
+    trajectory's analytic ones: they start the reference differentiators of a new segment
+    (:meth:`ControlCore.restart_reference`) and drive the laws' feed-forward (``kff``)."""
+
+    pos_enu_m: tuple[float, float, float]
+    yaw_rad: float
+    vel_enu_mps: tuple[float, float, float] = _ZERO3
+    yaw_rate_radps: float = 0.0
+    acc_enu_mps2: tuple[float, float, float] = _ZERO3
+    yaw_acc_radps2: float = 0.0
+
+    @classmethod
+    def from_sample(cls, s: RefSample) -> RefPose:
+        """From a trajectory sample (:meth:`gcs.trajectories.Trajectory.sample`)."""
+        p, v, a = s.pos_enu_m, s.vel_enu_mps, s.acc_enu_mps2
+        return cls((float(p[0]), float(p[1]), float(p[2])), float(s.yaw_rad),
+                   (float(v[0]), float(v[1]), float(v[2])), float(s.yaw_rate_radps),
+                   (float(a[0]), float(a[1]), float(a[2])), float(s.yaw_acc_radps2))
+
+    def rates(self) -> dict[str, float]:
+        """The first derivatives by channel (m/s, rad/s)."""
+        v = self.vel_enu_mps
+        return {"x": v[0], "y": v[1], "z": v[2], "yaw": self.yaw_rate_radps}
+
+    def accelerations(self) -> dict[str, float]:
+        """The second derivatives by channel (m/s^2, rad/s^2)."""
+        a = self.acc_enu_mps2
+        return {"x": a[0], "y": a[1], "z": a[2], "yaw": self.yaw_acc_radps2}
+
 
 @dataclass
 class ControlCore:
@@ -156,21 +191,32 @@ class ControlCore:
         laws = {ch: make_law(controller, ch, dict(gains.get(ch, {}))) for ch in _CHANNELS}
         return cls(laws, limits, geofence)
 
-    def reset(self, ref_pos_enu_m: Any, ref_yaw_rad: float, pos_enu_m: Any, yaw_rad: float) -> None:
-        """Bumpless restart of every law on the current reference and measurement."""
-        refs, meas = _channels(ref_pos_enu_m, ref_yaw_rad), _channels(pos_enu_m, yaw_rad)
+    def reset(self, ref: RefPose, pos_enu_m: Any, yaw_rad: float) -> None:
+        """Bumpless restart of every law on the reference (its differentiators on the reference's
+        derivatives) and the measurement (at rest)."""
+        refs, meas = _channels(ref.pos_enu_m, ref.yaw_rad), _channels(pos_enu_m, yaw_rad)
+        rates, accs = ref.rates(), ref.accelerations()
         for ch, law in self.laws.items():
-            law.reset(refs[ch], meas[ch])
+            law.reset(refs[ch], meas[ch], ref_rate=rates[ch], ref_acc=accs[ch])
 
-    def step(self, ref_pos_enu_m: Any, ref_yaw_rad: float, pos_enu_m: Any, yaw_rad: float,
-             dt_s: float, offset: Mapping[str, float] | None = None) -> CommandEnu:
+    def restart_reference(self, ref: RefPose) -> None:
+        """A new reference segment starts (the trajectory after the approach): every law's reference
+        side restarts on it (``ChannelLaw.restart_reference``); the rest keeps running."""
+        refs, rates, accs = _channels(ref.pos_enu_m, ref.yaw_rad), ref.rates(), ref.accelerations()
+        for ch, law in self.laws.items():
+            law.restart_reference(refs[ch], ref_rate=rates[ch], ref_acc=accs[ch])
+
+    def step(self, ref: RefPose, pos_enu_m: Any, yaw_rad: float, dt_s: float,
+             offset: Mapping[str, float] | None = None) -> CommandEnu:
         """One control tick: laws, then limits and geofence; the limited command is reported to the laws.
 
-        ``offset``: a command-side disturbance by channel (m/s, rad/s), added to the laws' output
-        before the limits; each law is told the limited command minus the offset (its own share),
-        so the disturbance acts on the loop like an outside push, not like the law's own output."""
-        refs, meas = _channels(ref_pos_enu_m, ref_yaw_rad), _channels(pos_enu_m, yaw_rad)
-        u = {ch: float(self.laws[ch].update(refs[ch], meas[ch], dt_s)) for ch in _CHANNELS}
+        The laws get the reference's analytic rates for their feed-forward. ``offset``: a
+        command-side disturbance by channel (m/s, rad/s), added to the laws' output before the
+        limits; each law is told the limited command minus the offset (its own share), so the
+        disturbance acts on the loop like an outside push, not like the law's own output."""
+        refs, meas = _channels(ref.pos_enu_m, ref.yaw_rad), _channels(pos_enu_m, yaw_rad)
+        rates = ref.rates()
+        u = {ch: float(self.laws[ch].update(refs[ch], meas[ch], dt_s, ref_rate=rates[ch])) for ch in _CHANNELS}
         cmd, applied = self.finish(u, pos_enu_m, offset)
         for ch, value in applied.items():
             self.laws[ch].applied(value)
@@ -275,24 +321,27 @@ class _InOrderSession:
         return getattr(self._session, name)
 
 
-@dataclass(frozen=True, slots=True)
-class _RefPose:
-    pos_enu_m: tuple[float, float, float]
-    yaw_rad: float
+class Excitation(Protocol):
+    """Something added to the commands in the tracking phase (``gcs tune``'s manoeuvre)."""
+
+    def offset(self, t_s: float) -> Mapping[str, float] | None:
+        """The offset by channel (m/s, rad/s) at trajectory time ``t_s``; None: nothing."""
 
 
 @dataclass(frozen=True, slots=True)
 class LawStep:
     """What the laws take this tick: reference, fused pose (ENU m, rad), step ``dt_s`` (s), whether
-    they restart first (``reset``, bumpless on this reference and pose) and a command-side
-    disturbance by channel (m/s, rad/s; None: none)."""
+    they restart first (``reset``, bumpless on this reference and pose), whether a new reference
+    segment starts (``restart_ref``: the reference side restarts on it, :meth:`ControlCore.restart_reference`)
+    and a command-side disturbance by channel (m/s, rad/s; None: none)."""
 
-    ref: _RefPose
+    ref: RefPose
     pos_enu_m: tuple[float, float, float]
     yaw_rad: float
     dt_s: float
     reset: bool
     offset: Mapping[str, float] | None
+    restart_ref: bool = False
 
 
 @dataclass(slots=True)
@@ -303,7 +352,7 @@ class PendingTick:
     now: float
     started_mono: float
     fused: FusedPose | None
-    ref: _RefPose
+    ref: RefPose
     pose_age_s: float
     dt_tick_s: float
     cmd: CommandEnu | None
@@ -348,18 +397,16 @@ class Flight:
                  meta: Mapping[str, Any] | None = None, wall_watchdog_s: float = WALL_WATCHDOG_S,
                  allow_command_disturb: bool = False, command_disturb_endpoint: str | None = None,
                  entity_prefix: str = "", recording_id: str | None = None, blueprint: Any = None,
-                 claim_owner: bool = True) -> None:
+                 claim_owner: bool = True, excitation: Excitation | None = None) -> None:
         from gcs.disturbances import CommandDisturber, to_scheduled
 
         self.cfg = cfg
         self.record_dir = Path(record_dir)
         self.mode = cfg.loop.mode
         self.period_s = 1.0 / cfg.loop.rate_hz
-        from gcs.trajectories import in_formation
-
-        # With the vehicle's formation offset and time shift (a fleet's place; zero for one vehicle).
-        tc = cfg.trajectory
-        self.traj = in_formation(make_trajectory(tc.name, tc.params), tc.offset_enu_m, tc.time_shift_s)
+        # With its start pose override, the vehicle's formation offset and time shift (a fleet's
+        # place; zero for one vehicle).
+        self.traj = cfg.trajectory.build()
         #: Fleet dashboard: entity paths under ``/<entity_prefix>/...``, one shared recording id, the
         #: fleet's blueprint (gcs.rerun_log.RerunLog; "" / None / None: one vehicle, as before).
         self.entity_prefix = entity_prefix
@@ -383,7 +430,7 @@ class Flight:
             heartbeat_timeout_s=cfg.mavlink.heartbeat_timeout_s, mocap_timeout_s=cfg.mavlink.heartbeat_timeout_s,
             hold_after_s=cfg.failsafe.hold_after_s, land_after_s=cfg.failsafe.land_after_s,
             link_description=cfg.mavlink.connection, expected_flavour=expected_flavour)
-        self.core = ControlCore.build(cfg.controller, cfg.gains, cfg.limits, cfg.geofence)
+        self.core = ControlCore.build(cfg.controller, cfg.gains_for(), cfg.limits, cfg.geofence)
         self.fusion = Fusion(cfg.sources, cfg.fusion)
         # Mocap mode ticks on the most trusted source (the fusion's first choice).
         self.primary = min(range(len(cfg.sources)), key=lambda i: (cfg.sources[i].sigma_m, i))
@@ -399,6 +446,9 @@ class Flight:
         self.command_disturb_endpoint = command_disturb_endpoint
         self.schedule = sorted((to_scheduled(d, i) for i, d in enumerate(cfg.disturbances)), key=lambda s: s.t_s)
         self.disturber = CommandDisturber()
+        #: Added to the commands in the tracking phase, like a command-side disturbance (the laws are
+        #: told their own share only): ``gcs tune``'s identification manoeuvre (gcs.tune.manoeuvre).
+        self.excitation = excitation
         self.seq: Sequencer | None = None
         self.counters: dict[str, int] = {}
         self._q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
@@ -438,6 +488,7 @@ class Flight:
         self._last_primary_mono = -math.inf
         self._last_fused_seq = -1
         self._last_law_t: float | None = None
+        self._law_segment: object = None  # the sequencer's reference the laws last stepped on
         self._prev_output = Output.NONE
         self._last_cmd = ZERO_COMMAND
         self._last_setpoint: tuple[int, tuple[float, float, float], float] | None = None
@@ -975,9 +1026,10 @@ class Flight:
         if step is not None:
             try:
                 if step.reset:
-                    self.core.reset(step.ref.pos_enu_m, step.ref.yaw_rad, step.pos_enu_m, step.yaw_rad)
-                args = (step.ref.pos_enu_m, step.ref.yaw_rad, step.pos_enu_m, step.yaw_rad, step.dt_s)
-                cmd = self.core.step(*args, step.offset) if step.offset is not None else self.core.step(*args)
+                    self.core.reset(step.ref, step.pos_enu_m, step.yaw_rad)
+                elif step.restart_ref:
+                    self.core.restart_reference(step.ref)
+                cmd = self.core.step(step.ref, step.pos_enu_m, step.yaw_rad, step.dt_s, step.offset)
             except ValueError as exc:  # controllers.ControllerInputError: refuse the tick, never send garbage
                 cmd = self.law_refused(exc)
             else:
@@ -1088,22 +1140,24 @@ class Flight:
                 bad.append(f"source {h.name!r}: {h.accepted} samples accepted (last {age}), rejected: {rej}")
         return not bad, "; ".join(bad)
 
-    def _reference(self, now: float, view: PoseView | None) -> _RefPose:
+    def _reference(self, now: float, view: PoseView | None) -> RefPose:
         seq = self.seq
         assert seq is not None
         ref = seq.reference
         if isinstance(ref, TrackRef):
-            s = self.traj.sample(now - ref.t0_s)
-            p = s.pos_enu_m
-            return _RefPose((float(p[0]), float(p[1]), float(p[2])), float(s.yaw_rad))
-        if isinstance(ref, HoldRef | RampRef):
+            return RefPose.from_sample(self.traj.sample(now - ref.t0_s))
+        if isinstance(ref, RampRef):
             pos, yaw = ref.at(now)
-            return _RefPose(pos, yaw)
+            vel, yaw_rate, acc, yaw_acc = ref.derivatives_at(now)
+            return RefPose(pos, yaw, vel, yaw_rate, acc, yaw_acc)
+        if isinstance(ref, HoldRef):
+            pos, yaw = ref.at(now)
+            return RefPose(pos, yaw)
         if view is not None:
-            return _RefPose(view.pos_enu_m, view.yaw_rad)
-        return _RefPose((math.nan, math.nan, math.nan), math.nan)
+            return RefPose(view.pos_enu_m, view.yaw_rad)
+        return RefPose((math.nan, math.nan, math.nan), math.nan)
 
-    def _command_plan(self, now: float, output: Output, ref: _RefPose, fused: FusedPose | None,
+    def _command_plan(self, now: float, output: Output, ref: RefPose, fused: FusedPose | None,
                       new_pose: bool) -> CommandEnu | LawStep | None:
         """What this tick commands: nothing (None), a command decided without the laws (zero, the
         last one riding through), or a :class:`LawStep` for the laws to take. Changes no law state
@@ -1143,7 +1197,16 @@ class Flight:
         if dt <= 0.0:
             return self._last_cmd
         offset = self.disturber.offset(now) if self.disturber.any_active else None
-        return LawStep(ref, pos, float(fused.yaw_rad), dt, reset, offset)
+        if self.excitation is not None and self.seq is not None and self.seq.phase is Phase.TRACK:
+            push = self.excitation.offset(self._t_traj(now))
+            if push:
+                offset = {ch: (offset or {}).get(ch, 0.0) + push.get(ch, 0.0) for ch in _CHANNELS}
+        # Each reference segment (take-off ramp, approach, hold, the trajectory) starts the laws'
+        # reference differentiators anew on its own value and derivatives (ChannelLaw.restart_reference).
+        segment = self.seq.reference if self.seq is not None else None
+        restart_ref = not reset and segment is not self._law_segment
+        self._law_segment = segment
+        return LawStep(ref, pos, float(fused.yaw_rad), dt, reset, offset, restart_ref)
 
     def law_done(self, step: LawStep, cmd: CommandEnu) -> CommandEnu:
         """The laws took ``step`` and the limits gave ``cmd``: the laws' clock moves on."""
@@ -1309,7 +1372,7 @@ class Flight:
             return 0.0
         return now - seq.planned_track_start_s(now)
 
-    def _record(self, now: float, fused: FusedPose | None, ref: _RefPose, cmd: CommandEnu | None,
+    def _record(self, now: float, fused: FusedPose | None, ref: RefPose, cmd: CommandEnu | None,
                 latency_ms: float, pose_age_s: float, dt_tick: float) -> None:
         seq = self.seq
         assert seq is not None
@@ -1350,7 +1413,7 @@ class Flight:
             self._rerun.log_health(t, self.fusion.health(now))
         self._rerun_s += time.perf_counter() - started
 
-    def _maybe_progress(self, now: float, fused: FusedPose | None, ref: _RefPose) -> None:
+    def _maybe_progress(self, now: float, fused: FusedPose | None, ref: RefPose) -> None:
         if self.progress is None:
             return
         mono = time.monotonic()

@@ -238,6 +238,22 @@ class RampRef:
         pos = (p0[0] + b * (p1[0] - p0[0]), p0[1] + b * (p1[1] - p0[1]), p0[2] + b * (p1[2] - p0[2]))
         return pos, self.from_yaw_rad + b * (self.to_yaw_rad - self.from_yaw_rad)
 
+    def derivatives_at(self, t_s: float) -> tuple[tuple[float, float, float], float, tuple[float, float, float],
+                                                  float]:
+        """``(vel_enu_mps, yaw_rate_radps, acc_enu_mps2, yaw_acc_radps2)`` of the profile at ``t_s``:
+        b'(s) = 30 s^2 (1 - s)^2 / T and b''(s) = 60 s (1 - s) (1 - 2 s) / T^2; zero outside the ramp."""
+        if self.duration_s <= 0.0 or not self.t0_s < t_s < self.end_s:
+            zero = (0.0, 0.0, 0.0)
+            return zero, 0.0, zero, 0.0
+        d = self.duration_s
+        s = (t_s - self.t0_s) / d
+        b1 = 30.0 * s * s * (1.0 - s) * (1.0 - s) / d
+        b2 = 60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / (d * d)
+        p0, p1 = self.from_pos_enu_m, self.to_pos_enu_m
+        dp = (p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2])
+        dyaw = self.to_yaw_rad - self.from_yaw_rad
+        return ((b1 * dp[0], b1 * dp[1], b1 * dp[2]), b1 * dyaw, (b2 * dp[0], b2 * dp[1], b2 * dp[2]), b2 * dyaw)
+
     @property
     def end_s(self) -> float:
         return self.t0_s + self.duration_s

@@ -495,6 +495,47 @@ class Formation(Trajectory):
         return s.pos_enu_m.copy(), s.yaw_rad
 
 
+class StartedFrom(Trajectory):
+    """``base`` with another hover pose before t = 0: the vehicle waits at ``start_pos_enu_m`` (ENU m)
+    with ``start_yaw_rad`` and at t = 0 the reference is ``base.sample(0)``, so the jump between the
+    two is part of the flight (the paper's circle, flown from hover at the origin while its reference
+    starts at (0, 1.8 m)). Sampling, name, parameters and duration are ``base``'s; a new reference
+    segment starts at t = 0, and the laws restart their reference differentiators there on the
+    trajectory's own value and derivatives."""
+
+    def __init__(self, base: Trajectory, start_pos_enu_m: tuple[float, float, float] | None = None,
+                 start_yaw_rad: float | None = None) -> None:
+        own_pos, own_yaw = base.start_pose()
+        pos = own_pos if start_pos_enu_m is None else np.array(start_pos_enu_m, dtype=np.float64)
+        if pos.shape != (3,) or not np.all(np.isfinite(pos)):
+            raise TrajectoryError(f"start_pos_enu_m = {list(start_pos_enu_m or ())!r} must be three finite numbers (m)",
+                                  param="start_pos_enu_m", value=start_pos_enu_m,
+                                  reason="must be three finite numbers (m)")
+        yaw = own_yaw if start_yaw_rad is None else float(start_yaw_rad)
+        if not math.isfinite(yaw):
+            raise TrajectoryError(f"start_yaw_rad = {start_yaw_rad!r} must be a finite number (rad)",
+                                  param="start_yaw_rad", value=start_yaw_rad, reason="must be a finite number (rad)")
+        self.base = base
+        self._start = (pos, yaw)
+        self.name = base.name
+        self.default_duration_s = base.default_duration_s
+        self.params = base.params
+
+    def sample(self, t_s: float) -> RefSample:
+        return self.base.sample(t_s)
+
+    def start_pose(self) -> tuple[Vec, float]:
+        return self._start[0].copy(), self._start[1]
+
+
+def with_start_pose(base: Trajectory, start_pos_enu_m: tuple[float, float, float] | None = None,
+                    start_yaw_rad: float | None = None) -> Trajectory:
+    """``base`` itself without an override, else :class:`StartedFrom` of it."""
+    if start_pos_enu_m is None and start_yaw_rad is None:
+        return base
+    return StartedFrom(base, start_pos_enu_m, start_yaw_rad)
+
+
 def in_formation(base: Trajectory, offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
                  time_shift_s: float = 0.0) -> Trajectory:
     """``base`` itself when there is no offset and no shift, else :class:`Formation` of it."""

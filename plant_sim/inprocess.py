@@ -75,12 +75,10 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
     ``sim``: plant settings on top of what ``gcs fly --sim`` would use (the ``[sim]`` table's keys,
     e.g. ``{"seed": 3, "airframe": "heavy"}``).
     """
-    from gcs.flight import ControlCore, check_plan
+    from gcs.flight import ControlCore, RefPose, check_plan
     from gcs.fusion import Fusion
     from gcs.sim_child import plant_config_for_flight
-    from gcs.trajectories import make_trajectory
-
-    traj = make_trajectory(cfg.trajectory.name, cfg.trajectory.params)
+    traj = cfg.trajectory.build()
     track_s = float(duration_s if duration_s is not None else cfg.trajectory.duration_s or traj.default_duration_s)
     check_plan(traj, track_s, cfg)
     plant = make_config(plant_config_for_flight(cfg, lockstep=True, truth_log=None, overrides=sim))
@@ -95,7 +93,7 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
     # Each emulated source feeds the flight source with the same key (plant_config_for_flight keeps them).
     flight_idx = {key: next((j for j, s in enumerate(cfg.sources) if s.key == key), 0) for key in source_of}
     fusion = Fusion(cfg.sources, cfg.fusion)
-    core = ControlCore.build(cfg.controller, cfg.gains, cfg.limits, cfg.geofence)
+    core = ControlCore.build(cfg.controller, cfg.gains_for(), cfg.limits, cfg.geofence)
 
     preroll = max(1, round(PREROLL_S * rate))
     steps = preroll + round(track_s * rate) + 1
@@ -120,7 +118,7 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
                     raise InProcessError(f"the {plant.autopilot} autopilot refused external control: {reply.text}")
         else:
             tt = t - preroll * dt
-            ref = traj.sample(tt)
+            ref = RefPose.from_sample(traj.sample(tt))
             rp = ref.pos_enu_m
             row = rec[k - preroll]
             row[0], row[5:9] = tt, (rp[0], rp[1], rp[2], ref.yaw_rad)
@@ -132,9 +130,9 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
                 row[1:5] = (p[0], p[1], p[2], fused.yaw_rad)
                 try:
                     if last_law_t is None:
-                        core.reset(rp, ref.yaw_rad, p, fused.yaw_rad)
+                        core.reset(ref, p, fused.yaw_rad)
                         last_law_t = t - dt
-                    cmd = core.step(rp, ref.yaw_rad, p, fused.yaw_rad, t - last_law_t)
+                    cmd = core.step(ref, p, fused.yaw_rad, t - last_law_t)
                     last_law_t = t
                 except ValueError:  # controllers.ControllerInputError: refuse the tick, as gcs fly does
                     counters["law_errors"] += 1

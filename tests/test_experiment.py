@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from gcs import experiment as ex
@@ -68,7 +69,8 @@ def test_builtin_paper_suite_plans_every_flight(tmp_path: Path) -> None:
     assert circle.run_dir == tmp_path.resolve() / "runs" / "circle" / "pid_seed1"
     assert circle.config["sim"]["seed"] == 1 and circle.config["controller"] == "pid"
     assert circle.config["loop"]["mode"] == "lockstep" and circle.duration_s == 100.0
-    assert circle.config["trajectory"]["name"].startswith("csv:")
+    assert circle.config["trajectory"]["name"] == "circle"
+    assert circle.config["trajectory"]["start_pos_enu_m"] == [0.0, 0.0, 1.0]
     # Every controller gets the same disturbances on the same seed.
     pokes = {c: by[("poke-yaw", c, 0)].disturbances for c in ("hodfc", "pid", "adrc")}
     assert pokes["hodfc"] == pokes["pid"] == pokes["adrc"] and len(pokes["pid"]) == 3
@@ -79,19 +81,21 @@ def test_builtin_paper_suite_plans_every_flight(tmp_path: Path) -> None:
         ("circle", "pid", 10.0)]
 
 
-def test_start_pose_override_csv_is_the_trajectory_after_the_jump(tmp_path: Path) -> None:
-    path = ex.write_reference_csv(tmp_path / "ref.csv", "circle", {"radius_m": 1.8, "omega_radps": 0.4},
-                                  duration_s=100.0, start_pos_enu_m=(0.0, 0.0, 1.0), start_yaw_rad=0.0)
-    csv_traj = make_trajectory(f"csv:{path}")
+def test_start_pose_override_waits_there_and_flies_the_trajectory_itself() -> None:
+    """A scenario's start pose becomes the flight's trajectory.start_pos_enu_m: the vehicle waits there
+    and the reference from t = 0 is the trajectory with its analytic derivatives (a new segment)."""
+    from gcs.config import config_from_dict
+
+    suite = ex.load_suite(ex.resolve_suite("paper"))
+    scen = next(s for s in suite.scenarios if s.id == "circle")
+    data = ex.flight_data(suite, scen, controller="hodfc", seed=0, duration_s=100.0, run_dir=Path("unused"))
+    traj = config_from_dict(data).trajectory.build()
     circle = make_trajectory("circle", {"radius_m": 1.8, "omega_radps": 0.4})
-    pos, yaw = csv_traj.start_pose()
+    pos, yaw = traj.start_pose()
     assert list(pos) == [0.0, 0.0, 1.0] and yaw == 0.0
-    assert list(csv_traj.sample(0.0).pos_enu_m) == [0.0, 0.0, 1.0]
-    worst = 0.0
-    for k in range(1, 12001):  # every 120 Hz tick of the 100 s track after t = 0
-        t = k / 120.0
-        worst = max(worst, float(abs(csv_traj.sample(t).pos_enu_m - circle.sample(t).pos_enu_m).max()))
-    assert worst < 1e-6, worst
+    for t in (0.0, 1.0 / 120.0, 12.3, 100.0):
+        s, c = traj.sample(t), circle.sample(t)
+        assert np.array_equal(s.pos_enu_m, c.pos_enu_m) and np.array_equal(s.vel_enu_mps, c.vel_enu_mps)
 
 
 BASE = """

@@ -13,7 +13,7 @@ import pytest
 from gcs.config import build_fleet, load_config
 from gcs.fleet import FleetFlight
 from gcs.fleet_loop import GATHER_S, BatchControl, FleetLoop
-from gcs.flight import FLEET_LAW_DT_GRID_S, ControlCore, LawStep, PendingTick, _RefPose
+from gcs.flight import FLEET_LAW_DT_GRID_S, ControlCore, LawStep, PendingTick, RefPose
 from gcs.fusion import FusedPose
 from gcs.sequencer import Output
 
@@ -71,7 +71,7 @@ def _pose(seq: int, z: float = 1.0) -> FusedPose:
 def test_vehicles_ticking_in_the_same_passes_step_by_the_same_dt_on_the_fleet_grid(tmp_path: Path) -> None:
     loop = _loop(tmp_path, 2)
     a, b = loop.flights
-    ref = _RefPose((0.0, 0.0, 1.0), 0.0)
+    ref = RefPose((0.0, 0.0, 1.0), 0.0)
     rng = np.random.default_rng(3)
     now, seq = 10.0, 0
     dts = []
@@ -102,12 +102,13 @@ def test_vehicles_ticking_in_the_same_passes_step_by_the_same_dt_on_the_fleet_gr
 
 @pytest.mark.parametrize("controller", ["hodfc", "pid", "adrc"])
 def test_the_batch_gives_each_vehicle_what_its_own_scalar_laws_give(tmp_path: Path, controller: str) -> None:
-    """Three vehicles, some skipping passes or restarting, one with a command-side disturbance,
-    commands often at the limits: BatchControl's commands are ControlCore.step's on each vehicle's
-    own copy of its scalar laws."""
-    cfgs = build_fleet(load_config(None, {"controller": controller, "trajectory.duration_s": 5.0}), 3)
+    """Three vehicles, some skipping passes, restarting or starting a new reference segment, one with
+    a command-side disturbance, moving references with a feed-forward, commands often at the limits:
+    BatchControl's commands are ControlCore.step's on each vehicle's own copy of its scalar laws."""
+    ff = {controller: {ch: {"kff": 0.8} for ch in ("x", "y", "z", "yaw")}}
+    cfgs = build_fleet(load_config(None, {"controller": controller, "trajectory.duration_s": 5.0, "gains": ff}), 3)
     flights = FleetFlight(cfgs, record_dir=tmp_path / "r").flights
-    cores = [ControlCore.build(controller, f.cfg.gains, f.cfg.limits, f.cfg.geofence) for f in flights]
+    cores = [ControlCore.build(controller, f.cfg.gains_for(), f.cfg.limits, f.cfg.geofence) for f in flights]
     control = BatchControl(flights)
     rng = np.random.default_rng(7)
     dt = 1 / 120
@@ -119,17 +120,22 @@ def test_the_batch_gives_each_vehicle_what_its_own_scalar_laws_give(tmp_path: Pa
             if k % 7 == i + 1:  # each vehicle skips some passes
                 continue
             reset = k == 0 or (i == 1 and k == 100)
-            ref = _RefPose((float(rng.normal(0, 1)), 0.5, 1.0), float(rng.normal(0, 0.3)))
+            restart = not reset and (i == 0 and k in (80, 150))
+            vel = (float(rng.normal(0, 0.3)), 0.1, 0.0)
+            ref = RefPose((float(rng.normal(0, 1)), 0.5, 1.0), float(rng.normal(0, 0.3)), vel,
+                          float(rng.normal(0, 0.2)), (0.0, -0.1, 0.05), 0.0)
             pos = (float(rng.normal(0, 0.5)), 0.4, 1.0 + float(rng.normal(0, 0.2)))
             yaw = float(rng.normal(0, 0.3))
             offset = {"x": 0.3} if i == 2 and 50 <= k < 60 else None
             f._last_tick_now = k * dt
             f._last_law_t = f._last_tick_now - dt
-            work.append((i, PendingTick(0.0, 0.0, None, ref, 0.0, dt, None, LawStep(ref, pos, yaw, dt, reset, offset))))
+            step = LawStep(ref, pos, yaw, dt, reset, offset, restart)
+            work.append((i, PendingTick(0.0, 0.0, None, ref, 0.0, dt, None, step)))
             if reset:
-                cores[i].reset(ref.pos_enu_m, ref.yaw_rad, pos, yaw)
-            args = (ref.pos_enu_m, ref.yaw_rad, pos, yaw, dt)
-            expected[i] = cores[i].step(*args, offset) if offset else cores[i].step(*args)
+                cores[i].reset(ref, pos, yaw)
+            elif restart:
+                cores[i].restart_reference(ref)
+            expected[i] = cores[i].step(ref, pos, yaw, dt, offset)
         control.step(work)
         for i, p in work:
             assert p.cmd is not None
@@ -144,7 +150,7 @@ def test_a_vehicle_whose_input_the_laws_refuse_gets_zero_and_the_others_their_co
     cfgs = build_fleet(load_config(None, {"trajectory.duration_s": 5.0}), 2)
     flights = FleetFlight(cfgs, record_dir=tmp_path / "r").flights
     control = BatchControl(flights)
-    ref = _RefPose((0.0, 0.0, 1.0), 0.0)
+    ref = RefPose((0.0, 0.0, 1.0), 0.0)
     work = []
     for i, pos in enumerate(((0.1, 0.0, 1.0), (math.nan, 0.0, 1.0))):
         f = flights[i]

@@ -20,7 +20,7 @@ import pytest
 
 from gcs import cdr, frames
 from gcs.config import FusionConfig, GeofenceConfig, LimitsConfig, SourceConfig, load_config
-from gcs.flight import ControlCore, Flight
+from gcs.flight import ControlCore, Flight, RefPose
 from gcs.fusion import Fusion
 from gcs.sequencer import Outcome
 from tests.helpers import free_tcp_port, free_udp_port
@@ -48,10 +48,11 @@ def _command_after_push(law: str, pos: Any, yaw: float) -> tuple[tuple[float, fl
     (Not a step of the measurement under a running law: HODFC's k3 term on the differentiators'
     estimate of such a step kicks the wrong way for about 0.3 s before it turns.)"""
     core = ControlCore.build(law, {}, LimitsConfig(), GeofenceConfig())
-    core.reset(REF_POS, REF_YAW, pos, yaw)
+    ref = RefPose(REF_POS, REF_YAW)
+    core.reset(ref, pos, yaw)
     cmd = None
     for _ in range(12):
-        cmd = core.step(REF_POS, REF_YAW, pos, yaw, 1.0 / 120.0)
+        cmd = core.step(ref, pos, yaw, 1.0 / 120.0)
     assert cmd is not None
     return cmd.to_ned()
 

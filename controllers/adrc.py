@@ -21,7 +21,9 @@ control with controller bandwidth ω_c (the closed loop is dy/dt ≈ ω_c (y_ref
 dy_ref/dt is the caller's ``ref_rate`` (the trajectory's analytic derivative) when given, else
 a HOD on the reference (``a_ref``), the same differentiator HODFC uses, so the laws see the same
 reference information. ``kff`` (0..1, default 1) weighs it: 0 turns the feed-forward off, for
-comparisons with the paper's laws without one. The observer is discretised exactly
+comparisons with the paper's laws without one. HODFC's and PID's lead ``tff_s`` has no place
+here: the observer already estimates what the autopilot's lag does to the speed, and a lead on
+top counts it twice (the tests show the error growing fourfold). The observer is discretised exactly
 (matrix exponential) with u held over the tick and y linear between samples; the held u is
 the *applied* command, so under saturation the observer keeps modelling the true plant
 input and z2 does not wind up.
@@ -38,7 +40,7 @@ from numpy.typing import NDArray
 from controllers import params as P
 from controllers.discretise import FohDiscretiser
 from controllers.hod import HOD
-from controllers.law import ChannelLaw, Commit
+from controllers.law import ChannelLaw, Commit, feedforward_weights
 
 _LAW = "adrc"
 
@@ -69,7 +71,7 @@ class ADRC(ChannelLaw):
         self._b0 = P.real(
             _LAW, "b0", b0, lo=0.0, hi=1e3, hint="command-to-speed gain, ~1 for a velocity autopilot"
         )
-        self._kff = P.real(_LAW, "kff", kff, lo=0.0, lo_open=False, hi=1.0)
+        self._kff, _ = feedforward_weights(_LAW, kff, 0.0)
         a_ref_ = P.real(
             _LAW, "a_ref", a_ref, lo=0.0, hi=100.0, hint="HOD zero location for the reference rate, 1/s"
         )
@@ -122,7 +124,8 @@ class ADRC(ChannelLaw):
     def _restart_reference(self, y_ref0: float, ref_rate: float, ref_acc: float) -> None:
         self._hod_ref.reset(y_ref0, rate=ref_rate, acc=ref_acc)
 
-    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None) -> tuple[float, Commit]:
+    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None,
+              ref_acc: float | None) -> tuple[float, Commit]:
         ad, bd0, bd1 = self._eso.matrices(dt_s)
         u_held = self._u_applied
         z = ad @ self._z + bd0 @ np.array([u_held, self._prev_meas]) + bd1 @ np.array([u_held, y])

@@ -18,8 +18,8 @@ and unwrapping, the same first-tick start, output clip and anti-windup feedback:
 Arrays are ``(N, C)`` with the columns in ``batch.channels`` order (default "z", "yaw",
 "x", "y"): positions in m (yaw in rad) in, speed commands in m/s (rad/s) out, as the scalar
 laws. ``dt_s`` (s) is one step length for all vehicles or one per vehicle (shape ``(N,)``).
-``ref_rate`` (``(N, C)``, m/s and rad/s, optional) is the references' rate for the feed-forward
-(``kff``), as the scalar laws' ``ref_rate``; :meth:`BatchLaw.restart_reference` is the scalar
+``ref_rate`` and ``ref_acc`` (``(N, C)``, m/s and m/s^2 or rad/s and rad/s^2, optional) are the
+references' derivatives for the feed-forward (``kff``, ``tff_s``), as the scalar laws' arguments; :meth:`BatchLaw.restart_reference` is the scalar
 ``restart_reference`` for the vehicles of a mask.
 ``mask`` (``(N,)`` bools) steps only some vehicles: the others keep their state and get
 their last applied command back (a vehicle without a new pose this tick). Refused inputs
@@ -48,7 +48,7 @@ from controllers.adrc import ADRC
 from controllers.errors import ControllerInputError, ControllerParamError, InvalidTimeStep, NonFiniteInput
 from controllers.factory import LAW_NAMES, make_law
 from controllers.hod import HOD
-from controllers.hodfc import HODFC
+from controllers.hodfc import HODFC, LIMITED_TOL
 from controllers.law import MAX_INPUT, ChannelLaw
 from controllers.pid import PID
 
@@ -298,19 +298,21 @@ class BatchLaw(abc.ABC):
         return good
 
     def update(self, y_ref: ArrayLike, y: ArrayLike, dt_s: ArrayLike, *, ref_rate: ArrayLike | None = None,
-               mask: ArrayLike | None = None) -> F64:
+               ref_acc: ArrayLike | None = None, mask: ArrayLike | None = None) -> F64:
         """One tick of the vehicles in ``mask`` (default: all): the (N, C) commands.
 
-        ``ref_rate``: the references' (N, C) rates for the feed-forward (None: estimated, as the
-        scalar laws do). Vehicles not in ``mask`` are untouched and get their last applied
-        commands back. A loop's first tick after construction starts it as ``reset(y_ref, y)`` would.
+        ``ref_rate``/``ref_acc``: the references' (N, C) derivatives for the feed-forward (None:
+        estimated, as the scalar laws do). Vehicles not in ``mask`` are untouched and get their last
+        applied commands back. A loop's first tick after construction starts it as
+        ``reset(y_ref, y)`` would.
         """
         r, m = self._in(y_ref, "y_ref"), self._in(y, "y")
         rate = None if ref_rate is None else self._in(ref_rate, "ref_rate")
+        acc = None if ref_acc is None else self._in(ref_acc, "ref_acc")
         loops = self._loops(mask)
         dt = self._dt(dt_s, loops)
-        self._check(loops, (("update y_ref", r), ("update y", m)) + ((("update ref_rate", rate),)
-                                                                       if rate is not None else ()))
+        given = tuple((f"update {w}", a) for w, a in (("ref_rate", rate), ("ref_acc", acc)) if a is not None)
+        self._check(loops, (("update y_ref", r), ("update y", m), *given))
         if loops is not None:
             # Loops not stepped compute on harmless stand-ins; their results are dropped.
             r = np.where(loops, r, self._ref_last)
@@ -325,7 +327,7 @@ class BatchLaw(abc.ABC):
             last_r, last_m = self._ref_last[sl], self._meas_last[sl]
             r[sl] = last_r + wrap_pi(r[sl] - last_r)
             m[sl] = last_m + wrap_pi(m[sl] - last_m)
-        u_raw, commit = self._step(r, m, dt, loops, rate)
+        u_raw, commit = self._step(r, m, dt, loops, rate, acc)
         u = self._clip(u_raw) if self._limited else u_raw
         if not _all_within(u if loops is None else u[loops], math.inf):
             bad = ~np.isfinite(u) if loops is None else loops & ~np.isfinite(u)
@@ -405,12 +407,12 @@ class BatchLaw(abc.ABC):
         """The reference side of ``rows`` restarts on ``r`` (unwrapped on yaw), ``rate``, ``acc``."""
 
     @abc.abstractmethod
-    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None,
-              rate: F64 | None) -> tuple[F64, Commit]:
+    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None, rate: F64 | None,
+              acc: F64 | None) -> tuple[F64, Commit]:
         """Unclipped commands (M,) of every loop (``r``, ``m`` unwrapped on yaw; ``dt`` s, a float
-        or (M,); ``rate`` the caller's reference rates or None) and ``commit(rows)`` that stores
-        the new state of ``rows`` (None: all). Changes no state itself; ``loops`` (None: all) are
-        the loops stepped, for error checks."""
+        or (M,); ``rate``, ``acc`` the caller's reference derivatives or None) and ``commit(rows)``
+        that stores the new state of ``rows`` (None: all). Changes no state itself; ``loops``
+        (None: all) are the loops stepped, for error checks."""
 
     # --- shared helpers -----------------------------------------------------------------
 
@@ -536,11 +538,17 @@ class BatchHODFC(BatchLaw):
         self._k3 = np.array([law.k[2] for law in hodfc])
         self._neg_lam = -np.array([law.lam for law in hodfc])
         self._kff = np.array([law.kff for law in hodfc])
+        self._tff = np.array([law.tff_s for law in hodfc])
         self._any_ff = bool(self._kff.any())
+        self._any_lead = bool((self._kff * self._tff).any())
+        self._clamp = np.array([law.anti_windup == "clamp" for law in hodfc])
+        self._any_clamp = bool(self._clamp.any())
         # HOD column 0 differentiates the reference, column 1 the measurement (same parameters).
         self._hods = _HodBank([law.hods[0] for law in hodfc], k=2)
         self._u_hat = np.zeros(self._m)
-        self._ff = np.zeros(self._m)  # kff · ṙ of the last tick per loop
+        self._ff = np.zeros(self._m)  # the feed-forward of the last tick per loop
+        self._u_raw = np.zeros(self._m)  # the last command before any limit (anti_windup = "clamp")
+        self._e_prev = np.zeros((self._m, 2))  # the last tick's (ê2, ê3)
         self._decay = _LruCache()
 
     @property
@@ -554,12 +562,17 @@ class BatchHODFC(BatchLaw):
         self._hods.reset(rows, z)
         self._u_hat[rows] = u0[rows]
         self._ff[rows] = 0.0
+        self._u_raw[rows] = u0[rows]
+        self._e_prev[rows] = 0.0
 
     def _restart_ref_state(self, rows: Mask, r: F64, rate: F64, acc: F64) -> None:
+        # The jump's share an exact differentiator would leave in the filter (HODFC._restart_reference).
+        jump = r - self._hods.x[:, 0, 0]
+        self._u_hat[rows] += (-self._neg_lam * self._k1 * jump)[rows]
         self._hods.restart(rows, 0, r, rate, acc)
 
-    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None,
-              rate: F64 | None) -> tuple[F64, Commit]:
+    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None, rate: F64 | None,
+              acc: F64 | None) -> tuple[F64, Commit]:
         # The filter first absorbs the command held over the interval that just ended, less its
         # feed-forward share.
         if isinstance(dt, float):
@@ -573,6 +586,12 @@ class BatchHODFC(BatchLaw):
             decay = np.exp(self._neg_lam * dt)
             rest = 1.0 - decay
         u_hat = decay * self._u_hat + rest * (self._u_applied - self._ff if self._any_ff else self._u_applied)
+        if self._any_clamp:
+            # After a limited command only the derivative share goes on (HODFC's anti_windup = "clamp").
+            limited = self._clamp & (np.abs(self._u_applied - self._u_raw) > LIMITED_TOL)
+            if limited.any():
+                share = self._u_hat + rest * (self._k1 * self._e_prev[:, 0] + self._k3 * self._e_prev[:, 1])
+                u_hat = np.where(limited, share, u_hat)
         z = np.empty((self._m, 2))
         z[:, 0], z[:, 1] = r, m
         x, t, est0, est1, est2 = self._hods.propose(z, dt if isinstance(dt, float) else dt[:, None])
@@ -587,7 +606,10 @@ class BatchHODFC(BatchLaw):
         u = self._k2 * e0 + self._k1 * e1 + self._k3 * e2 + u_hat
         ff = self._ff
         if self._any_ff:
-            ff = self._kff * (est1[:, 0] if rate is None else rate)
+            lead = est1[:, 0] if rate is None else rate
+            if self._any_lead:
+                lead = lead + self._tff * (est2[:, 0] if acc is None else acc)
+            ff = self._kff * lead
             u = u + ff
 
         def commit(rows: Mask | None) -> None:
@@ -596,6 +618,10 @@ class BatchHODFC(BatchLaw):
             self._u_hat[sel] = u_hat[sel]
             if self._any_ff:
                 self._ff[sel] = ff[sel]
+            if self._any_clamp:
+                self._u_raw[sel] = u[sel]
+                self._e_prev[sel, 0] = e1[sel]
+                self._e_prev[sel, 1] = e2[sel]
 
         return u, commit
 
@@ -616,8 +642,11 @@ class BatchPID(BatchLaw):
         self._tf = np.array([float(law.params["tf_s"]) for law in pid])
         self._dw = np.array([float(law.params["d_weight"]) for law in pid])
         self._kff = np.array([float(law.params["kff"]) for law in pid])
+        self._tff = np.array([float(law.params["tff_s"]) for law in pid])
         self._any_ff = bool(self._kff.any())
+        self._any_lead = bool((self._kff * self._tff).any())
         self._ref_deriv = np.zeros(self._m)
+        self._ref_deriv2 = np.zeros(self._m)
         self._integral = np.zeros(self._m)
         self._deriv = np.zeros(self._m)
         self._prev_ref = np.zeros(self._m)
@@ -632,13 +661,15 @@ class BatchPID(BatchLaw):
         self._prev_meas[rows] = m[rows]
         self._prev_v[rows] = u0[rows]
         self._ref_deriv[rows] = 0.0
+        self._ref_deriv2[rows] = 0.0
 
     def _restart_ref_state(self, rows: Mask, r: F64, rate: F64, acc: F64) -> None:
         self._prev_ref[rows] = r[rows]
         self._ref_deriv[rows] = rate[rows]
+        self._ref_deriv2[rows] = acc[rows]
 
-    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None,
-              rate: F64 | None) -> tuple[F64, Commit]:
+    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None, rate: F64 | None,
+              acc: F64 | None) -> tuple[F64, Commit]:
         factors = self._factors.get(_key(dt)) if isinstance(dt, float) else None
         if factors is None:
             # The back-calculation bleed 1 - e^{-dt/tt} and the derivative filter's e^{-dt/tf}.
@@ -656,15 +687,20 @@ class BatchPID(BatchLaw):
         slope = (self._dw * (r - self._prev_ref) - (m - self._prev_meas)) / dt
         deriv = keep * self._deriv + (1.0 - keep) * slope
         v = self._kp * e + integral + self._kd * deriv
-        ref_deriv = self._ref_deriv
+        ref_deriv, ref_deriv2 = self._ref_deriv, self._ref_deriv2
         if self._any_ff:
             ref_deriv = keep * ref_deriv + (1.0 - keep) * (r - self._prev_ref) / dt
-            v = v + self._kff * (ref_deriv if rate is None else rate)
+            lead = ref_deriv if rate is None else rate
+            if self._any_lead:
+                ref_deriv2 = keep * ref_deriv2 + (1.0 - keep) * (ref_deriv - self._ref_deriv) / dt
+                lead = lead + self._tff * (ref_deriv2 if acc is None else acc)
+            v = v + self._kff * lead
 
         def commit(rows: Mask | None) -> None:
             sel: Any = Ellipsis if rows is None else rows
             if self._any_ff:
                 self._ref_deriv[sel] = ref_deriv[sel]
+                self._ref_deriv2[sel] = ref_deriv2[sel]
             self._integral[sel] = integral[sel]
             self._deriv[sel] = deriv[sel]
             self._prev_ref[sel] = r[sel]
@@ -716,8 +752,8 @@ class BatchADRC(BatchLaw):
     def _restart_ref_state(self, rows: Mask, r: F64, rate: F64, acc: F64) -> None:
         self._hods.restart(rows, 0, r, rate, acc)
 
-    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None,
-              rate: F64 | None) -> tuple[F64, Commit]:
+    def _step(self, r: F64, m: F64, dt: float | F64, loops: Mask | None, rate: F64 | None,
+              acc: F64 | None) -> tuple[F64, Commit]:
         v = np.empty((self._m, 6))
         v[:, :2] = self._z
         v[:, 2] = self._u_applied

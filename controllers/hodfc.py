@@ -1,8 +1,8 @@
 """High-order differential feedback control (HODFC), the paper's eqs. (16)-(25), with an optional
 reference feed-forward (a two-degree-of-freedom HODFC).
 
-    u = K̄ · ê + û + kff · ṙ,    K̄ = [k2, k1, k3],    ê = [e1, e2, e3],       (eq. 25, + kff ṙ)
-    û = λ / (s + λ) · (u_applied - kff · ṙ)                                   (eq. 21)
+    u = K̄ · ê + û + u_ff,    K̄ = [k2, k1, k3],    ê = [e1, e2, e3],         (eq. 25, + u_ff)
+    û = λ / (s + λ) · (u_applied - u_ff),    u_ff = kff (ṙ + tff_s r̈)         (eq. 21)
 
 ê holds the HOD estimates of reference minus measured position and its first two
 derivatives (one HOD on each signal). k1 > 0 and k2 > 0 are required; k3 weighs the
@@ -27,17 +27,25 @@ k3, the leading coefficient), and with λ = 25 the cubic's slow poles are -0.19 
 a vehicle that lags a moving reference by seconds. The reference enters only through ê, so
 every metre per second the reference moves is an error before it is a command.
 
-The feed-forward. ``kff`` (0..1, default 0: the paper's law exactly) adds kff·ṙ, the
-reference's rate (the trajectory's analytic derivative when the caller passes ``ref_rate``,
-else the reference HOD's estimate), so the command leads the error instead of following it;
-on ẏ = u with kff = 1 the error no longer sees the reference at all. The control filter is fed
-the feedback share only (u_applied - kff·ṙ), so û does not integrate the feed-forward and the
-law without feed-forward is unchanged.
+The feed-forward. ``kff`` (0..1, default 0: the paper's law exactly) adds
+u_ff = kff (ṙ + tff_s r̈), the reference's rate led by ``tff_s`` seconds of its acceleration (the
+trajectory's analytic derivatives when the caller passes ``ref_rate``/``ref_acc``, else the
+reference HOD's estimates), so the command leads the error instead of following it: on ẏ = u
+with kff = 1 the error no longer sees the reference at all, and on a plant with a lag T,
+tff_s = T takes the lag's first-order share of the error away too (1 + T s inverts 1/(T s + 1)
+to first order). The control filter is fed the feedback share only (u_applied - u_ff), so û
+does not integrate the feed-forward and the law without feed-forward is unchanged.
 
 The filter is discretised exactly for a command held constant between ticks,
-û_{k+1} = e^{-λ dt} û_k + (1 - e^{-λ dt}) (u_applied_k - kff ṙ_k), and is fed the command
+û_{k+1} = e^{-λ dt} û_k + (1 - e^{-λ dt}) (u_applied_k - u_ff_k), and is fed the command
 actually applied after the caller's limits: under saturation û stays at the saturated value
-instead of winding up (the filter's natural anti-windup).
+instead of winding up (the filter's natural anti-windup, ``anti_windup = "filter"``, the paper's).
+Unlimited, that update is û_{k+1} = û_k + (1 - e^{-λ dt}) K̄ê_k: û integrates K̄ê. So after a
+long saturated climb û holds the saturated command, and at zero error the command is still that:
+an overshoot. ``anti_windup = "clamp"`` (conditional integration) integrates, on the ticks after
+a limited command, only the derivative share, û_{k+1} = û_k + (1 - e^{-λ dt})(k1 ê2 + k3 ê3)_k:
+what the vehicle's motion takes off (λ k1 ∫ė2 is Kp's λ k1 share) goes on, the integral of the
+position error λ k2 ∫ê1 stops, as a PID's back-calculation stops its integrator.
 """
 
 from __future__ import annotations
@@ -48,9 +56,11 @@ from typing import Any
 
 from controllers import params as P
 from controllers.hod import HOD
-from controllers.law import ChannelLaw, Commit
+from controllers.law import ChannelLaw, Commit, feedforward_weights
 
 _LAW = "hodfc"
+#: A command counts as limited when what was applied differs from it by more than this (m/s, rad/s).
+LIMITED_TOL = 1e-9
 
 
 def _check_gains(k: object) -> tuple[float, float, float]:
@@ -95,13 +105,15 @@ class HODFC(ChannelLaw):
     ``k`` = K̄ = [k2, k1, k3] in Table 1's order (per m, per m/s, per m/s^2 of error, giving
     m/s of command; rad for yaw). ``a`` is both HODs' zero location (1/s), ``lam`` the
     control filter's λ (1/s), ``kff`` the reference feed-forward weight (0..1; 0 is the paper's
-    law), ``order``/``beta`` the HODs' n0 and restraint β.
+    law) and ``tff_s`` its lead (s), ``anti_windup`` "filter" (the paper's) or "clamp" (see the module
+    docstring), ``order``/``beta`` the HODs' n0 and restraint β.
     ``u_min``/``u_max`` optional own output limits (None: the caller limits and reports
     through ``applied``).
     """
 
     name = _LAW
-    PARAM_KEYS = ("k", "a", "lam", "kff", "order", "beta", "u_min", "u_max")
+    PARAM_KEYS = ("k", "a", "lam", "kff", "tff_s", "anti_windup", "order", "beta", "u_min", "u_max")
+    ANTI_WINDUP = ("filter", "clamp")
     # Alternative to "k" in from_params: K̄ from poles (see gains_from_poles).
     POLE_KEYS = ("poles", "scale", "k3")
 
@@ -113,6 +125,8 @@ class HODFC(ChannelLaw):
         *,
         channel: str = "z",
         kff: float = 0.0,
+        tff_s: float = 0.0,
+        anti_windup: str = "filter",
         order: int = 5,
         beta: float = 100.0,
         u_min: float | None = None,
@@ -120,8 +134,10 @@ class HODFC(ChannelLaw):
     ) -> None:
         super().__init__(channel, u_min, u_max)
         self._k = _check_gains(k)
-        self._kff = P.real(_LAW, "kff", kff, lo=0.0, lo_open=False, hi=1.0,
-                           hint="reference feed-forward weight; 0 is the paper's law")
+        self._kff, self._tff = feedforward_weights(_LAW, kff, tff_s)
+        if anti_windup not in self.ANTI_WINDUP:
+            raise P.fail(_LAW, "anti_windup", anti_windup, "must be 'filter' (the paper's) or 'clamp'")
+        self._clamp = anti_windup == "clamp"
         a_ = P.real(_LAW, "a", a, lo=0.0, hi=100.0, hint="the paper uses 2..30")
         self._lam = P.real(_LAW, "lam", lam, lo=0.0, hi=1000.0, hint="the paper uses 5..50")
         order_ = P.integer(_LAW, "order", order, lo=3, hi=10)
@@ -130,6 +146,7 @@ class HODFC(ChannelLaw):
         self._hod_meas = self._hod_ref.twin()
         self._u_hat = 0.0
         self._ff = 0.0  # kff · ṙ of the last tick: the feed-forward share of the applied command
+        self._u_raw = 0.0  # the last command before any limit (anti_windup = "clamp")
         self._e_hat = (0.0, 0.0, 0.0)
 
     @classmethod
@@ -143,6 +160,8 @@ class HODFC(ChannelLaw):
         k3: float = 0.0,
         channel: str = "z",
         kff: float = 0.0,
+        tff_s: float = 0.0,
+        anti_windup: str = "filter",
         order: int = 5,
         beta: float = 100.0,
         u_min: float | None = None,
@@ -150,8 +169,8 @@ class HODFC(ChannelLaw):
     ) -> HODFC:
         """HODFC with K̄ = [scale s1 s2, -scale (s1 + s2), k3] from closed-loop poles s1, s2."""
         k2, k1 = gains_from_poles(poles, scale)
-        return cls((k2, k1, k3), a, lam, channel=channel, kff=kff, order=order, beta=beta, u_min=u_min,
-                   u_max=u_max)
+        return cls((k2, k1, k3), a, lam, channel=channel, kff=kff, tff_s=tff_s, anti_windup=anti_windup,
+                   order=order, beta=beta, u_min=u_min, u_max=u_max)
 
     @classmethod
     def from_params(cls, channel: str, params: Mapping[str, Any]) -> HODFC:
@@ -186,6 +205,16 @@ class HODFC(ChannelLaw):
         return self._kff
 
     @property
+    def tff_s(self) -> float:
+        """The feed-forward's lead, s."""
+        return self._tff
+
+    @property
+    def anti_windup(self) -> str:
+        """"filter" (the paper's) or "clamp"."""
+        return "clamp" if self._clamp else "filter"
+
+    @property
     def hods(self) -> tuple[HOD, HOD]:
         """(reference HOD, measurement HOD); read them, do not feed them."""
         return self._hod_ref, self._hod_meas
@@ -198,6 +227,8 @@ class HODFC(ChannelLaw):
             "a": h.a,
             "lam": self._lam,
             "kff": self._kff,
+            "tff_s": self._tff,
+            "anti_windup": self.anti_windup,
             "order": h.order,
             "beta": h.beta,
             **self._base_params(),
@@ -213,17 +244,31 @@ class HODFC(ChannelLaw):
         self._hod_meas.reset(y0)
         self._u_hat = u0
         self._ff = 0.0
+        self._u_raw = u0
         self._e_hat = (self._error(y_ref0, y0), 0.0, 0.0)
 
     def _restart_reference(self, y_ref0: float, ref_rate: float, ref_acc: float) -> None:
+        # A jump of the reference (the new segment's start against the reference HOD's estimate)
+        # keeps what an exact differentiator would have made of it, less the impulses: through
+        # (1 + λ/s) k1 ė, a step Δ leaves λ k1 Δ in the filter (the proportional share Kp = k2 + λ k1
+        # holds for the step, as in the PID with the same loop); the impulse k1 Δ δ(t), the
+        # derivative kick, is what the restart leaves out. A continuous reference jumps by ~0.
+        jump = y_ref0 - float(self._hod_ref.state[0])
+        self._u_hat += self._lam * self._k[1] * jump
         self._hod_ref.reset(y_ref0, rate=ref_rate, acc=ref_acc)
 
-    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None) -> tuple[float, Commit]:
+    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None,
+              ref_acc: float | None) -> tuple[float, Commit]:
         # The filter first absorbs the command held over the interval that just ended, less its
         # feed-forward share (kff = 0: the applied command itself).
         decay = math.exp(-self._lam * dt_s)
-        held = self._u_applied - self._ff if self._kff else self._u_applied
-        u_hat = decay * self._u_hat + (1.0 - decay) * held
+        if self._clamp and abs(self._u_applied - self._u_raw) > LIMITED_TOL:
+            # The last command was limited: only the derivative share of K̄ê goes on (docstring).
+            _, e2, e3 = self._e_hat
+            u_hat = self._u_hat + (1.0 - decay) * (self._k[1] * e2 + self._k[2] * e3)
+        else:
+            held = self._u_applied - self._ff if self._kff else self._u_applied
+            u_hat = decay * self._u_hat + (1.0 - decay) * held
         ref = self._hod_ref.propose(y_ref, dt_s)
         meas = self._hod_meas.propose(y, dt_s)
         r_est, y_est = ref.values, meas.values
@@ -232,7 +277,10 @@ class HODFC(ChannelLaw):
         u = k2 * e_hat[0] + k1 * e_hat[1] + k3 * e_hat[2] + u_hat
         ff = 0.0
         if self._kff:
-            ff = self._kff * (r_est[1] if ref_rate is None else ref_rate)
+            rate = r_est[1] if ref_rate is None else ref_rate
+            if self._tff:
+                rate += self._tff * (r_est[2] if ref_acc is None else ref_acc)
+            ff = self._kff * rate
             u += ff
 
         def commit() -> None:
@@ -240,6 +288,7 @@ class HODFC(ChannelLaw):
             self._hod_meas.accept(meas)
             self._u_hat = u_hat
             self._ff = ff
+            self._u_raw = u
             self._e_hat = e_hat
 
         return u, commit

@@ -8,9 +8,10 @@ not, the returned ``u`` counts as applied. The applied value is what the law's i
 part sees over the next interval (HODFC's control filter, PID's back-calculation, ADRC's
 observer), which is what keeps them from winding up under saturation.
 
-The reference may come with its rate, ``update(..., ref_rate=r_dot)`` (m/s or rad/s): the
-trajectory's analytic derivative, which a law's reference feed-forward (``kff``, a
-two-degree-of-freedom law) uses instead of estimating it. ``restart_reference`` starts the
+The reference may come with its rate and acceleration, ``update(..., ref_rate=r_dot,
+ref_acc=r_ddot)`` (m/s and m/s^2, or rad/s and rad/s^2): the trajectory's analytic derivatives,
+which a law's reference feed-forward (``kff``, ``tff_s``: a two-degree-of-freedom law) uses
+instead of estimating them. ``restart_reference`` starts the
 reference side of a law anew at the start of a trajectory segment (the paper starts its
 differentiators with the experiment), leaving the measurement side and the integrating part
 running.
@@ -97,23 +98,26 @@ class ChannelLaw(abc.ABC):
     def diagnostics(self) -> dict[str, float]:
         """Internal signals of the last tick (errors, estimates, filter states) for telemetry."""
 
-    def update(self, y_ref: float, y: float, dt_s: float, *, ref_rate: float | None = None) -> float:
+    def update(self, y_ref: float, y: float, dt_s: float, *, ref_rate: float | None = None,
+               ref_acc: float | None = None) -> float:
         """One tick: the command for reference ``y_ref`` and measurement ``y``, ``dt_s`` after the last.
 
-        ``ref_rate``: the reference's rate at this tick (m/s, rad/s), e.g. the trajectory's analytic
-        derivative; ``None``: the law estimates it where it needs it (its reference HOD). Only the
-        feed-forward uses it (``kff``; ADRC's reference rate), so with ``kff = 0`` it changes nothing.
-        The first tick after construction starts the law as ``reset(y_ref, y)`` would.
+        ``ref_rate``, ``ref_acc``: the reference's rate and acceleration at this tick (m/s and m/s^2,
+        rad/s and rad/s^2), e.g. the trajectory's analytic derivatives; ``None``: the law estimates
+        them where it needs them (its reference HOD). Only the feed-forward uses them (``kff``,
+        ``tff_s``), so with ``kff = 0`` they change nothing. The first tick after construction starts
+        the law as ``reset(y_ref, y)`` would.
         """
         r = checked_input(f"{self.name}.update y_ref", y_ref)
         m = checked_input(f"{self.name}.update y", y)
         rate = None if ref_rate is None else checked_input(f"{self.name}.update ref_rate", ref_rate)
+        acc = None if ref_acc is None else checked_input(f"{self.name}.update ref_acc", ref_acc)
         dt = P.time_step(dt_s)
         if not self._ready:
             self.reset(r, m)
         r_u = self._ref_unwrap.peek(r)
         m_u = self._meas_unwrap.peek(m)
-        u_raw, commit = self._step(r_u, m_u, dt, rate)
+        u_raw, commit = self._step(r_u, m_u, dt, rate, acc)
         u = self._clip(u_raw)
         if not math.isfinite(u):
             raise NonFiniteInput(f"{self.name}.update: the command overflowed (y_ref = {y_ref}, y = {y})")
@@ -157,9 +161,10 @@ class ChannelLaw(abc.ABC):
         restraint sigma counts from now, as in the paper, where both HODs start with the
         experiment: fed a step into a HOD that has run for minutes, the eq. (13) HOD's overshoot
         becomes a command that first goes the wrong way. The measurement HOD, the control filter
-        and the integrators keep running, so the command does not jump. PID forgets the previous
-        reference (no derivative kick through ``d_weight``). Before the first tick it changes
-        nothing: the first tick starts the whole law (:meth:`reset`).
+        and the integrators keep running; HODFC's filter takes what an exact differentiator would
+        leave of a jump (λ k1 Δ; not the derivative kick). PID forgets the previous reference (no
+        derivative kick through ``d_weight``). Before the first tick it changes nothing: the first
+        tick starts the whole law (:meth:`reset`).
         """
         r = checked_input(f"{self.name}.restart_reference y_ref0", y_ref0)
         rate = checked_input(f"{self.name}.restart_reference ref_rate", ref_rate)
@@ -173,12 +178,13 @@ class ChannelLaw(abc.ABC):
     # --- what a law implements -------------------------------------------------------
 
     @abc.abstractmethod
-    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None) -> tuple[float, Commit]:
+    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None,
+              ref_acc: float | None) -> tuple[float, Commit]:
         """The unclipped command and a callable that commits the new state.
 
-        ``y_ref``/``y`` are unwrapped on the yaw channel; ``ref_rate`` is the caller's reference
-        rate or None; ``self._u_applied`` is the command held over the interval that just ended.
-        Must not change state itself.
+        ``y_ref``/``y`` are unwrapped on the yaw channel; ``ref_rate``/``ref_acc`` are the caller's
+        reference derivatives or None; ``self._u_applied`` is the command held over the interval
+        that just ended. Must not change state itself.
         """
 
     @abc.abstractmethod
@@ -209,3 +215,12 @@ class ChannelLaw(abc.ABC):
     def _checked_params(cls, given: Mapping[str, Any], allowed: tuple[str, ...]) -> dict[str, Any]:
         P.check_keys(cls.name, given, allowed)
         return dict(given)
+
+
+def feedforward_weights(law: str, kff: object, tff_s: object) -> tuple[float, float]:
+    """The feed-forward parameters every law shares, checked: ``kff`` in [0, 1] (0: none, the paper's
+    HODFC and PID) and ``tff_s`` in [0, 2] s, the lead of u_ff = kff (r_dot + tff_s r_ddot)."""
+    k = P.real(law, "kff", kff, lo=0.0, lo_open=False, hi=1.0, hint="reference feed-forward weight; 0: none")
+    t = P.real(law, "tff_s", tff_s, lo=0.0, lo_open=False, hi=2.0,
+               hint="feed-forward lead, s: the plant's lag and delay the feed-forward makes up for")
+    return k, t

@@ -24,10 +24,11 @@ factor (1 - e^{-dt/tt}), so no dt can make it overshoot.
 The derivative acts on the measurement (d_weight = 0) so a reference step gives no
 derivative kick; d_weight = 1 differentiates the error, which helps a moving reference.
 
-``kff`` (0..1, default 0: the paper's PID) adds kff·ṙ, the reference's rate: the caller's
-``ref_rate`` (the trajectory's analytic derivative), else the reference's slope filtered like
-the derivative. The feed-forward is part of the unlimited output v, so the back-calculation
-still sees only what the limits took away.
+``kff`` (0..1, default 0: the paper's PID) and ``tff_s`` add HODFC's feed-forward,
+kff (ṙ + tff_s r̈): the caller's ``ref_rate``/``ref_acc`` (the trajectory's analytic
+derivatives), else the reference's slope and the slope's slope, each filtered like the
+derivative. The feed-forward is part of the unlimited output v, so the back-calculation still
+sees only what the limits took away.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from controllers import params as P
-from controllers.law import ChannelLaw, Commit
+from controllers.law import ChannelLaw, Commit, feedforward_weights
 
 _LAW = "pid"
 
@@ -46,7 +47,7 @@ class PID(ChannelLaw):
     """PID on one channel; gains in command units per m (or rad) of error, per m, per m/s."""
 
     name = _LAW
-    PARAM_KEYS = ("kp", "ki", "kd", "tf_s", "tt_s", "d_weight", "kff", "u_min", "u_max")
+    PARAM_KEYS = ("kp", "ki", "kd", "tf_s", "tt_s", "d_weight", "kff", "tff_s", "u_min", "u_max")
 
     def __init__(
         self,
@@ -59,6 +60,7 @@ class PID(ChannelLaw):
         tt_s: float | None = None,
         d_weight: float = 0.0,
         kff: float = 0.0,
+        tff_s: float = 0.0,
         u_min: float | None = None,
         u_max: float | None = None,
     ) -> None:
@@ -75,9 +77,9 @@ class PID(ChannelLaw):
         else:
             self._tt_s = self._default_tracking_time()
         self._d_weight = P.real(_LAW, "d_weight", d_weight, lo=0.0, lo_open=False, hi=1.0)
-        self._kff = P.real(_LAW, "kff", kff, lo=0.0, lo_open=False, hi=1.0,
-                           hint="reference feed-forward weight; 0 is the paper's PID")
+        self._kff, self._tff = feedforward_weights(_LAW, kff, tff_s)
         self._ref_deriv = 0.0  # the reference's filtered slope (feed-forward without ref_rate)
+        self._ref_deriv2 = 0.0  # and the slope's (without ref_acc)
         self._integral = 0.0
         self._deriv = 0.0
         self._prev_ref = 0.0
@@ -121,6 +123,7 @@ class PID(ChannelLaw):
             "tt_s": self._tt_s if self._tt_given else None,
             "d_weight": self._d_weight,
             "kff": self._kff,
+            "tff_s": self._tff,
             **self._base_params(),
         }
 
@@ -136,13 +139,16 @@ class PID(ChannelLaw):
         self._prev_meas = y0
         self._prev_v = u0
         self._ref_deriv = 0.0
+        self._ref_deriv2 = 0.0
         self._terms = (self._kp * self._error(y_ref0, y0), self._integral, 0.0)
 
     def _restart_reference(self, y_ref0: float, ref_rate: float, ref_acc: float) -> None:
         self._prev_ref = y_ref0
         self._ref_deriv = ref_rate
+        self._ref_deriv2 = ref_acc
 
-    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None) -> tuple[float, Commit]:
+    def _step(self, y_ref: float, y: float, dt_s: float, ref_rate: float | None,
+              ref_acc: float | None) -> tuple[float, Commit]:
         e = self._error(y_ref, y)
         integral = 0.0
         if self._ki > 0.0:
@@ -158,15 +164,20 @@ class PID(ChannelLaw):
         deriv = keep * self._deriv + (1.0 - keep) * slope
         terms = (self._kp * e, integral, self._kd * deriv)
         v = terms[0] + terms[1] + terms[2]
-        ref_deriv = self._ref_deriv
+        ref_deriv, ref_deriv2 = self._ref_deriv, self._ref_deriv2
         if self._kff:
             ref_deriv = keep * ref_deriv + (1.0 - keep) * (y_ref - self._prev_ref) / dt_s
-            v += self._kff * (ref_deriv if ref_rate is None else ref_rate)
+            rate = ref_deriv if ref_rate is None else ref_rate
+            if self._tff:
+                ref_deriv2 = keep * ref_deriv2 + (1.0 - keep) * (ref_deriv - self._ref_deriv) / dt_s
+                rate += self._tff * (ref_deriv2 if ref_acc is None else ref_acc)
+            v += self._kff * rate
 
         def commit() -> None:
             self._integral = integral
             self._deriv = deriv
             self._ref_deriv = ref_deriv
+            self._ref_deriv2 = ref_deriv2
             self._prev_ref = y_ref
             self._prev_meas = y
             self._prev_v = v

@@ -219,7 +219,7 @@ class BatchControl:
         arrays = (r_arr, m_arr, rate, acc, dt)
         try:
             self._step_masked(batch, arrays, mask, reset, restart)
-            u = batch.update(r_arr, m_arr, dt, ref_rate=rate, mask=mask)
+            u = batch.update(r_arr, m_arr, dt, ref_rate=rate, ref_acc=acc, mask=mask)
         except ValueError:
             # An overflow in one vehicle's laws (valid() passed its input): find it, one vehicle at
             # a time, so that the others still get their commands this tick.
@@ -238,7 +238,7 @@ class BatchControl:
 
     def _step_one_by_one(self, batch: Any, n: int, items: list[tuple[int, int, PendingTick]],
                          arrays: tuple[Any, ...], mask: Any, reset: Any, restart: Any) -> None:
-        r_arr, m_arr, rate, _acc, dt = arrays
+        r_arr, m_arr, rate, acc, dt = arrays
         for i, r, pending in items:
             if not mask[r]:
                 continue
@@ -246,7 +246,7 @@ class BatchControl:
             one[r] = True
             try:
                 self._step_masked(batch, arrays, one, reset, restart)
-                u = batch.update(r_arr, m_arr, dt, ref_rate=rate, mask=one)
+                u = batch.update(r_arr, m_arr, dt, ref_rate=rate, ref_acc=acc, mask=one)
             except ValueError as exc:
                 pending.cmd = self.flights[i].law_refused(exc)
                 continue

@@ -210,13 +210,14 @@ class ControlCore:
              offset: Mapping[str, float] | None = None) -> CommandEnu:
         """One control tick: laws, then limits and geofence; the limited command is reported to the laws.
 
-        The laws get the reference's analytic rates for their feed-forward. ``offset``: a
+        The laws get the reference's analytic derivatives for their feed-forward. ``offset``: a
         command-side disturbance by channel (m/s, rad/s), added to the laws' output before the
         limits; each law is told the limited command minus the offset (its own share), so the
         disturbance acts on the loop like an outside push, not like the law's own output."""
         refs, meas = _channels(ref.pos_enu_m, ref.yaw_rad), _channels(pos_enu_m, yaw_rad)
-        rates = ref.rates()
-        u = {ch: float(self.laws[ch].update(refs[ch], meas[ch], dt_s, ref_rate=rates[ch])) for ch in _CHANNELS}
+        rates, accs = ref.rates(), ref.accelerations()
+        u = {ch: float(self.laws[ch].update(refs[ch], meas[ch], dt_s, ref_rate=rates[ch], ref_acc=accs[ch]))
+             for ch in _CHANNELS}
         cmd, applied = self.finish(u, pos_enu_m, offset)
         for ch, value in applied.items():
             self.laws[ch].applied(value)
@@ -634,11 +635,14 @@ class Flight:
                                                f"{cfg.controller} {cfg.trajectory.name} ({self.record_dir.name})"),
                                **fleet_kw)
         meta = {"controller": cfg.controller, "trajectory": cfg.trajectory.name, "duration_s": self.duration_s,
-                "rate_hz": cfg.loop.rate_hz, "vehicle": cfg.vehicle, "loop_mode": self.mode, **self.meta}
+                "rate_hz": cfg.loop.rate_hz, "vehicle": cfg.vehicle, "loop_mode": self.mode,
+                "gain_set": cfg.describe_gains(),
+                "gains": {ch: law.params for ch, law in self.core.laws.items()}, **self.meta}
         recorder = FlightRecorder(self.record_dir, meta=meta, config=cfg.resolved_dict(), rerun=self._rerun,
                                   pool=self.writer_pool)
         recorder.open()
         self._recorder = recorder
+        self._say_raw("config", f"{cfg.controller} gains: {cfg.describe_gains()}")
         self._rerun.log_reference_path(self.traj.path(self.duration_s))
         lo, hi = cfg.geofence.min_enu_m, cfg.geofence.max_enu_m
         self._rerun.log_geofence(lo, hi)

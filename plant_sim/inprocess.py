@@ -85,6 +85,7 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
     rate = cfg.loop.rate_hz
     dt = 1.0 / rate
     start_pos, start_yaw = traj.start_pose()
+    hold = RefPose((float(start_pos[0]), float(start_pos[1]), float(start_pos[2])), float(start_yaw))
     veh = SimVehicle(_airframe(plant.airframe), physics_rate_hz=plant.physics_rate_hz, seed=plant.seed)
     veh.reset((float(start_pos[0]), float(start_pos[1]), float(start_pos[2])), float(start_yaw), hovering=True)
     ap = make_autopilot(plant.autopilot, veh, plant.px4, plant.ardupilot)
@@ -130,7 +131,10 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
                 row[1:5] = (p[0], p[1], p[2], fused.yaw_rad)
                 try:
                     if last_law_t is None:
-                        core.reset(ref, p, fused.yaw_rad)
+                        # As in a flight: the laws were holding the start pose, and the trajectory
+                        # is a new reference segment (a jump when the start pose is elsewhere).
+                        core.reset(hold, p, fused.yaw_rad)
+                        core.restart_reference(ref)
                         last_law_t = t - dt
                     cmd = core.step(ref, p, fused.yaw_rad, t - last_law_t)
                     last_law_t = t

@@ -64,6 +64,8 @@ def test_overrides_replace_defaults() -> None:
         "a": 3.0,
         "lam": 20.0,
         "kff": 0.0,
+        "tff_s": 0.0,
+        "anti_windup": "filter",
         "order": 5,
         "beta": 100.0,
         "u_min": None,

@@ -161,11 +161,36 @@ def test_restart_before_the_first_tick_changes_nothing() -> None:
     assert a.update(0.5, 0.4, H) == b.update(0.5, 0.4, H)
 
 
+def test_a_lead_on_the_feedforward_makes_up_for_the_plant_lag() -> None:
+    """u_ff = kff (ṙ + tff_s r̈): on a plant with a 0.3 s lag, a lead of 0.3 s takes most of the
+    remaining tracking error away (with the analytic derivatives and with the laws' own estimates).
+    ADRC has no lead: its observer takes the lag already."""
+    for name in ("hodfc", "pid"):
+        err = {}
+        for tff, give in ((0.0, True), (0.3, True), (0.3, False)):
+            law = make_law(name, "z", {"kff": 1.0, "tff_s": tff})
+            plant = LaggedIntegrator(1.0, 0.3)
+            law.reset(1.0, 1.0, ref_rate=0.12)
+            e = []
+            for k in range(4800):
+                tk = k * H
+                u = law.update(_sine(tk), plant.y, H, ref_rate=_sine_rate(tk) if give else None,
+                               ref_acc=-0.048 * math.sin(0.4 * tk) if give else None)
+                plant.step(u)
+                if tk > 20.0:
+                    e.append(abs(_sine(tk) - plant.y))
+            err[(tff, give)] = float(np.mean(e))
+        assert err[(0.3, True)] < err[(0.0, True)] / 3.0, (name, err)
+        assert err[(0.3, False)] < err[(0.0, True)] / 2.0, (name, err)
+
+
 def test_feedforward_weight_is_checked() -> None:
     for name in ("hodfc", "pid", "adrc"):
         for bad in (-0.1, 1.5, math.nan):
             with pytest.raises(ValueError, match="kff"):
                 make_law(name, "x", {"kff": bad})
+        with pytest.raises(ValueError, match="tff_s" if name != "adrc" else "unknown parameter"):
+            make_law(name, "x", {"tff_s": -0.1})
     with pytest.raises(ValueError, match="ref_rate"):
         make_law("hodfc", "x").update(0.0, 0.0, H, ref_rate=math.inf)
 
@@ -176,7 +201,10 @@ def test_batch_equals_scalar_with_feedforward_rates_and_restarts(name: str) -> N
     reference restarts of some vehicles and masks give each loop the scalar law's output."""
     rng = np.random.default_rng(7)
     n = 3
-    overrides = [{ch: {"kff": 1.0} for ch in CHANNELS}, {"x": {"kff": 0.5}, "yaw": {"kff": 0.3}}, {}]
+    lead = {"tff_s": 0.3} if name != "adrc" else {}
+    clamp = {"anti_windup": "clamp"} if name == "hodfc" else {}
+    overrides = [{ch: {"kff": 1.0, **lead, **clamp} for ch in CHANNELS}, {"x": {"kff": 0.5, **clamp},
+                                                                          "yaw": {"kff": 0.3}}, {}]
     scalar = [[make_law(name, ch, dict(ov.get(ch, {}))) for ch in CHANNELS] for ov in overrides]
     batch = make_batch(name, n, overrides=overrides)
     worst = 0.0
@@ -186,6 +214,8 @@ def test_batch_equals_scalar_with_feedforward_rates_and_restarts(name: str) -> N
                          1.8 * math.sin(0.4 * t + i), 1.8 * math.cos(0.4 * t + i)] for i in range(n)])
         rate = np.array([[0.12 * math.cos(0.4 * t + i), 0.9, 0.72 * math.cos(0.4 * t + i),
                           -0.72 * math.sin(0.4 * t + i)] for i in range(n)])
+        acc = np.array([[-0.048 * math.sin(0.4 * t + i), 0.0, -0.288 * math.sin(0.4 * t + i),
+                         -0.288 * math.cos(0.4 * t + i)] for i in range(n)])
         meas = ref + rng.normal(0.0, 0.02, ref.shape)
         meas[:, 1] = np.remainder(meas[:, 1] + math.pi, 2 * math.pi) - math.pi
         give = k % 5 != 0
@@ -196,15 +226,31 @@ def test_batch_equals_scalar_with_feedforward_rates_and_restarts(name: str) -> N
                 for j, law in enumerate(scalar[i]):
                     law.restart_reference(ref[i, j], ref_rate=rate[i, j], ref_acc=-0.1 * ref[i, j])
         mask = rng.random(n) > 0.2
-        u_b = batch.update(ref, meas, H, ref_rate=rate if give else None, mask=mask)
+        u_b = batch.update(ref, meas, H, ref_rate=rate if give else None, ref_acc=acc if give else None, mask=mask)
         for i in range(n):
             for j, law in enumerate(scalar[i]):
-                u_s = law.update(ref[i, j], meas[i, j], H, ref_rate=rate[i, j] if give else None) if mask[i] \
-                    else law.u_applied
+                u_s = law.update(ref[i, j], meas[i, j], H, ref_rate=rate[i, j] if give else None,
+                                 ref_acc=acc[i, j] if give else None) if mask[i] else law.u_applied
                 worst = max(worst, abs(u_s - u_b[i, j]))
-        sent = np.clip(u_b, -0.5, 0.5)
+        sent = np.clip(u_b, -0.3, 0.3)  # often limited: the anti-windup paths run
         batch.applied(sent, mask=mask)
         for i in np.flatnonzero(mask):
             for j, law in enumerate(scalar[i]):
                 law.applied(sent[i, j])
     assert worst <= 1e-12
+
+
+def test_clamp_anti_windup_stops_the_saturated_overshoot() -> None:
+    """A 0.6 m step at a 0.3 m/s limit with high gains: the paper's filter anti-windup holds the
+    saturated command in û and overshoots; "clamp" integrates only the derivative share while the
+    command is limited and overshoots less. Unlimited, the two are the same law."""
+    gains = {"k": [3.9, 0.57, 0.0], "a": 3.0, "lam": 1.4}
+    peak = {}
+    for mode in ("filter", "clamp"):
+        law = make_law("hodfc", "z", {**gains, "anti_windup": mode})
+        t, y, u = _fly(law, _step_ref, _zero, 0.1, 12.0, tau_s=0.2, restart_at=5.0, u_max=0.3)
+        peak[mode] = float(y.max()) - 0.7
+    assert peak["clamp"] < 0.5 * peak["filter"], peak
+    t_f, y_f, _ = _fly(make_law("hodfc", "z", gains), _sine, _sine_rate, 1.0, 10.0)
+    t_c, y_c, _ = _fly(make_law("hodfc", "z", {**gains, "anti_windup": "clamp"}), _sine, _sine_rate, 1.0, 10.0)
+    assert np.array_equal(y_f, y_c)

@@ -37,6 +37,7 @@ def _register() -> None:
     from gcs import fly_cli as _fly_cli  # noqa: F401
     from gcs import keygen_cli as _keygen_cli  # noqa: F401
     from gcs import report as _report  # noqa: F401  (gcs report, gcs runs)
+    from gcs import tune_cli as _tune_cli  # noqa: F401
     from plant_sim import cli as _sim_cli  # noqa: F401  (gcs sim)
 
 

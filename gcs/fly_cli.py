@@ -288,6 +288,13 @@ def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, loc
     result.raise_if_not_completed()
 
 
+def _sim_airframe(cfg: FlightConfig, option: str | None) -> str:
+    """The airframe ``--sim`` flies: ``--airframe``, else the config's ``[sim] airframe``, else the plant's default."""
+    from plant_sim.airframes import DEFAULT_AIRFRAME
+
+    return option or str(cfg.sim.get("airframe") or DEFAULT_AIRFRAME)
+
+
 def _file_trajectory_name(config: Path | None) -> str | None:
     """The trajectory name a config file sets (None: none, or the file is unreadable: load_config says why)."""
     if config is None:
@@ -321,6 +328,7 @@ def print_summary(console: Console, result: Any, cfg: FlightConfig) -> None:
         console.print(table)
     else:
         console.print(f"{cfg.controller} on {cfg.trajectory.name}: {result.outcome.value}, no tracking phase to score")
+    console.print(f"gains: {cfg.describe_gains()}", soft_wrap=True)
     loop = m.get("loop", {}) or {}
     lat = loop.get("latency_ms", {}) or {}
 
@@ -368,6 +376,7 @@ def fly(
     disturb_endpoint: Annotated[str, typer.Option("--disturb-endpoint", help="Zenoh endpoint this flight listens on for `gcs disturb --target command` (none: only its --zenoh endpoints).")] = DEFAULT_COMMAND_ENDPOINT,
     vehicles: Annotated[int | None, typer.Option("--vehicles", min=1, max=MAX_FLEET, help="Fly N vehicles drone1..droneN (MAVLink ports 14550..14550+N-1, or --mavlink's port up) in a formation inside the geofence; with --sim one plant simulates them all. (default: one vehicle, or the config's [[vehicle]] tables)")] = None,
     spacing: Annotated[float | None, typer.Option("--spacing", help="With --vehicles: clearance between neighbouring vehicles' paths, m. (default: 1.0)")] = None,
+    gains: Annotated[str | None, typer.Option("--gains", help="Gain set: paper (Tables 1-2 exactly), tuned (the SITL airframe's, made by gcs tune) or a gain file from gcs tune. (default: with --sim tuned, unless the config sets gains; else the config's, the paper's by default)")] = None,
 ) -> None:
     """Fly a trajectory: connect, pre-flight checks, arm, take off, approach the start, track, land, record.
 
@@ -387,7 +396,7 @@ def fly(
              mocap_key=mocap_key, zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer,
              viewer_url=viewer_url, record=record, config=config, vehicle=vehicle, loop_mode=loop_mode, quiet=quiet,
              disturb=disturb, allow_command_disturb=allow_command_disturb, disturb_endpoint=disturb_endpoint,
-             vehicles=vehicles, spacing=spacing)
+             vehicles=vehicles, spacing=spacing, gains=gains)
     except KeyboardInterrupt:  # a Ctrl-C that arrived before this handler was installed
         raise FlightInterrupted("Ctrl-C before the flight started: stopped; nothing was commanded") from None
     finally:
@@ -422,8 +431,10 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
          zenoh_listen: list[str] | None, viewer: str | None, viewer_url: str | None, record: Path | None,
          config: Path | None, vehicle: str | None, loop_mode: LoopMode | None, quiet: bool,
          disturb: list[str] | None = None, allow_command_disturb: bool = False,
-         disturb_endpoint: str = "none", vehicles: int | None = None, spacing: float | None = None) -> None:
+         disturb_endpoint: str = "none", vehicles: int | None = None, spacing: float | None = None,
+         gains: str | None = None) -> None:
     from gcs.flight import Flight
+    from gcs.gain_sets import with_gain_set
     from gcs.recorder import default_run_dir
 
     if not sim and (autopilot is not None or airframe is not None or seed is not None):
@@ -437,6 +448,7 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
             zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer, viewer_url=viewer_url,
             record=record, vehicle=vehicle, loop_mode=loop_mode.value if loop_mode else None, sim=sim,
             lockstep=lockstep, disturb=disturb)
+        fleet = [with_gain_set(f, gains, sim_airframe=_sim_airframe(f, airframe) if sim else None) for f in fleet]
         _fly_fleet(holder, fleet, sim=sim, lockstep=lockstep, quiet=quiet, allow_command_disturb=allow_command_disturb,
                    sim_overrides={"autopilot": autopilot.value if autopilot else None, "airframe": airframe,
                                   "seed": seed})
@@ -446,6 +458,7 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
                        zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer, viewer_url=viewer_url,
                        record=record, vehicle=vehicle, loop_mode=loop_mode.value if loop_mode else None,
                        sim=sim, lockstep=lockstep, disturb=disturb)
+    cfg = with_gain_set(cfg, gains, sim_airframe=_sim_airframe(cfg, airframe) if sim else None)
     record_dir = cfg.record.dir if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, cfg.trajectory.name)
 
@@ -487,8 +500,8 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
     if not quiet:
         where = f"SITL plant ({expected.value if expected else 'px4'}{', lockstep' if lockstep else ''})" if sim \
             else cfg.mavlink.connection
-        err.print(f"flying {cfg.trajectory.name} for {flight.duration_s:g} s with {cfg.controller} via {where}; "
-                  f"recording to {record_dir}")
+        err.print(f"flying {cfg.trajectory.name} for {flight.duration_s:g} s with {cfg.controller} "
+                  f"(gains: {cfg.describe_gains()}) via {where}; recording to {record_dir}")
 
     holder.attach(flight)
     # Created only once the plan is accepted; the plant writes truth.csv into it from its first step.

@@ -1,29 +1,87 @@
-"""The ``gcs`` command. Each subcommand lives in the module of its capability and is registered here."""
+"""The ``gcs`` command. Each subcommand lives in the module of its capability and is registered here.
+
+:func:`main` is the console script: it turns every error a user can cause into one line on stderr
+and the exit code of :data:`gcs.errors.EXIT_CODES` (``--debug``, anywhere on the command line, or
+``GCS_DEBUG=1``, adds the traceback), and gives every command the same help conventions
+(:func:`polish`): plain text (no markup: ``[[vehicle]]`` prints as written), plain metavars, one
+way of writing defaults, ``-h``, case-insensitive choices and an ``Exit codes`` section.
+"""
 
 from __future__ import annotations
 
+import enum
 import os
+import re
 import sys
+import traceback
+from collections.abc import Iterable, Sequence
+from typing import Annotated, Any
 
 import typer
-from rich.console import Console
-from rich.markup import escape
 
 from gcs import __version__
-from gcs.errors import UserFacingError
+from gcs.errors import (
+    EXIT_CODES,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_USAGE,
+    UserFacingError,
+    did_you_mean,
+)
+
+#: ``gcs --debug ...`` (anywhere on the line) or this variable set to 1: tracebacks with the errors.
+DEBUG_ENV = "GCS_DEBUG"
 
 app = typer.Typer(
     name="gcs",
     help="Ground control station for model-independent quadrotor control (HODFC, PID, ADRC).\n\n"
     "Mocap poses come in over Zenoh, velocity + yaw-rate setpoints go out over MAVLink at 120 Hz, "
-    "every flight is recorded. `gcs fly --sim` flies the built-in SITL plant.",
-    no_args_is_help=True,
+    "every flight is recorded. `gcs fly --sim` flies the built-in SITL plant. `gcs COMMAND -h` "
+    "explains each command.",
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Help is plain text: option help may quote TOML ([[vehicle]]) and paths, which markup would eat.
+    rich_markup_mode=None,
+    context_settings={"help_option_names": ["-h", "--help"],
+                      # Choices, option names and commands in any case: --controller HODFC.
+                      "token_normalize_func": str.lower},
 )
 
 
-@app.command()
+def exit_codes_epilog(*codes: int, notes: dict[int, str] | None = None) -> str:
+    """An ``Exit codes`` section for a command's help: each code with its meaning (``notes`` for a
+    command's own wording). Click keeps a paragraph that starts with ``\\b`` as it is written."""
+    lines = ["\b", "Exit codes:"]
+    for code in codes:
+        lines.append(f"  {code:<4} {(notes or {}).get(code, EXIT_CODES[code])}")
+    return "\n".join(lines)
+
+
+def _debug_from(args: list[str]) -> bool:
+    """Take ``--debug`` out of ``args`` wherever it is; True if it was there or GCS_DEBUG=1."""
+    found = "--debug" in args
+    while "--debug" in args:
+        args.remove("--debug")
+    return found or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+@app.callback(invoke_without_command=True, epilog=exit_codes_epilog(*EXIT_CODES))
+def _root(
+    ctx: typer.Context,
+    version: Annotated[bool, typer.Option("--version", is_eager=True, help="Print the version and exit.")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show the traceback with an error (anywhere on the "
+                                                        "command line; or GCS_DEBUG=1).")] = False,
+) -> None:
+    if version:
+        typer.echo(f"gcs {__version__}")
+        raise typer.Exit(EXIT_OK)
+    if ctx.invoked_subcommand is None:
+        typer.echo(ctx.get_help())
+        raise typer.Exit(EXIT_OK)
+
+
+@app.command(epilog=exit_codes_epilog(0))
 def version() -> None:
     """Print the installed version."""
     typer.echo(f"gcs {__version__}")
@@ -40,35 +98,151 @@ def _register() -> None:
     from plant_sim import cli as _sim_cli  # noqa: F401  (gcs sim)
 
 
+# --- the same help conventions for every command -------------------------------------------------
+
+_METAVARS = {"str": "TEXT", "float": "FLOAT", "int": "INTEGER", "path": "PATH", "file": "FILE", "directory": "DIR"}
+
+
+def _plain_metavar(param: Any, ctx: Any) -> str | None:
+    """``TEXT``, ``FLOAT``, ``PATH``, ``hodfc|pid|adrc``: the value's kind, without Python's type
+    syntax (``<list[str]>``); repeatable options say so in their help."""
+    try:
+        shown = str(param.display_type(ctx))
+    except Exception:  # a parameter type without a display form: leave it to typer
+        return None
+    inner = shown.strip("<>")
+    inner = re.sub(r"^list\[(.*)\]$", r"\1", inner)
+    inner = re.sub(r" range$", "", inner)
+    if "|" in inner:
+        return inner
+    return _METAVARS.get(inner, inner.upper())
+
+
+def _default_text(value: Any) -> str | None:
+    if value is None or value is False or value == [] or value == ():
+        return None
+    if isinstance(value, enum.Enum):
+        value = value.value
+    if isinstance(value, list | tuple):
+        return ", ".join(str(v.value if isinstance(v, enum.Enum) else v) for v in value)
+    return str(value)
+
+
+def _click() -> Any:
+    """The click typer runs on: its own copy (typer 0.29 vendors it), else the click package."""
+    try:
+        from typer import _click as click
+    except ImportError:  # typer releases that depend on click instead
+        import click  # type: ignore[no-redef]
+    return click
+
+
+def polish(command: Any, ctx: Any = None) -> None:
+    """Give ``command`` and its subcommands the conventions of the module docstring: plain metavars,
+    defaults written ``(default: X)`` at the end of the help (never typer's ``[default: X]``)."""
+    click = _click()
+    ctx = ctx or click.Context(command, info_name=command.name)
+    for param in getattr(command, "params", []):
+        if param.param_type_name != "option" or getattr(param, "is_flag", False):
+            continue
+        if param.name in ("help", "version"):
+            continue
+        if param.metavar is None:
+            param.metavar = _plain_metavar(param, ctx)
+        help_text = param.help or ""
+        if "(default:" not in help_text and param.show_default is not False:
+            shown = _default_text(param.default)
+            if shown is not None:
+                param.help = f"{help_text.rstrip()} (default: {shown})".strip()
+        param.show_default = False
+    for sub in getattr(command, "commands", {}).values():
+        polish(sub, click.Context(sub, info_name=sub.name, parent=ctx))
+
+
+def command_tree() -> Any:
+    """The ``gcs`` click command with every subcommand registered and :func:`polish` ed."""
+    import typer.main
+
+    _register()
+    cmd = typer.main.get_command(app)
+    polish(cmd)
+    return cmd
+
+
 #: Rerun's log filter unless the user sets RUST_LOG: its warnings stay on, but not the file sink's
 #: one per flight about flight.rrd being streamed without a footer (gcs.rerun_log does that on
 #: purpose, to keep memory flat, and writes the footer when the flight closes).
 RUST_LOG_DEFAULT = "warn,re_log_encoding::rrd::file_sink=error"
 
 
-def main() -> None:
+def print_error(message: str) -> None:
+    """``error: <message>`` on stderr, unwrapped (one line per line of the message; a user's mistake
+    is one sentence), red on a terminal."""
+    color = sys.stderr.isatty() and "NO_COLOR" not in os.environ
+    head = "\x1b[1;31merror:\x1b[0m" if color else "error:"
+    sys.stderr.write(f"{head} {message.strip()}\n")
+    sys.stderr.flush()
+
+
+def usage_message(exc: Any) -> str:
+    """A click usage error (unknown option, bad value, missing argument) as one sentence: click's
+    message without pydantic's ``Value error,`` prefix, with a "did you mean" for a mistyped choice,
+    and the command's help to look at."""
+    msg = " ".join(str(exc.format_message()).split())
+    msg = re.sub(r"\b(Value error|Assertion failed), ", "", msg)
+    msg = re.sub(r"^Invalid value for '([^']+)': ", r"\1: ", msg)
+    msg = re.sub(r"\bInput should be\b", "must be", msg)
+    msg = re.sub(r", unable to parse string as an? \w+", "", msg)
+    bad = re.search(r"'([^']*)' is not one of ((?:'[^']*'(?:, )?)+)\.?", msg)
+    if bad:
+        choices = re.findall(r"'([^']*)'", bad.group(2))
+        msg = msg[:bad.start()] + f"{bad.group(1)!r} is not one of {', '.join(choices)}" + \
+            did_you_mean(bad.group(1), choices) + msg[bad.end():]
+    ctx = getattr(exc, "ctx", None)
+    where = f"; see {ctx.command_path} --help" if ctx is not None else ""
+    return f"{msg.rstrip('.')}{where}"
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = _debug_from(args)
+    if debug:
+        os.environ[DEBUG_ENV] = "1"  # the plant and the experiment's flights are gcs processes too
     # Before anything imports rerun: its logger reads RUST_LOG once.
     os.environ.setdefault("RUST_LOG", RUST_LOG_DEFAULT)
-    _register()
-    err = Console(stderr=True)
+    sys.exit(run(command_tree(), args, prog_name="gcs", debug=debug))
+
+
+def run(command: Any, args: Iterable[str], *, prog_name: str, debug: bool = False) -> int:
+    """Run a click command as the console scripts do; returns the exit code (errors printed)."""
+    click = _click()
+
     try:
-        rc = app(standalone_mode=False)
+        rc = command.main(args=list(args), prog_name=prog_name, standalone_mode=False)
     except UserFacingError as exc:
-        err.print(f"[bold red]error:[/] {escape(str(exc))}")
-        sys.exit(exc.exit_code)
+        if debug:
+            traceback.print_exc()
+        print_error(str(exc))
+        return exc.exit_code
     except (typer.Abort, KeyboardInterrupt):
-        err.print("aborted")
-        sys.exit(130)
-    except SystemExit:
-        raise
+        print_error("stopped by Ctrl-C")
+        return EXIT_INTERRUPTED
+    except click.exceptions.NoArgsIsHelpError as exc:  # `gcs disturb` alone: its help, not an error
+        typer.echo(exc.ctx.get_help())
+        return EXIT_OK
+    except click.exceptions.ClickException as exc:
+        if debug:
+            traceback.print_exc()
+        print_error(usage_message(exc))
+        return exc.exit_code if exc.exit_code else EXIT_USAGE
+    except BrokenPipeError:  # `gcs runs | head`
+        return EXIT_OK
     except Exception as exc:
-        # Usage errors (unknown option, bad value) arrive here in non-standalone mode. typer 0.29
-        # vendors click privately, so recognise them by their interface rather than their class.
-        show, code = getattr(exc, "show", None), getattr(exc, "exit_code", None)
-        if callable(show) and isinstance(code, int):
-            show()
-            sys.exit(code)
-        raise
+        if debug:
+            traceback.print_exc()
+        print_error(f"internal error: {type(exc).__name__}: {' '.join(str(exc).split())} "
+                    f"(a bug; run again with --debug for the traceback)")
+        return EXIT_INTERNAL
     # Non-standalone click returns a command's exit code (e.g. 130 for Ctrl-C) instead of exiting.
-    if isinstance(rc, int) and rc != 0:
-        sys.exit(rc)
+    return rc if isinstance(rc, int) else EXIT_OK
+

@@ -22,11 +22,8 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
-from rich.markup import escape
 
-from gcs.cli import app
-from gcs.errors import UserFacingError
+from gcs.cli import app, exit_codes_epilog
 from plant_sim.config import (
     PlantConfigError,
     SourceConfig,
@@ -105,13 +102,13 @@ def build_config_dict(config: Path | None, overrides: dict[str, Any]) -> dict[st
 
 def sim(
     autopilot: Annotated[
-        Flavour | None, typer.Option("--autopilot", help="Autopilot flavour: px4 or ardupilot. Default: px4.")
+        Flavour | None, typer.Option("--autopilot", help="Autopilot flavour: px4 or ardupilot. (default: px4)")
     ] = None,
     airframe: Annotated[
         str | None, typer.Option("--airframe", help="Airframe name: indoor (default) or heavy.")
     ] = None,
     vehicle: Annotated[
-        str | None, typer.Option("--vehicle", help="Vehicle name, the key prefix sim/NAME/... Default: drone1.")
+        str | None, typer.Option("--vehicle", help="Vehicle name, the key prefix sim/NAME/... (default: drone1)")
     ] = None,
     source: Annotated[
         list[str] | None,
@@ -121,20 +118,20 @@ def sim(
             "key, frame (enu|ned|yup), frame_id, rate_hz, noise_pos_m, noise_att_rad, latency_s, clock_offset_s, "
             "bias_enu_m (X:Y:Z), dropouts (T0:T1;T0:T1), occlusion_rate_hz, occlusion_mean_s. E.g. "
             "key=vrpn_mocap/drone1/pose,frame=enu,rate_hz=120,noise_pos_m=0.0005,latency_s=0.004. "
-            "Default: vrpn_mocap/VEHICLE/pose, enu, 120 Hz, 0.3 mm, 0.002 rad, 4 ms.",
+            "(default: vrpn_mocap/VEHICLE/pose, enu, 120 Hz, 0.3 mm, 0.002 rad, 4 ms)",
         ),
     ] = None,
-    rate: Annotated[float | None, typer.Option("--rate", help="I/O (lockstep) rate, Hz. Default: 120.")] = None,
+    rate: Annotated[float | None, typer.Option("--rate", help="I/O (lockstep) rate, Hz. (default: 120)")] = None,
     physics_rate: Annotated[
-        float | None, typer.Option("--physics-rate", help="Physics integration rate, Hz. Default: 960.")
+        float | None, typer.Option("--physics-rate", help="Physics integration rate, Hz. (default: 960)")
     ] = None,
     mavlink: Annotated[
         str | None,
-        typer.Option("--mavlink", help="MAVLink connection (pymavlink syntax). Default: udpout:127.0.0.1:14550."),
+        typer.Option("--mavlink", help="MAVLink connection (pymavlink syntax). (default: udpout:127.0.0.1:14550)"),
     ] = None,
     zenoh_listen: Annotated[
         list[str] | None,
-        typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable). Default: tcp/127.0.0.1:7447."),
+        typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable). (default: tcp/127.0.0.1:7447)"),
     ] = None,
     zenoh_connect: Annotated[
         list[str] | None, typer.Option("--zenoh-connect", help="Zenoh endpoint to connect to (repeatable).")
@@ -144,18 +141,18 @@ def sim(
         typer.Option(
             "--lockstep/--no-lockstep",
             help="Lockstep: be the clock master on sim/VEHICLE/clock and wait for the ground station's "
-            "setpoint every step (docs/PROTOCOL.md). Default: real time.",
+            "setpoint every step (docs/PROTOCOL.md). (default: real time)",
         ),
     ] = None,
     lockstep_timeout: Annotated[
         float | None,
         typer.Option(
-            "--lockstep-timeout", help="Wall seconds without an answer before free-running at real time. Default: 5."
+            "--lockstep-timeout", help="Wall seconds without an answer before free-running at real time. (default: 5)"
         ),
     ] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="Seed of all randomness (same seed, same flight). Default: 0.")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of all randomness (same seed, same flight). (default: 0)")] = None,
     duration: Annotated[
-        float | None, typer.Option("--duration", help="Stop after this many sim seconds. Default: until stopped.")
+        float | None, typer.Option("--duration", help="Stop after this many sim seconds. (default: until stopped)")
     ] = None,
     truth_log: Annotated[
         Path | None,
@@ -177,7 +174,7 @@ def sim(
         Path | None,
         typer.Option(
             "--config",
-            help="A PlantConfig TOML file; the options above override it. A file with \\[\\[vehicle]] entries is a "
+            help="A PlantConfig TOML file; the options above override it. A file with [[vehicle]] entries is a "
             "fleet: N vehicles in this one process (one Zenoh session, a thread and a MAVLink link each; "
             "top-level keys are every vehicle's defaults).",
         ),
@@ -186,7 +183,7 @@ def sim(
 ) -> None:
     """Run the SITL plant: a quadrotor that speaks MAVLink like PX4/ArduPilot and publishes mocap over Zenoh.
 
-    One vehicle, or a fleet: a --config file with \\[\\[vehicle]] entries simulates every vehicle in this
+    One vehicle, or a fleet: a --config file with [[vehicle]] entries simulates every vehicle in this
     process, each with its own MAVLink link, mocap keys and lockstep clock sim/NAME/clock.
     It prints where it listens and what it publishes, then `plant ready` once Zenoh and MAVLink are open
     (for every vehicle). Ctrl-C (or SIGTERM) stops it cleanly.
@@ -294,34 +291,32 @@ def _run_fleet(data: dict[str, Any], quiet: bool) -> None:
             out(f"{name} counters: " + ", ".join(f"{k}={v}" for k, v in nonzero.items()))
 
 
-app.command("sim")(sim)
+#: Exit codes of `gcs sim` / `plant-sim` (as its --help lists them).
+SIM_EXIT_CODES = exit_codes_epilog(0, 1, 2, 4, notes={
+    0: "stopped by Ctrl-C or SIGTERM (or --duration reached), cleanly",
+    1: "a fleet vehicle's loop failed (every vehicle was stopped), or a bug",
+    4: "a port it must listen on is in use (--zenoh-listen, --mavlink)"})
+app.command("sim", epilog=SIM_EXIT_CODES)(sim)
 
 _standalone = typer.Typer(
     name="plant-sim",
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+    context_settings={"help_option_names": ["-h", "--help"], "token_normalize_func": str.lower},
     help=sim.__doc__,
 )
-_standalone.command()(sim)
+_standalone.command(epilog=SIM_EXIT_CODES)(sim)
 
 
 def main() -> None:
-    """The ``plant-sim`` console script: the same command as ``gcs sim``."""
-    err = Console(stderr=True)
-    try:
-        _standalone(standalone_mode=False)
-    except UserFacingError as exc:
-        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
-        sys.exit(exc.exit_code)
-    except (typer.Abort, KeyboardInterrupt):
-        err.print("aborted")
-        sys.exit(130)
-    except SystemExit:
-        raise
-    except Exception as exc:
-        import click
+    """The ``plant-sim`` console script: the same command as ``gcs sim``, with the same errors."""
+    import typer.main
 
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        raise
+    from gcs.cli import _debug_from, polish, run
+
+    args = sys.argv[1:]
+    debug = _debug_from(args)
+    command = typer.main.get_command(_standalone)
+    polish(command)
+    sys.exit(run(command, args, prog_name="plant-sim", debug=debug))

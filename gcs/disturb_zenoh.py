@@ -48,16 +48,16 @@ def open_command_session(options: Any, listen: str | None) -> tuple[Any, str | N
     own endpoints fail."""
     from dataclasses import replace
 
-    from gcs.zenoh_conf import ZenohConfigError, open_session
+    from gcs.zenoh_conf import ZenohConfigError, ZenohPortInUse, open_session
 
     connect_only = replace(options, listen=())
     if listen is None:
         return open_session(connect_only), None
     try:
         return open_session(replace(connect_only, listen=(listen,))), None
-    except ZenohConfigError as exc:
+    except (ZenohConfigError, ZenohPortInUse) as exc:
         why = ("the port is in use, by another flight? (give each its own --disturb-endpoint)"
-               if "in use" in str(exc) else str(exc).splitlines()[0][:160])
+               if isinstance(exc, ZenohPortInUse) else str(exc).splitlines()[0][:160])
         problem = (f"cannot listen on {listen} for gcs disturb --target command: {why}; reachable only "
                    "through the flight's own Zenoh endpoints")
     return open_session(connect_only), problem
@@ -72,6 +72,8 @@ class CommandDisturbServer:
         self.key = simproto.command_disturb_key(vehicle)
         self.allowed = allowed
         self._pending: queue.SimpleQueue[tuple[simproto.Disturbance, Any]] = queue.SimpleQueue()
+        #: Why each request was refused, for the flight to say (take_refusals).
+        self._refusals: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._queryable: Any = None
         self._lock = threading.Lock()
         self.counters: dict[str, int] = {"received": 0, "applied": 0, "refused": 0}
@@ -124,6 +126,13 @@ class CommandDisturbServer:
             out.append(self._pending.get_nowait())
         return out
 
+    def take_refusals(self) -> list[str]:
+        """Why each request refused since the last call was refused (the loop's thread)."""
+        out = []
+        while not self._refusals.empty():  # the loop's thread is the only one taking from it
+            out.append(self._refusals.get_nowait())
+        return out
+
     def ack(self, query: Any, dist: simproto.Disturbance, *, sim_time_s: float, step: int) -> None:
         """Reply that ``dist`` took effect at flight-clock time ``sim_time_s`` (tick ``step``)."""
         body = json.loads(simproto.ack_json(dist, sim_time_s=sim_time_s, step=step))
@@ -133,6 +142,7 @@ class CommandDisturbServer:
 
     def nack(self, query: Any, error: str, raw: bytes = b"") -> None:
         self._count("refused")
+        self._refusals.put(error)
         self._reply(query, simproto.nack_json(error, raw.decode("utf-8", "replace")[:200]))
 
     @staticmethod

@@ -41,10 +41,13 @@ The dashboard (:mod:`gcs.rerun_log`) gets every tick, the loop's latency and ove
 health per source at about 10 Hz (:data:`HEALTH_PERIOD_S`), the geofence and every event; what that
 costs is measured and written to metrics.json (``rerun``: µs per tick in the loop and in the writer).
 
+One time base for the operator: the flight clock, seconds since it started (the first tick), the
+samples' ``time_s`` column. The console, events.jsonl (``time_s``) and the dashboard's event log
+stamp every event with it, and once tracking has started also with the trajectory time ``t``.
 ``samples.parquet`` column ``t`` is seconds since the trajectory started. Before the tracking phase
 it is negative and counts towards the sequencer's planned start (exact from the approach on; during
-take-off an estimate that may move); ``time_s`` is the flight clock since the flight began;
-``clock_s`` the flight clock itself (in lockstep the plant's sim time, as in its acknowledgements).
+take-off an estimate that may move), so it is not a clock to read events by; ``clock_s`` is the
+flight clock's raw reading (in lockstep the plant's sim time, as in its acknowledgements).
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ from typing import Any
 from gcs import frames, simproto
 from gcs.config import FlightConfig, GeofenceConfig, LimitsConfig
 from gcs.errors import FlightAborted
-from gcs.fusion import REJECTION_TEXT, FusedPose, Fusion
+from gcs.fusion import REJECTION_TEXT, FusedPose, Fusion, RejectReason
 from gcs.sequencer import (
     Flavour,
     HoldRef,
@@ -593,10 +596,12 @@ class Flight:
         self._rerun.log_geofence(lo, hi)
         self._say_raw("geofence", "geofence " + ", ".join(f"{a} {lo[i]:g}..{hi[i]:g} m"
                                                            for i, a in enumerate("xyz")))
+        for problem in self._rerun.viewer_problems:
+            self._say_raw("warning", f"viewer: {problem}")
         if self._rerun.web_url:
             self._say_raw("viewer", f"Rerun web viewer at {self._rerun.web_url}")
         elif self._rerun.viewer_url:
-            self._say_raw("viewer", f"Rerun viewer at {self._rerun.viewer_url}")
+            self._say_raw("viewer", f"streaming to the Rerun viewer at {self._rerun.viewer_url}")
         ordered = _InOrderSession(session)
         # A real-time fleet's loop takes the poses from Zenoh's channels (gcs.fleet_loop.ChannelHub).
         mocap_session = self.mocap_hub.session(session) if self.mocap_hub is not None else ordered
@@ -615,9 +620,9 @@ class Flight:
             problem = None
         self._cmd_server = CommandDisturbServer(command_session, cfg.vehicle, allowed=self.allow_command_disturb)
         self._cmd_server.open()
-        if self.command_disturb_endpoint is not None and problem is None:
-            verdict = "allowed" if self.allow_command_disturb else "refused (no --allow-command-disturb)"
-            self._say_raw("config", f"gcs disturb --target command: {verdict}, on {self.command_disturb_endpoint}")
+        if self.command_disturb_endpoint is not None and problem is None and self.allow_command_disturb:
+            # A refusal is said when a request is refused (_disturbances), not in advance.
+            self._say_raw("config", f"gcs disturb --target command: allowed, on {self.command_disturb_endpoint}")
         if any(s.target == "plant" for s in self.schedule):
             self._plant_sender = PlantDisturbSender(session, cfg.vehicle, self.on_scheduled_result)
             self._plant_sender.open()
@@ -676,6 +681,7 @@ class Flight:
         health = []
         for h in self.fusion.health(now):
             health.append({"name": h.name, "key": h.key, "accepted": h.accepted, "rejected": h.rejected,
+                           "settling": h.settling,
                            "reanchors": h.reanchors, "excluded": h.excluded})
         return {
             "loop": loop,
@@ -768,6 +774,9 @@ class Flight:
 
     def _absorb_sample(self, idx: int, payload: bytes, arrival_s: float, mono: float) -> bool:
         reason = self.fusion.add_sample(idx, arrival_s, payload)
+        if reason is RejectReason.SETTLING:  # not a rejection (gcs.fusion, "timing baseline"): not shown
+            self._count("mocap_settling")
+            return False
         if reason is not None:
             self._count(f"mocap_rejected_{reason.value}")
             self._show_rejection(idx, reason.value, mono)
@@ -994,7 +1003,7 @@ class Flight:
         link = self._link
         if self.seq is None:
             self.seq = Sequencer(self.seq_cfg, now)
-            self._say_raw("flight", f"flight clock started ({self.mode} mode, {self.cfg.loop.rate_hz:g} Hz)")
+            self._event(now, "flight", f"flight clock started ({self.mode} mode, {self.cfg.loop.rate_hz:g} Hz)")
         seq = self.seq
         dt_tick = now - self._last_tick_now if self._last_tick_now is not None else self.period_s
         self._last_tick_now = now
@@ -1183,6 +1192,8 @@ class Flight:
         assert seq is not None
         controlling = seq.output is Output.CONTROL
         if self._cmd_server is not None:
+            for reason in self._cmd_server.take_refusals():
+                self._event(now, "warning", f"refused a gcs disturb --target command request: {reason}")
             for dist, query in self._cmd_server.take():
                 if not controlling:
                     self._cmd_server.nack(query, f"the flight is not controlling the vehicle now (phase "
@@ -1294,11 +1305,17 @@ class Flight:
                 self._event(now, kind, a.text)
 
     def _event(self, now: float, kind: str, text: str) -> None:
+        """An event at flight-clock time ``now``: to events.jsonl, the dashboard's event log and the
+        console, each stamped with the flight clock (s since it started: ``time_s``, as the samples'
+        column), and with the trajectory time ``t`` beside it once tracking has started."""
+        seq = self.seq
+        clock_s = max(0.0, now - seq.t0_s) if seq is not None else 0.0
+        t = self._t_traj(now)
+        tracking = seq is not None and seq.track_end_s is not None
         if self._recorder is not None:
-            self._recorder.log_event(self._t_traj(now), kind, text)
+            self._recorder.log_event(t, kind, text, time_s=clock_s, t_known=tracking)
         if self.log is not None:
-            flight_s = now - self.seq.t0_s if self.seq is not None else 0.0
-            self.log(kind, f"{flight_s:7.2f} s  {text}")
+            self.log(kind, f"{clock_s:7.2f} s  " + (f"(t {t:+.2f} s)  " if tracking else "") + text)
 
     def _say_raw(self, kind: str, text: str) -> None:
         self._event(self._last_tick_now if self._last_tick_now is not None else 0.0, kind, text)

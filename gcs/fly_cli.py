@@ -22,10 +22,10 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from gcs.cli import app
+from gcs.cli import app, exit_codes_epilog
 from gcs.config import MAX_FLEET, FlightConfig, load_config
 from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
-from gcs.errors import UserFacingError
+from gcs.errors import EnvironmentProblem, UserFacingError
 from gcs.sequencer import Flavour
 from gcs.zenoh_conf import check_endpoint
 
@@ -146,6 +146,63 @@ def build_config(*, config: Path | None, controller: str | None, traj: str | Non
     return cfg
 
 
+def with_record_dir(cfg: FlightConfig, *, suffix: bool) -> FlightConfig:
+    """``cfg`` with its recording folder checked before anything starts (:func:`gcs.recorder.prepare_record_dir`:
+    ``record.dir`` must not hold a recording already, or with ``suffix`` becomes ``DIR-2``, ...;
+    ``record.root`` must be a writable folder to be). Raises :class:`gcs.recorder.RecorderError`."""
+    from gcs.recorder import check_record_root, prepare_record_dir
+
+    if cfg.record.dir is None:
+        if suffix:
+            raise FlyUsageError("--record-suffix chooses DIR-2 when --record DIR holds a recording: it needs --record")
+        check_record_root(cfg.record.root)
+        return cfg
+    chosen = prepare_record_dir(Path(cfg.record.dir), suffix=suffix)
+    if chosen == Path(cfg.record.dir):
+        return cfg
+    return cfg.model_copy(update={"record": cfg.record.model_copy(update={"dir": chosen})})
+
+
+def check_environment(cfg: FlightConfig, *, sim: bool) -> None:
+    """What this machine must give the flight, checked before anything is opened, sent or recorded
+    (:class:`gcs.errors.EnvironmentProblem`, one sentence naming the option to change): the viewer
+    (:func:`gcs.rerun_log.check_viewer`) and, with ``--sim``, the Zenoh ports the plant will listen on."""
+    from gcs.rerun_log import check_viewer
+
+    check_viewer(cfg.viewer, cfg.viewer_url)
+    if sim:
+        for ep in cfg.zenoh.connect:
+            if _tcp_port_taken(ep):
+                raise EnvironmentProblem(
+                    f"the SITL plant cannot listen on {ep}, where this flight's Zenoh connects: the port is in use "
+                    "by another program (another gcs fly --sim or gcs sim?); give this flight another with "
+                    f"--zenoh-connect {ep.rsplit(':', 1)[0]}:PORT")
+    for ep in cfg.zenoh.listen:
+        if _tcp_port_taken(ep):
+            raise EnvironmentProblem(f"cannot listen on {ep} (--zenoh-listen): the port is in use by another program; "
+                                     "give this flight another")
+
+
+def _tcp_port_taken(endpoint: str) -> bool:
+    """Whether a ``tcp/HOST:PORT`` endpoint is held by a listener (other protocols: not checked here;
+    the session says so when it opens)."""
+    import errno
+    import socket
+
+    proto, _, rest = endpoint.partition("/")
+    host, _, port = rest.split("#", 1)[0].rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        return False
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # As a listener binds (SO_REUSEADDR): only another listener makes this fail, not TIME_WAIT.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host.strip("[]"), int(port)))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False
+
+
 def _is_fleet_file(config: Path | None) -> bool:
     """Whether the config file has [[vehicle]] tables (unreadable: no; load_fleet/load_config say why)."""
     if config is None:
@@ -240,13 +297,22 @@ def print_fleet_summary(console: Console, result: Any, cfg: FlightConfig) -> Non
 
 
 def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, lockstep: bool, quiet: bool,
-               allow_command_disturb: bool, sim_overrides: dict[str, Any]) -> None:
+               allow_command_disturb: bool, sim_overrides: dict[str, Any], record_suffix: bool = False) -> None:
     from gcs.fleet import FleetFlight
-    from gcs.recorder import default_run_dir
+    from gcs.recorder import default_run_dir, remove_unused_record_dir
 
     cfg = fleet[0]
+    if cfg.record.dir is not None:
+        chosen = with_record_dir(cfg, suffix=record_suffix)
+        if chosen.record.dir != cfg.record.dir:
+            fleet = [f.model_copy(update={"record": f.record.model_copy(update={"dir": chosen.record.dir})})
+                     for f in fleet]
+            cfg = fleet[0]
+    else:
+        with_record_dir(cfg, suffix=record_suffix)
     record_dir = Path(cfg.record.dir) if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, f"{cfg.trajectory.name}_x{len(fleet)}")
+    check_environment(cfg, sim=sim)
     out = Console()
     err = Console(stderr=True)
     show_progress = not quiet and err.is_terminal
@@ -279,7 +345,10 @@ def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, loc
         err.print(f"flying {len(fleet)} vehicles ({', '.join(flight.names)}) on {cfg.trajectory.name} for "
                   f"{flight.duration_s:g} s with {cfg.controller} via {where}; recording to {record_dir}")
     holder.attach(flight)
+    created = not record_dir.exists()
     with ExitStack() as stack:
+        if created:
+            stack.callback(remove_unused_record_dir, record_dir)
         if show_progress:
             live = stack.enter_context(Live(Text(""), console=err, auto_refresh=False, transient=True))
         result = flight.run()
@@ -341,7 +410,13 @@ def print_summary(console: Console, result: Any, cfg: FlightConfig) -> None:
         console.print(Text(line, style="bold red"), soft_wrap=True)
 
 
-@app.command()
+@app.command(epilog=exit_codes_epilog(0, 2, 3, 4, 130, notes={
+    0: "the flight completed (every vehicle's, for a fleet)",
+    2: "bad option or config file, a --record folder that holds a recording or cannot be made; nothing was "
+       "sent or recorded",
+    3: "the flight could not start or did not complete (no heartbeat, no mocap, refused command, failsafe)",
+    4: "a port is in use (MAVLink, Zenoh, the viewer's), no display or viewer for --viewer; nothing was sent",
+    130: "Ctrl-C: landed under control (or, a second Ctrl-C, left holding)"}))
 def fly(
     controller: Annotated[Controller | None, typer.Option("--controller", help="Control law for all four channels. (default: hodfc)")] = None,
     traj: Annotated[str | None, typer.Option("--traj", help="Trajectory: hover, step-z, step-yaw, sine-z, sine-yaw, circle, figure8, helix or csv:PATH. (default: hover)")] = None,
@@ -358,8 +433,9 @@ def fly(
     zenoh_listen: Annotated[list[str] | None, typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable).")] = None,
     viewer: Annotated[str | None, typer.Option("--viewer", help="Rerun viewer: spawn, serve, connect (URL via --viewer-url or connect=URL, or give the URL), none. (default: none)")] = None,
     viewer_url: Annotated[str | None, typer.Option("--viewer-url", help="Viewer URL for --viewer connect (or the port to use for spawn/serve).")] = None,
-    record: Annotated[Path | None, typer.Option("--record", help="Write the flight's files directly into DIR. (default: a new folder under recordings/)")] = None,
-    config: Annotated[Path | None, typer.Option("--config", help="Flight configuration TOML (gcs/data/default.toml lists every key); options override it.")] = None,
+    record: Annotated[Path | None, typer.Option("--record", metavar="DIR", help="Write the flight's files directly into DIR; refused if DIR holds a recording already. (default: a new folder under recordings/)")] = None,
+    record_suffix: Annotated[bool, typer.Option("--record-suffix", help="With --record DIR: if DIR holds a recording already, record into DIR-2 (DIR-3, ...) instead of refusing.")] = False,
+    config: Annotated[Path | None, typer.Option("--config", metavar="FILE", help="Flight configuration TOML (gcs/data/default.toml lists every key); options override it.")] = None,
     vehicle: Annotated[str | None, typer.Option("--vehicle", help="Vehicle name (default mocap key vrpn_mocap/NAME/pose). (default: drone1)")] = None,
     loop_mode: Annotated[LoopMode | None, typer.Option("--loop-mode", help="Tick on each mocap frame, on a fixed-rate timer, or on the plant's lockstep clock. (default: mocap; lockstep with --sim --lockstep)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No live progress line and no event log; the summary still prints.")] = False,
@@ -387,7 +463,7 @@ def fly(
              mocap_key=mocap_key, zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer,
              viewer_url=viewer_url, record=record, config=config, vehicle=vehicle, loop_mode=loop_mode, quiet=quiet,
              disturb=disturb, allow_command_disturb=allow_command_disturb, disturb_endpoint=disturb_endpoint,
-             vehicles=vehicles, spacing=spacing)
+             vehicles=vehicles, spacing=spacing, record_suffix=record_suffix)
     except KeyboardInterrupt:  # a Ctrl-C that arrived before this handler was installed
         raise FlightInterrupted("Ctrl-C before the flight started: stopped; nothing was commanded") from None
     finally:
@@ -422,9 +498,10 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
          zenoh_listen: list[str] | None, viewer: str | None, viewer_url: str | None, record: Path | None,
          config: Path | None, vehicle: str | None, loop_mode: LoopMode | None, quiet: bool,
          disturb: list[str] | None = None, allow_command_disturb: bool = False,
-         disturb_endpoint: str = "none", vehicles: int | None = None, spacing: float | None = None) -> None:
+         disturb_endpoint: str = "none", vehicles: int | None = None, spacing: float | None = None,
+         record_suffix: bool = False) -> None:
     from gcs.flight import Flight
-    from gcs.recorder import default_run_dir
+    from gcs.recorder import default_run_dir, remove_unused_record_dir
 
     if not sim and (autopilot is not None or airframe is not None or seed is not None):
         raise FlyUsageError("--autopilot, --airframe and --seed describe the SITL plant: they need --sim")
@@ -439,15 +516,17 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
             lockstep=lockstep, disturb=disturb)
         _fly_fleet(holder, fleet, sim=sim, lockstep=lockstep, quiet=quiet, allow_command_disturb=allow_command_disturb,
                    sim_overrides={"autopilot": autopilot.value if autopilot else None, "airframe": airframe,
-                                  "seed": seed})
+                                  "seed": seed}, record_suffix=record_suffix)
         return
     cfg = build_config(config=config, controller=controller.value if controller else None, traj=traj,
                        duration=duration, traj_param=traj_param, mavlink=mavlink, mocap_key=mocap_key,
                        zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer, viewer_url=viewer_url,
                        record=record, vehicle=vehicle, loop_mode=loop_mode.value if loop_mode else None,
                        sim=sim, lockstep=lockstep, disturb=disturb)
+    cfg = with_record_dir(cfg, suffix=record_suffix)
     record_dir = cfg.record.dir if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, cfg.trajectory.name)
+    check_environment(cfg, sim=sim)
 
     out = Console()
     err = Console(stderr=True)
@@ -492,6 +571,7 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
 
     holder.attach(flight)
     # Created only once the plan is accepted; the plant writes truth.csv into it from its first step.
+    created = not Path(record_dir).exists()
     Path(record_dir).mkdir(parents=True, exist_ok=True)
 
     def start_plant() -> None:
@@ -499,6 +579,10 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
             child.start()  # Ctrl-C meanwhile is counted; the loop stops before takeoff
 
     with ExitStack() as stack:
+        if created:
+            # A flight that never opened its recording (a port in use, a plant that did not start)
+            # leaves no folder behind.
+            stack.callback(remove_unused_record_dir, Path(record_dir))
         if child is not None:
             stack.callback(child.stop)
         if show_progress:

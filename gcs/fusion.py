@@ -34,6 +34,15 @@ fails rejects the sample and counts it under its :class:`RejectReason`:
    ``max_yaw_jump_rad * max(1, dt / 0.1 s)``: the limits are per 100 ms of stamp
    spacing, so a source that was silent for a while may come back further away.
 
+The timing baseline: ``late`` and ``rate`` judge a sample against what its source has shown (its
+smallest delay, its arrival rhythm), which is meaningless until the source has shown something. Until
+its accepted samples span :data:`BASELINE_S` of arrival time (or :data:`BASELINE_MAX_S` after its
+first sample, whatever it sent) a sample failing one of those two checks is not a rejection: it is
+discarded as :attr:`RejectReason.SETTLING` and counted in :attr:`SourceHealth.settling`, not in
+``rejected``. (A station starting up delivers its first samples in bursts, late: its own imports
+and threads hold the interpreter while the mocap already flows.) A payload fault is a rejection
+from the first sample on.
+
 Re-anchoring: ``reanchor_after`` consecutive samples rejected as ``jump`` or
 ``out_of_order`` that agree with each other (increasing stamps, each within the
 jump limits of the previous one) are a real relocation or a mocap clock reset,
@@ -98,6 +107,11 @@ _HISTORY = 128
 MAX_LATENCY_GROWTH_S = 0.1
 # EWMA weight of a new inter-arrival interval in the rate estimate.
 RATE_EWMA_ALPHA = 0.1
+#: A source's timing baseline forms over this much arrival time of accepted samples, s ...
+BASELINE_S = 1.0
+#: ... or at the latest this long after its first sample, s (a source that is late from its first
+#: sample on is then rejected as late like any other).
+BASELINE_MAX_S = 5.0
 
 
 class RejectReason(enum.StrEnum):
@@ -115,6 +129,9 @@ class RejectReason(enum.StrEnum):
     DUPLICATE = "duplicate"
     JUMP = "jump"
     RATE = "rate"
+    #: Not a rejection: discarded by the ``late`` or ``rate`` check before the source's timing baseline
+    #: formed (see the module docstring); counted in :attr:`SourceHealth.settling`.
+    SETTLING = "settling"
 
 
 #: What each rejection means, for the operator's event log (keyed by :class:`RejectReason` value).
@@ -131,7 +148,10 @@ REJECTION_TEXT: dict[str, str] = {
     RejectReason.DUPLICATE: "the same stamp again",
     RejectReason.JUMP: "the pose jumped further than physically possible",
     RejectReason.RATE: "more samples per second than the source's rate limit",
+    RejectReason.SETTLING: "discarded while the source's timing baseline forms (not a rejection)",
 }
+#: The checks that judge a sample by its source's history of arrivals (see BASELINE_S).
+_TIMING_CHECKS = frozenset({RejectReason.LATE, RejectReason.RATE})
 
 
 _FROM_DECODE = {
@@ -181,6 +201,8 @@ class SourceHealth:
     healthy: bool
     reanchors: int = 0
     excluded: int = 0
+    #: Samples discarded before the source's timing baseline formed (not rejections).
+    settling: int = 0
 
 
 # Per-sample state is plain floats and tuples: on 3- and 4-vectors numpy's per-call cost is most of
@@ -242,6 +264,11 @@ class _Source:
     tokens: float = _BURST
     token_t: float | None = None
     ewma_dt: float | None = None
+    # The timing baseline (see BASELINE_S): first sample seen, first accepted (arrival s), formed yet.
+    first_seen_s: float | None = None
+    first_accepted_s: float | None = None
+    baseline: bool = False
+    settling: int = 0
 
 
 def quat_multiply(a: Vec, b: Vec) -> Vec:
@@ -361,11 +388,32 @@ class Fusion:
         self._acquire()
         try:
             reason = self._add(src, arrival_s, payload)
-            if reason is not None:
+            if not src.baseline:
+                reason = self._settle(src, arrival_s, reason)
+            if reason is not None and reason is not RejectReason.SETTLING:
                 src.rejected[reason.value] += 1
             return reason
         finally:
             self._release()
+
+    @staticmethod
+    def _settle(src: _Source, arrival_s: float, reason: RejectReason | None) -> RejectReason | None:
+        """Before the source's timing baseline formed: note its progress, and turn a ``late`` or ``rate``
+        verdict into :attr:`RejectReason.SETTLING` (counted in ``src.settling``)."""
+        if src.first_seen_s is None:
+            src.first_seen_s = arrival_s
+        if reason is None:
+            if src.first_accepted_s is None:
+                src.first_accepted_s = arrival_s
+            elif arrival_s - src.first_accepted_s >= BASELINE_S:
+                src.baseline = True
+            return None
+        if arrival_s - src.first_seen_s >= BASELINE_MAX_S:
+            src.baseline = True
+        elif reason in _TIMING_CHECKS:
+            src.settling += 1
+            return RejectReason.SETTLING
+        return reason
 
     def _add(self, src: _Source, arrival_s: float, payload: bytes) -> RejectReason | None:
         # The checks of the module docstring, in its order, written out flat: each min()/max()
@@ -714,7 +762,7 @@ class Fusion:
                     name=s.cfg.label, key=s.cfg.key, rate_hz=rate, age_s=age, accepted=s.accepted,
                     rejected={r.value: s.rejected[r.value] for r in RejectReason if s.rejected[r.value]},
                     healthy=s.last is not None and age <= self.cfg.stale_after_s,
-                    reanchors=s.reanchors, excluded=s.excluded,
+                    reanchors=s.reanchors, excluded=s.excluded, settling=s.settling,
                 ))
         return out
 

@@ -3,7 +3,9 @@
 What it does (../shared/INTERFACES.md, docs/PROTOCOL.md):
 
 * connects with a pymavlink connection string (``udpin:127.0.0.1:14550`` listens and answers to
-  the address it heard from; ``udpout:``, ``tcp:``, serial devices work the same) as system 245,
+  the address it heard from, on a port it owns: bound without ``SO_REUSEADDR``, so a second program
+  cannot share it, and a port already taken is refused with :class:`MavlinkPortInUse`; ``udpout:``,
+  ``tcp:``, serial devices work as pymavlink opens them) as system 245,
   component 190 by default — not QGroundControl's 255, so both can share a MAVLink router;
 * locks onto the first *autopilot* it hears (a HEARTBEAT from component MAV_COMP_ID_AUTOPILOT1
   whose autopilot field is not MAV_AUTOPILOT_INVALID, and that is not another ground station), or
@@ -26,6 +28,7 @@ No socket is opened before :meth:`MavlinkLink.open`.
 
 from __future__ import annotations
 
+import errno
 import functools
 import hashlib
 import math
@@ -44,7 +47,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil as mavutil  # re-exported: pymavlink with MAVLink 2 selected
 
 from gcs import frames
-from gcs.errors import UserFacingError
+from gcs.errors import EnvironmentProblem, UserFacingError
 from gcs.sequencer import CommandAck, LandedState, StatusText, VehicleEvent, VehicleHeartbeat
 
 _mav = mavutil.mavlink
@@ -60,6 +63,41 @@ _NOT_VEHICLE_TYPES = frozenset({_mav.MAV_TYPE_GCS, _mav.MAV_TYPE_ONBOARD_CONTROL
 
 class MavlinkLinkError(UserFacingError, RuntimeError):
     """The link cannot be opened or used (bad connection string, port taken, unreadable key)."""
+
+
+class MavlinkPortInUse(EnvironmentProblem):
+    """The station's ``udpin`` port is bound by another program: the station refuses to start."""
+
+
+def _udp_listen_address(connection: str) -> str | None:
+    """``HOST:PORT`` of a connection string on which the station listens for UDP (``udpin:``, and
+    ``udp:``, which pymavlink opens as udpin), else None."""
+    for prefix in ("udpin:", "udp:"):
+        if connection.startswith(prefix):
+            return connection[len(prefix):]
+    return None
+
+
+class _ExclusiveUdpIn(mavutil.mavudp):  # type: ignore[misc]  # pymavlink is untyped
+    """pymavlink's ``udpin`` socket without ``SO_REUSEADDR``: the station owns its port.
+
+    pymavlink binds ``udpin`` with ``SO_REUSEADDR``, and on Linux two UDP sockets that both set it
+    share a port, the newer one taking the datagrams: a second program (another ground station, a
+    script) bound to the station's port silently took the vehicle's traffic. Without the option the
+    bind fails when any socket holds the port, and any later bind of the port fails while the station
+    holds it (EADDRINUSE either way). Everything else is pymavlink's ``mavudp``: the socket is made
+    as for ``udpout`` (unbound), then bound here and switched to the server role."""
+
+    def __init__(self, device: str, *, source_system: int, source_component: int) -> None:
+        super().__init__(device, input=False, source_system=source_system, source_component=source_component)
+        host, _, port = device.rpartition(":")
+        try:
+            self.port.bind((host, int(port)))
+        except OSError:
+            self.port.close()
+            raise
+        self.udp_server = True
+        del self.destination_addr
 
 
 class NonFiniteValue(ValueError):
@@ -165,9 +203,23 @@ class MavlinkLink:
         if self._conn is not None:
             return self
         try:
-            conn = mavutil.mavlink_connection(self.connection, source_system=self.source_system,
-                                              source_component=self.source_component, autoreconnect=True)
-        except (OSError, ValueError) as exc:
+            listen = _udp_listen_address(self.connection)
+            if listen is not None:
+                conn = _ExclusiveUdpIn(listen, source_system=self.source_system,
+                                       source_component=self.source_component)
+            else:
+                conn = mavutil.mavlink_connection(self.connection, source_system=self.source_system,
+                                                  source_component=self.source_component, autoreconnect=True)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                host, port = self.connection.split(":", 1)[1].rsplit(":", 1)
+                raise MavlinkPortInUse(
+                    f"the MAVLink port {host}:{port} ({self.connection}) is in use by another program (another "
+                    f"gcs fly, QGroundControl, MAVProxy?): stop it, or give this flight another port with "
+                    f"--mavlink udpin:{host}:PORT (and the vehicle or router the same)") from None
+            raise MavlinkLinkError(f"cannot open the MAVLink connection {self.connection!r}: "
+                                   f"{exc.strerror or exc}") from None
+        except ValueError as exc:
             raise MavlinkLinkError(f"cannot open the MAVLink connection {self.connection!r}: {exc}") from None
         if self.signing_key is not None:
             allow = (lambda _mav_obj, _msg_id: True) if self.accept_unsigned else None

@@ -4,11 +4,14 @@
 background thread rewrites ``samples.parquet`` about once a second, atomically
 (write a temporary file, then ``os.replace``), so a crash or ``kill -9`` loses
 at most the last second and never leaves a half-written file. Events go to
-``events.jsonl``, appended and flushed one line at a time. ``close`` writes the
-final ``samples.parquet``, ``metrics.json`` and the configuration.
+``events.jsonl``, appended and flushed one line at a time. ``open`` writes
+``metrics.json`` with ``"status": "in progress"`` (:mod:`gcs.recordings`);
+``close`` writes the final ``samples.parquet``, ``metrics.json`` (``"completed"``
+or ``"aborted"`` with the reason) and the configuration.
 
 Only :meth:`FlightRecorder.open` raises (:class:`RecorderError`, before the
-flight starts: the folder cannot be created or written). Afterwards a
+flight starts: the folder cannot be created or written, or it holds another
+recording, which is never overwritten or appended to). Afterwards a
 recorder failure must never crash the flight: every method catches its write
 errors, counts them in ``write_errors`` and keeps the message in ``errors``.
 
@@ -43,6 +46,13 @@ import pyarrow.parquet as pq
 from gcs.config import toml_dumps
 from gcs.errors import UserFacingError
 from gcs.flight_metrics import compute_metrics, loop_stats
+from gcs.recordings import (
+    RECORDING_FORMAT,
+    final_status,
+    format_fields,
+    holds_flight_files,
+    in_progress_fields,
+)
 from gcs.rerun_log import RerunLog
 from gcs.writer_pool import WriterPool
 
@@ -91,6 +101,84 @@ def default_run_dir(root: Path, controller: str, trajectory: str, now_utc: datet
         cand = Path(root) / f"{base}-{n}"
         n += 1
     return cand
+
+
+def _check_creatable(path: Path, what: str) -> None:
+    """``path`` (a folder to be) can be made: every existing part of it is a folder, and the nearest
+    existing one is writable. Raises :class:`RecorderError` naming the part that is in the way."""
+    if path.exists() and not path.is_dir():
+        raise RecorderError(f"cannot {what} {path}: it is a file, not a folder")
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise RecorderError(f"cannot {what} {path}: {probe} is a file, not a folder")
+    if probe.is_dir() and not os.access(probe, os.W_OK | os.X_OK):
+        raise RecorderError(f"cannot {what} {path}: {probe} is not writable")
+
+
+def prepare_record_dir(path: Path, *, suffix: bool = False) -> Path:
+    """The folder a flight records into, checked before anything starts (creates nothing).
+
+    ``path`` must be a folder or not exist yet, under folders this process can write. A folder that
+    holds a recording already (:func:`gcs.recordings.holds_flight_files`) is refused, or with
+    ``suffix`` the first of ``path-2``, ``path-3``, ... that holds none is returned instead. Raises
+    :class:`RecorderError` with one sentence."""
+    path = Path(path)
+    _check_creatable(path, "record into")
+    taken = holds_flight_files(path)
+    if not taken:
+        return path
+    if not suffix:
+        raise RecorderError(f"{path} holds a recording already ({', '.join(taken)}); a recording is never "
+                            f"overwritten: give another --record folder, or add --record-suffix to record into "
+                            f"{path.name}-2")
+    n = 2
+    while True:
+        cand = path.with_name(f"{path.name}-{n}")
+        if not cand.exists() or (cand.is_dir() and not holds_flight_files(cand)):
+            _check_creatable(cand, "record into")
+            return cand
+        n += 1
+
+
+def check_record_root(root: Path) -> None:
+    """The folder new recordings go under (``record.root``) can hold them (:class:`RecorderError`)."""
+    _check_creatable(Path(root), "record under")
+
+
+#: What a flight leaves in its folder before its recording opens: the plant's truth log.
+_BEFORE_RECORDING = frozenset({"truth.csv"})
+
+
+def remove_unused_record_dir(path: Path) -> bool:
+    """Remove ``path`` (a folder this process created for a recording) if the recording never opened
+    there: nothing in it but the plant's truth log and empty folders. Returns whether it was removed.
+    A folder with a recording, or with anything else in it, is left as it is."""
+    import shutil
+
+    path = Path(path)
+    if not path.is_dir():
+        return False
+
+    def unused(d: Path) -> bool:
+        for e in d.iterdir():
+            if e.is_dir() and not e.is_symlink():
+                if not unused(e):
+                    return False
+            elif e.name not in _BEFORE_RECORDING:
+                return False
+        return True
+
+    try:
+        if not unused(path):
+            return False
+        shutil.rmtree(path)
+    except OSError:
+        return False
+    return True
 
 
 #: Rows per column chunk. A full chunk is never written to again, so each rewrite of samples.parquet
@@ -260,16 +348,24 @@ class FlightRecorder:
         """
         if self._opened:
             return
+        # truth.csv is the SITL plant's, written into the folder from its first step, before this.
+        taken = [n for n in holds_flight_files(self.out_dir) if n != "truth.csv"]
+        if taken:
+            raise RecorderError(f"{self.out_dir} holds a recording already ({', '.join(taken)}); "
+                                "a recording is never overwritten: give another folder")
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             probe = self.out_dir / f".write-test-{os.getpid()}"
             probe.write_bytes(b"")
             probe.unlink()
-            self._events = (self.out_dir / EVENTS_FILE).open("a", encoding="utf-8")
+            # "x": this flight's own file, never appended to another's.
+            self._events = (self.out_dir / EVENTS_FILE).open("x", encoding="utf-8")
         except OSError as exc:
             raise RecorderError(f"cannot write the recording to {str(self.out_dir)!r}: "
                                 f"{exc.strerror or exc}") from None
         self._opened = True
+        # From now on the folder says what it is: a recording, in progress (until close).
+        self._write_json(METRICS_FILE, {**format_fields(RECORDING_FORMAT), **in_progress_fields(), **self.meta})
         self._write_config()
         if self.rerun is not None:
             self.rerun.open()
@@ -307,12 +403,17 @@ class FlightRecorder:
                 for p in problems:
                     self._fail(f"log_tick: {p}")
 
-    def log_event(self, t_s: float, kind: str, text: str) -> None:
-        """Append ``{"t": t_s, "wall_time": ISO UTC, "kind", "text"}`` to events.jsonl (flushed)
-        and forward it to the Rerun log. Never raises."""
-        line = json.dumps({"t": t_s if math.isfinite(t_s) else None,
-                           "wall_time": datetime.now(UTC).isoformat(timespec="milliseconds"),
-                           "kind": kind, "text": text})
+    def log_event(self, t_s: float, kind: str, text: str, *, time_s: float | None = None,
+                  t_known: bool = True) -> None:
+        """Append ``{"time_s": time_s, "t": t_s, "wall_time": ISO UTC, "kind", "text"}`` to
+        events.jsonl (flushed) and forward it to the Rerun log (at ``t_s`` on its flight_time
+        timeline, the text stamped with ``time_s``). ``time_s``: the flight clock, s since it started
+        (left out when ``None``); ``t_s``: s since the trajectory started, written as ``null`` while
+        it is only the planned estimate (``t_known`` false). Never raises."""
+        record: dict[str, Any] = {} if time_s is None else {"time_s": time_s}
+        record.update({"t": t_s if t_known and math.isfinite(t_s) else None,
+                       "wall_time": datetime.now(UTC).isoformat(timespec="milliseconds"), "kind": kind, "text": text})
+        line = json.dumps(record)
         try:
             with self._io_lock:
                 if self._events is None:
@@ -322,7 +423,7 @@ class FlightRecorder:
         except (OSError, ValueError) as exc:
             self._fail(f"events.jsonl: {exc}")
         if self.rerun is not None:
-            self.rerun.log_event(t_s, kind, text)
+            self.rerun.log_event(t_s, kind, text, clock_s=time_s)
 
     # --- writing -----------------------------------------------------------------
 
@@ -374,11 +475,13 @@ class FlightRecorder:
         """Stop the writer, write the final samples.parquet, metrics.json and config; close
         events.jsonl and the Rerun log. Returns the metrics dict (also in ``self.metrics``).
 
-        metrics.json holds ``meta``, ``"metrics"`` (:func:`gcs.flight_metrics.compute_metrics`
+        metrics.json holds its format (:mod:`gcs.recordings`), ``meta``, ``"metrics"`` (:func:`gcs.flight_metrics.compute_metrics`
         over the track phase), ``"loop"`` (ticks = rows, overruns and the ``latency_ms``
         column's p50/p99/max) and ``extra_metrics`` merged in (a ``"loop"`` dict there
         updates the loop section, e.g. ``{"loop": {"overruns": 3}}``; any other key is
-        added or replaces). Never raises; idempotent (a second call returns the same dict).
+        added or replaces) and the ``"status"``: ``"completed"``, or ``"aborted"`` with a ``"reason"``
+        when ``extra_metrics`` gives another ``"outcome"`` (its ``"outcome_message"``). Never raises;
+        idempotent (a second call returns the same dict).
         """
         if self._closed and self.metrics is not None:
             return self.metrics
@@ -411,7 +514,7 @@ class FlightRecorder:
     def _build_metrics(self, extra: dict[str, Any]) -> dict[str, Any]:
         with self._lock:
             n, snap = self._cols.snapshot()
-        out: dict[str, Any] = dict(self.meta)
+        out: dict[str, Any] = {**format_fields(RECORDING_FORMAT), **self.meta}
         rate = float(self.meta.get("rate_hz", 0) or 0)
         table = _table(self._cols.arrow(snap))
         try:
@@ -431,6 +534,7 @@ class FlightRecorder:
         if "duration_s" not in out:
             out["duration_s"] = self._tracked_s(table, rate)
         out.update(extra)
+        out.update(final_status(out.get("outcome"), out.get("outcome_message")))
         if self.errors:
             out.setdefault("recorder_errors", list(self.errors[:20]))
         return out

@@ -46,9 +46,12 @@ URL's port, default 9876, and stream to it), ``serve`` (host a gRPC server
 bound to 127.0.0.1 only, ``viewer_url`` its address, plus the web viewer for a
 browser, also on 127.0.0.1 only: ``web_url`` is the page to open; the web viewer
 is a child process, stopped by ``close``), ``connect`` (stream to
-a running viewer at ``url``, default ``rerun+http://127.0.0.1:9876/proxy``). A
-viewer that cannot be reached (``connect`` probes the port first, 0.5 s) leaves
-the file sink working; the problem is in ``errors``.
+a running viewer at ``url``, default ``rerun+http://127.0.0.1:9876/proxy``).
+:func:`check_viewer` tells before a flight whether the mode can work here (a
+display and the ``rerun`` executable for ``spawn``, a free port for ``serve``, a
+viewer that answers for ``connect``); a viewer that still cannot be reached at
+``open`` leaves the file sink working, the problem in ``viewer_problems`` (the
+recording is whole: ``errors`` are the recording's own).
 
 ``close`` flushes (waiting at most ``timeout_s`` for a slow viewer), then
 rewrites flight.rrd with its chunks merged (about 4x smaller; ``rerun rrd optimize`` in a child
@@ -81,6 +84,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import urllib.parse
@@ -92,6 +96,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs import dashboard
+from gcs.errors import EnvironmentProblem
 from gcs.writer_pool import WriterPool
 
 ViewerMode = Literal["none", "spawn", "serve", "connect"]
@@ -262,14 +267,135 @@ def _port_of(url: str | None) -> int:
 
 
 def viewer_executable() -> str | None:
-    """The ``rerun`` binary shipped with rerun-sdk (not its Python wrapper, so that stopping the
-    process stops the viewer), else ``rerun`` on the PATH; ``None`` if there is neither."""
+    """The ``rerun`` viewer: the binary shipped with this interpreter's rerun-sdk (not its Python
+    wrapper, so that stopping the process stops the viewer), else a ``rerun`` installed beside this
+    interpreter or beside the running ``gcs`` (a virtualenv's ``bin/``, used without activating it),
+    else ``rerun`` on the PATH; ``None`` if there is none."""
+    name = "rerun.exe" if sys.platform.startswith("win") else "rerun"
     spec = importlib.util.find_spec("rerun_cli")
     if spec is not None and spec.origin:
-        exe = Path(spec.origin).parent / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
+        exe = Path(spec.origin).parent / name
         if exe.is_file():
             return str(exe)
+    for folder in (Path(sys.executable).parent, Path(sys.argv[0]).absolute().parent if sys.argv[0] else None):
+        if folder is not None and (folder / name).is_file() and os.access(folder / name, os.X_OK):
+            return str(folder / name)
     return shutil.which("rerun")
+
+
+class ViewerUnavailable(EnvironmentProblem):
+    """``--viewer`` asks for something this machine cannot give now: a window without a display, a
+    viewer that does not answer, a port that is taken, no ``rerun`` executable."""
+
+
+#: Wall seconds a spawned viewer may take to listen (it starts slowly on a busy 2-core machine).
+SPAWN_TIMEOUT_S = 30.0
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def has_display() -> bool:
+    """Whether a native window can open: on Linux and the BSDs an X or Wayland display is set."""
+    if sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
+
+
+def _answers(host: str, port: int, timeout_s: float = 0.5) -> bool:
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError:
+        return False
+    return True
+
+
+def _bindable(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+_SERVE_INSTEAD = "use --viewer serve and open the URL it prints in a browser"
+
+
+def check_viewer(mode: str, url: str | None) -> None:
+    """What ``--viewer mode`` needs, checked before a flight starts; :class:`ViewerUnavailable` with
+    one sentence saying what to do otherwise.
+
+    ``spawn``: a viewer already answering on the URL's port (it is used), or a display and the
+    ``rerun`` executable (:func:`viewer_executable`); ``serve``: the ``rerun`` executable (it hosts
+    the web viewer) and the URL's port free on 127.0.0.1; ``connect``: a viewer that answers."""
+    if mode == "none":
+        return
+    if mode == "connect":
+        target = url or f"rerun+http://127.0.0.1:{DEFAULT_PORT}/proxy"
+        host, port = _host_port(target)
+        if not _answers(host, port):
+            raise ViewerUnavailable(f"no Rerun viewer answers at {target}: start one there (rerun --bind 127.0.0.1 "
+                                    f"--port {port}), or {_SERVE_INSTEAD}")
+        return
+    port = _port_of(url)
+    if mode == "spawn":
+        if _answers("127.0.0.1", port):
+            return  # a viewer is up on that port already: the flight streams to it
+        if not has_display():
+            raise ViewerUnavailable("--viewer spawn opens a window, but there is no display (DISPLAY and "
+                                    f"WAYLAND_DISPLAY are not set): {_SERVE_INSTEAD}")
+        if viewer_executable() is None:
+            raise ViewerUnavailable(f"--viewer spawn needs the rerun viewer, which is not installed beside gcs "
+                                    f"({Path(sys.executable).parent}) nor on the PATH: pip install rerun-sdk, "
+                                    "or --viewer none")
+        if not _bindable(port):
+            raise ViewerUnavailable(f"--viewer spawn: port {port} on 127.0.0.1 is taken by another program: "
+                                    "give the viewer another with --viewer-url rerun+http://127.0.0.1:PORT/proxy")
+        return
+    if mode == "serve":
+        if viewer_executable() is None:
+            raise ViewerUnavailable(f"--viewer serve hosts the web viewer with the rerun executable, which is not "
+                                    f"installed beside gcs ({Path(sys.executable).parent}) nor on the PATH: "
+                                    "pip install rerun-sdk, or --viewer none")
+        if not _bindable(port):
+            raise ViewerUnavailable(f"--viewer serve: port {port} on 127.0.0.1 is in use (a viewer, or another "
+                                    "flight serving?): give this one another with --viewer-url "
+                                    "rerun+http://127.0.0.1:PORT/proxy")
+
+
+def spawn_viewer(port: int) -> None:
+    """Start the native viewer listening on 127.0.0.1:``port`` and wait (at most :data:`SPAWN_TIMEOUT_S`)
+    until it accepts connections. Detached: it stays open after the flight, for the operator to
+    close. Its output goes to a temporary file (read for the reason when it fails; a viewer without
+    a display prints a screenful). Raises :class:`ViewerUnavailable`."""
+    exe = viewer_executable()
+    if exe is None:
+        raise ViewerUnavailable("the rerun viewer is not installed (pip install rerun-sdk)")
+    log = tempfile.TemporaryFile()
+    try:
+        proc = subprocess.Popen([exe, "--bind", "127.0.0.1", "--port", str(port), "--memory-limit", "75%",
+                                 "--expect-data-soon"], stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                start_new_session=True)
+    except OSError as exc:
+        log.close()
+        raise ViewerUnavailable(f"cannot start the rerun viewer ({exe}): {exc.strerror or exc}") from None
+    deadline = time.monotonic() + SPAWN_TIMEOUT_S
+    try:
+        while not _answers("127.0.0.1", port, 0.2):
+            if proc.poll() is not None:
+                log.seek(0)
+                lines = [_ANSI.sub("", ln).strip() for ln in log.read().decode("utf-8", "replace").splitlines()]
+                last = next((ln for ln in reversed(lines) if ln), "no output")
+                raise ViewerUnavailable(f"the rerun viewer exited with code {proc.returncode} at start ({last[:200]}); "
+                                        f"{_SERVE_INSTEAD}")
+            if time.monotonic() > deadline:
+                with contextlib.suppress(OSError):
+                    os.killpg(proc.pid, signal.SIGTERM)
+                raise ViewerUnavailable(f"the rerun viewer did not listen on 127.0.0.1:{port} within "
+                                        f"{SPAWN_TIMEOUT_S:g} s; {_SERVE_INSTEAD}")
+            time.sleep(0.05)
+    finally:
+        log.close()
 
 
 def web_viewer_url(web_port: int, grpc_port: int, *, renderer: str | None = None) -> str:
@@ -367,6 +493,8 @@ class RerunLog:
         self.web_url: str | None = None
         self._web_viewer: subprocess.Popen[bytes] | None = None
         self.errors: list[str] = []
+        #: Why the live viewer is not shown (the file records regardless); see :func:`check_viewer`.
+        self.viewer_problems: list[str] = []
         self.failures = 0
         self.dropped = 0
         self.ticks_logged = 0
@@ -431,7 +559,7 @@ class RerunLog:
             try:
                 rec.set_sinks(*sinks)
             except Exception as exc:
-                self._error(f"viewer sink ({self.mode}) failed, recording to the file only: {exc}")
+                self._viewer_problem(f"viewer sink ({self.mode}) failed, recording to the file only: {exc}")
                 rec.set_sinks(sinks[0])
             self._rec = rec
             self._out = _PrefixedStream(rec, self._root) if self._root else rec
@@ -469,22 +597,21 @@ class RerunLog:
                 return sink
             if self.mode == "spawn":
                 port = _port_of(self.url)
-                rec.spawn(port=port, connect=False)
+                if not _answers("127.0.0.1", port):
+                    spawn_viewer(port)
                 self.viewer_url = f"rerun+http://127.0.0.1:{port}/proxy"
                 return rr.GrpcSink(self.viewer_url)
-            self.viewer_url = self.url or f"rerun+http://127.0.0.1:{DEFAULT_PORT}/proxy"
+            url = self.url or f"rerun+http://127.0.0.1:{DEFAULT_PORT}/proxy"
             # Rerun's gRPC client would block set_sinks for 5 s and then log errors for the
             # rest of the flight; a quick TCP probe turns a missing viewer into one clear message.
-            host, port = _host_port(self.viewer_url)
-            try:
-                socket.create_connection((host, port), timeout=0.5).close()
-            except OSError as exc:
-                self._error(f"no Rerun viewer at {self.viewer_url} ({exc.strerror or exc}); "
-                            "recording to the file only")
+            host, port = _host_port(url)
+            if not _answers(host, port):
+                self._viewer_problem(f"no Rerun viewer answers at {url}; recording to the file only")
                 return None
-            return rr.GrpcSink(self.viewer_url)
+            self.viewer_url = url
+            return rr.GrpcSink(url)
         except Exception as exc:
-            self._error(f"viewer ({self.mode}) unavailable, recording to the file only: {exc}")
+            self._viewer_problem(f"viewer ({self.mode}) unavailable, recording to the file only: {exc}")
             return None
 
     def _start_web_viewer(self, grpc_port: int) -> None:
@@ -492,7 +619,7 @@ class RerunLog:
         rerun's in-process web host cannot be bound to loopback only)."""
         exe = viewer_executable()
         if exe is None:
-            self._error("no rerun binary to host the web viewer; connect a viewer to " + str(self.viewer_url))
+            self._viewer_problem("no rerun binary to host the web viewer; connect a viewer to " + str(self.viewer_url))
             return
         port = self.web_port or _free_tcp_port()
         try:
@@ -502,7 +629,7 @@ class RerunLog:
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                 start_new_session=True)
         except OSError as exc:
-            self._error(f"cannot start the web viewer ({exe}): {exc}")
+            self._viewer_problem(f"cannot start the web viewer ({exe}): {exc}")
             return
         self.web_url = web_viewer_url(port, grpc_port)
 
@@ -728,15 +855,19 @@ class RerunLog:
             return
         self._queue_static("world/geofence", ("box", (lo, hi)))
 
-    def log_event(self, t_s: float, kind: str, text: str) -> None:
-        """A TextLog under ``events`` at ``t_s``: "kind: text"; kinds in :data:`WARN_KINDS` at level
-        WARN, in :data:`ERROR_KINDS` at ERROR, the rest INFO. Never raises."""
+    def log_event(self, t_s: float, kind: str, text: str, *, clock_s: float | None = None) -> None:
+        """A TextLog under ``events`` at ``t_s``: "kind: text", or with ``clock_s`` (the flight clock,
+        as the console and events.jsonl stamp the event) "12.60 s  kind: text"; kinds in
+        :data:`WARN_KINDS` at level WARN, in :data:`ERROR_KINDS` at ERROR, the rest INFO. Never raises."""
         with self._lock:
             if not self.enabled or len(self._events) >= MAX_QUEUED:
                 self.dropped += 1
                 return
             t = float(t_s) if isinstance(t_s, int | float) and math.isfinite(t_s) else 0.0
-            self._events.append((t, time.time_ns(), str(kind), str(text)))
+            line = f"{kind}: {text}"
+            if isinstance(clock_s, int | float) and math.isfinite(clock_s):
+                line = f"{clock_s:.2f} s  {line}"
+            self._events.append((t, time.time_ns(), str(kind), line))
 
     def _queue_series(self, items: list[tuple[str, float, int, float]]) -> None:
         with self._lock:
@@ -824,11 +955,11 @@ class RerunLog:
                 self._path_batch(pa, paths, batches)
             if batches:
                 rec.send_chunks([c for b in batches for c in Chunk.from_record_batch(b, index=_INDEX)])
-            for t_s, wall_ns, kind, text in events:
+            for t_s, wall_ns, kind, line in events:
                 rec.set_time("flight_time", duration=t_s)
                 rec.set_time("wall_time", timestamp=np.datetime64(wall_ns, "ns"))
                 level = "ERROR" if kind in ERROR_KINDS else "WARN" if kind in WARN_KINDS else "INFO"
-                rec.log("events", rr.TextLog(f"{kind}: {text}", level=level))
+                rec.log("events", rr.TextLog(line, level=level))
             self._consecutive_failures = 0
         except Exception as exc:
             self.failures += 1
@@ -1095,6 +1226,12 @@ class RerunLog:
         with self._lock:
             if len(self.errors) < 100:
                 self.errors.append(msg)
+
+    def _viewer_problem(self, msg: str) -> None:
+        """A live viewer that cannot be shown: the recording itself is whole (not in ``errors``)."""
+        with self._lock:
+            if len(self.viewer_problems) < 20:
+                self.viewer_problems.append(msg)
 
 
 def log_styles(rec: Any, controller: str | None, color: dashboard.Rgb | None = None, *,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -29,7 +30,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from gcs.errors import FlightAborted, UserFacingError
+from gcs.errors import EXIT_ENVIRONMENT, EnvironmentProblem, FlightAborted, UserFacingError
 
 READY_LINE = "plant ready"
 TRUTH_FILE = "truth.csv"
@@ -37,6 +38,14 @@ TRUTH_FILE = "truth.csv"
 
 class SimConfigError(UserFacingError, ValueError):
     """The flight's settings cannot be turned into a plant configuration."""
+
+
+class PlantPortInUse(EnvironmentProblem):
+    """The plant could not start: a port it must listen on (Zenoh) is taken by another program."""
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_PORT_TAKEN = re.compile(r"cannot listen on (\S+): the port is in use")
 
 
 _PEER_SCHEME = {"udpin": "udpout", "udpout": "udpin", "tcpin": "tcp", "tcp": "tcpin"}
@@ -222,11 +231,37 @@ class SimChild:
         while not self._ready.wait(0.05):
             code = proc.poll()
             if code is not None:
-                raise FlightAborted(f"the SITL plant exited with code {code} before it was ready"
-                                    + self._stderr_suffix())
+                raise self._start_error(code)
             if time.monotonic() > deadline:
                 raise FlightAborted(f"the SITL plant did not print {READY_LINE!r} within "
                                     f"{self.ready_timeout_s:g} s" + self._stderr_suffix())
+
+    def _start_error(self, code: int) -> UserFacingError:
+        """Why the plant exited before it was ready, in one sentence: its own ``error:`` line (a port
+        in use is named with the flight's option that moves it); else its exit code. With ``--debug``
+        (GCS_DEBUG) its stderr follows."""
+        sentence = self.error_sentence()
+        debug = os.environ.get("GCS_DEBUG", "") not in ("", "0")
+        tail = self._stderr_suffix() if debug or sentence is None else ""
+        if sentence is not None:
+            taken = _PORT_TAKEN.match(sentence)
+            if taken:
+                ep = taken.group(1)
+                return PlantPortInUse(f"the SITL plant cannot listen on {ep}, where this flight's Zenoh connects: "
+                                      "the port is in use by another program (another gcs fly --sim or gcs sim?); "
+                                      f"give this flight another with --zenoh-connect {ep.rsplit(':', 1)[0]}:PORT"
+                                      + tail)
+            cls = PlantPortInUse if code == EXIT_ENVIRONMENT else FlightAborted
+            return cls(f"the SITL plant could not start: {sentence}" + tail)
+        return FlightAborted(f"the SITL plant exited with code {code} before it was ready" + tail)
+
+    def error_sentence(self) -> str | None:
+        """The ``error: ...`` line the plant printed on stderr (its CLI's one-line failure), or None."""
+        for line in reversed(self.stderr_tail(50).splitlines()):
+            plain = _ANSI.sub("", line).strip()
+            if plain.startswith("error:"):
+                return plain[len("error:"):].strip()
+        return None
 
     def stderr_tail(self, lines: int = 15) -> str:
         if self._stderr is None:

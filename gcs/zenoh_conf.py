@@ -8,11 +8,12 @@ Defaults are loopback only (INTERFACES.md): a plant, bridge or router listens on
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from gcs.errors import UserFacingError
+from gcs.errors import EnvironmentProblem, UserFacingError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -77,11 +78,38 @@ def build_config(opts: ZenohOptions) -> Any:
     return conf
 
 
+class ZenohPortInUse(EnvironmentProblem):
+    """An endpoint the session must listen on is taken by another program. ``endpoint`` names it;
+    ``hint`` says which option moves it (callers add theirs with :meth:`with_hint`)."""
+
+    def __init__(self, endpoint: str, hint: str = "") -> None:
+        self.endpoint = endpoint
+        self.hint = hint
+        super().__init__(f"cannot listen on {endpoint}: the port is in use by another program"
+                         + (f" ({hint})" if hint else ""))
+
+    def with_hint(self, hint: str) -> ZenohPortInUse:
+        """The same error with ``hint``, e.g. "another gcs sim? give this one --zenoh-listen tcp/...:PORT"."""
+        return ZenohPortInUse(self.endpoint, hint)
+
+
+_IN_USE = re.compile(r"address already in use|address in use|os error 98", re.IGNORECASE)
+_TAKEN_ENDPOINT = re.compile(r"bound to ((?:tcp|udp|tls|quic|ws)/[^\s:]+:\d+)")
+
+
 def open_session(opts: ZenohOptions) -> Any:
-    """Open a Zenoh session; the caller closes it (``session.close()``)."""
+    """Open a Zenoh session; the caller closes it (``session.close()``). A listen endpoint that is
+    taken is :class:`ZenohPortInUse`; any other failure a :class:`ZenohConfigError` with Zenoh's
+    sentence (without the source locations of its build)."""
     import zenoh
 
     try:
         return zenoh.open(build_config(opts))
-    except zenoh.ZError as exc:  # e.g. the listen port is taken
-        raise ZenohConfigError(f"cannot open Zenoh session ({opts.listen or opts.connect}): {exc}") from exc
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if _IN_USE.search(text):
+            found = _TAKEN_ENDPOINT.search(text)
+            raise ZenohPortInUse(found.group(1) if found else ", ".join(opts.listen)) from None
+        plain = re.sub(r" at /\S+\.rs:\d+\.?", "", text).strip()
+        where = ", ".join(opts.listen or opts.connect) or "no endpoints"
+        raise ZenohConfigError(f"cannot open a Zenoh session ({where}): {plain}") from None

@@ -242,6 +242,19 @@ def _stats_line(stats: Any) -> str:
     )
 
 
+#: What moves a plant off a port another program holds.
+PORT_HINT = "another gcs sim or gcs fly --sim? give this plant another with --zenoh-listen tcp/127.0.0.1:PORT"
+
+
+def _open(plant: Any) -> None:
+    from gcs.zenoh_conf import ZenohPortInUse
+
+    try:
+        plant.open()
+    except ZenohPortInUse as exc:
+        raise exc.with_hint(PORT_HINT) from None
+
+
 def _run_one(data: dict[str, Any], quiet: bool) -> None:
     cfg = make_config(data)
 
@@ -252,7 +265,7 @@ def _run_one(data: dict[str, Any], quiet: bool) -> None:
     stop = threading.Event()
     previous = _signals_to(stop)
     try:
-        plant.open()
+        _open(plant)
         for line in plant.describe():
             out(line)
         print("plant ready", flush=True)
@@ -276,7 +289,7 @@ def _run_fleet(data: dict[str, Any], quiet: bool) -> None:
     stop = threading.Event()
     previous = _signals_to(stop)
     try:
-        fleet.open()
+        _open(fleet)
         for line in fleet.describe():
             out(line)
         print("plant ready", flush=True)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from gcs import frames
 from gcs.cdr import encode_pose_stamped
 from gcs.config import FusionConfig, SourceConfig
-from gcs.fusion import RATE_BURST, Fusion, RejectReason
+from gcs.fusion import BASELINE_MAX_S, BASELINE_S, RATE_BURST, Fusion, RejectReason
 
 DT = 1.0 / 120.0
 IDENT = (0.0, 0.0, 0.0, 1.0)
@@ -99,10 +99,22 @@ def test_offsets_align_the_source_world() -> None:
 # --- rejections ---------------------------------------------------------------------------
 
 
+def settle(f: Fusion, *, until_stamp_s: float, delay_s: float, idx: int = 0,
+           pos: tuple[float, ...] = (0, 0, 1)) -> int:
+    """Give source ``idx`` its timing baseline: 120 Hz samples at rest over BASELINE_S + 0.1 s of
+    stamps ending before ``until_stamp_s``, each arriving ``delay_s`` after its stamp. Returns how many."""
+    n = int((BASELINE_S + 0.1) * 120)
+    for k in range(n):
+        stamp = until_stamp_s - (n - k) * DT
+        assert f.add_sample(idx, stamp + delay_s, payload(stamp, pos)) is None
+    return n
+
+
 def test_every_rejection_reason_is_returned_and_counted() -> None:
     f = Fusion([src()], FusionConfig())
     good = payload(1.0, (0, 0, 1))
     t = 0.0
+    baseline = settle(f, until_stamp_s=0.95, delay_s=0.001 - 1.0)
 
     def add(data: bytes, stamp_step: bool = True) -> RejectReason | None:
         nonlocal t
@@ -133,22 +145,54 @@ def test_every_rejection_reason_is_returned_and_counted() -> None:
     pose = f.fuse(t)
     assert pose is not None and np.linalg.norm(pose.quat_enu_xyzw) == pytest.approx(1.0)
     (h,) = f.health(t)
-    assert h.accepted == 2
+    assert h.accepted == baseline + 2 and h.settling == 0
     assert h.rejected == {
         "truncated": 1, "oversized": 1, "bad_encapsulation": 1, "bad_string": 1, "frame_changed": 1, "nonfinite": 3,
         "bad_quaternion": 3, "duplicate": 1, "out_of_order": 1, "jump": 2, "late": 1,
     }
-    assert {r.value for r in RejectReason} == set(h.rejected) | {"rate"}
+    assert {r.value for r in RejectReason} == set(h.rejected) | {"rate", "settling"}
 
 
 def test_bursts_above_max_rate_are_dropped() -> None:
     f = Fusion([src()], FusionConfig(max_rate_hz=1200.0))
+    settle(f, until_stamp_s=1.0, delay_s=4.0)
     reasons = [f.add_sample(0, 5.0, payload(1.0 + i * 1e-4, (0, 0, 1))) for i in range(3 * RATE_BURST)]
     assert reasons[:RATE_BURST] == [None] * RATE_BURST
     assert set(reasons[RATE_BURST:]) == {RejectReason.RATE}
     # the bucket refills with time: 120 Hz traffic passes
     assert all(f.add_sample(0, 5.0 + k * DT, payload(2.0 + k * DT, (0, 0, 1))) is None for k in range(1, 100))
     assert f.health(6.0)[0].rejected == {"rate": 2 * RATE_BURST}
+
+
+def test_late_and_bursty_samples_before_the_timing_baseline_are_not_rejections() -> None:
+    """A station starting up gets its first samples in a burst and late: discarded while the source's
+    baseline forms (settling), then judged like any other; payload faults are rejections at once."""
+    f = Fusion([src()], FusionConfig(max_rate_hz=1200.0))
+    reasons = [f.add_sample(0, 0.5, payload(i * 1e-4, (0, 0, 1))) for i in range(3 * RATE_BURST)]
+    assert reasons[:RATE_BURST] == [None] * RATE_BURST
+    assert set(reasons[RATE_BURST:]) == {RejectReason.SETTLING}
+    assert f.add_sample(0, 0.8, payload(0.01, (0, 0, 1))) is RejectReason.SETTLING  # 0.3 s late: the burst
+    assert f.add_sample(0, 0.8, payload(0.02, (math.nan, 0, 1))) is RejectReason.NONFINITE
+    (h,) = f.health(0.8)
+    assert h.settling == 2 * RATE_BURST + 1 and h.rejected == {"nonfinite": 1}
+    # 120 Hz from then on: after BASELINE_S of accepted samples the baseline has formed ...
+    k = 0
+    while 0.8 + k * DT < 0.5 + BASELINE_S + DT:
+        k += 1
+        assert f.add_sample(0, 0.8 + k * DT, payload(0.3 + k * DT, (0, 0, 1))) is None
+    # ... and a late sample is a rejection
+    assert f.add_sample(0, 2.0, payload(0.3 + (k + 1) * DT, (0, 0, 1))) is RejectReason.LATE
+    assert f.health(2.0)[0].rejected == {"nonfinite": 1, "late": 1} and f.health(2.0)[0].settling == 2 * RATE_BURST + 1
+
+
+def test_a_source_late_from_its_first_sample_on_is_rejected_after_the_longest_settling() -> None:
+    f = Fusion([src()], FusionConfig())
+    assert f.add_sample(0, 0.0, payload(0.0, (0, 0, 1))) is None
+    # every later sample 0.5 s later than the first one's delay: never a baseline of accepted samples
+    assert f.add_sample(0, 1.0, payload(0.5, (0, 0, 1))) is RejectReason.SETTLING
+    assert f.add_sample(0, BASELINE_MAX_S + 0.01, payload(BASELINE_MAX_S - 0.49, (0, 0, 1))) is RejectReason.LATE
+    (h,) = f.health(BASELINE_MAX_S)
+    assert h.settling == 1 and h.rejected == {"late": 1}
 
 
 def test_jump_limit_grows_with_the_gap() -> None:

@@ -229,8 +229,24 @@ def _pose_tuple(p: Any) -> tuple[Any, ...] | None:
 
 
 def _health_tuple(hs: list[Any]) -> list[tuple[Any, ...]]:
-    return [(h.name, h.key, h.rate_hz, h.age_s, h.accepted, h.rejected, h.healthy, h.reanchors, h.excluded)
-            for h in hs]
+    """Health as the reference reports it: the samples the fast fusion discards while a source's
+    timing baseline forms (``settling``; the reference, older, calls them 'late' or 'rate') are
+    compared in one sum with those two rejections."""
+    out = []
+    for h in hs:
+        rejected = {k: v for k, v in h.rejected.items() if k not in ("late", "rate")}
+        timing = h.rejected.get("late", 0) + h.rejected.get("rate", 0) + getattr(h, "settling", 0)
+        out.append((h.name, h.key, h.rate_hz, h.age_s, h.accepted, rejected, timing, h.healthy, h.reanchors,
+                    h.excluded))
+    return out
+
+
+def _same_verdict(got: RejectReason | None, want: Any) -> bool:
+    """The fast fusion's verdict is the reference's, or 'settling' where the reference said 'late' or
+    'rate' (gcs.fusion's timing baseline, which the reference predates)."""
+    if got is RejectReason.SETTLING:
+        return want is not None and want.value in ("late", "rate")
+    return (got and got.value) == (want and want.value)
 
 
 def _close(a: tuple[Any, ...] | None, b: tuple[Any, ...] | None) -> bool:
@@ -268,7 +284,7 @@ def test_fusion_matches_the_reference_on_random_flights(setup: str, seed: int) -
     for kind, idx, t, data in _events(rng, pubs, 3000):
         if kind == "add":
             got, want = fast.add_sample(idx, t, data), ref.add_sample(idx, t, data)
-            assert (got and got.value) == (want and want.value), (idx, t, data.hex())
+            assert _same_verdict(got, want), (idx, t, data.hex(), got, want)
             assert got is None or isinstance(got, RejectReason)
             reasons.add(got and got.value)
         else:
@@ -281,7 +297,7 @@ def test_fusion_matches_the_reference_on_random_flights(setup: str, seed: int) -
     assert _health_tuple(fast.health(t)) == _health_tuple(ref.health(t))
     # The flights reached every rejection, re-anchors and (with several sources) exclusions, so the
     # comparison covered each branch.
-    assert reasons == {None, *(r.value for r in RejectReason)}
+    assert reasons - {"settling"} == {None, *(r.value for r in RejectReason if r is not RejectReason.SETTLING)}
     health = ref.health(t)
     assert poses > 1000
     assert sum(h.reanchors for h in health) > 0

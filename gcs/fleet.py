@@ -12,8 +12,9 @@ ends. With ``sim`` one ``plant_sim`` process simulates every vehicle
 open, so that no vehicle misses the plant's first messages. The fleet claims every vehicle's
 ownership token with one query (:func:`claim_vehicles`).
 
-Recording (docs/FLEET.md): ``<record_dir>/fleet.json`` (vehicles, each one's outcome and headline
-metrics) and one ordinary single-vehicle recording per vehicle in ``<record_dir>/<vehicle>/``, so
+Recording (docs/FLEET.md): ``<record_dir>/fleet.json`` (written ``in progress`` when the vehicles'
+flights start, then with the status, the vehicles, each one's outcome and headline metrics) and one
+ordinary single-vehicle recording per vehicle in ``<record_dir>/<vehicle>/``, so
 ``gcs report`` / ``gcs replay`` work on each unchanged. The dashboard: every vehicle's Rerun log
 writes under ``/vehicles/<name>/...`` with one shared recording id (the fleet folder's name), so a
 viewer merges them into one recording laid out by ``gcs.dashboard.fleet_blueprint``.
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import threading
 import time
@@ -38,6 +40,7 @@ from typing import Any
 
 from gcs.config import FlightConfig
 from gcs.errors import FlightAborted, UserFacingError
+from gcs.recordings import FLEET_FORMAT, final_status, format_fields, in_progress_fields
 
 #: How long a station waits for the answers to its ownership query, s (wall). A router answers
 #: from its token table at once; the deadline only matters when a peer never answers.
@@ -368,6 +371,8 @@ class FleetFlight:
             command_session, _problem = open_command_session(options, None)
             if self.claim_owner:
                 claims = claim_vehicles(session, [self.names[i] for i in live])
+            # The vehicles' recordings open next: from now on the folder is a fleet recording.
+            write_fleet_start(self.record_dir, self.names)
             # One clock origin for every vehicle, before any subscriber exists (FleetLoop.run).
             mono0 = time.monotonic()
             for i in live:
@@ -456,15 +461,31 @@ def compact_progress(line: str) -> str:
     return " ".join(out)
 
 
+def write_fleet_start(record_dir: Path, names: Sequence[str]) -> Path:
+    """``<record_dir>/fleet.json`` as the fleet's flights start: its format, ``"status": "in progress"``
+    (:mod:`gcs.recordings`) and the vehicles in order; :func:`write_fleet_json` replaces it at the end."""
+    data = {**format_fields(FLEET_FORMAT), **in_progress_fields(), "vehicles": list(names), "results": {}}
+    return _write_atomic(Path(record_dir) / FLEET_FILE, data)
+
+
 def write_fleet_json(result: FleetResult, *, loop: Mapping[str, Any] | None = None) -> Path:
-    """``<record_dir>/fleet.json``: the vehicles in order, whether all completed, each one's headline
+    """``<record_dir>/fleet.json``: its format and status (completed when every vehicle completed, else
+    aborted with how many did not), the vehicles in order, whether all completed, each one's headline
     and (``loop``) the shared loop's figures: passes, vehicle ticks, overruns, batched law calls."""
-    path = result.record_dir / FLEET_FILE
-    data: dict[str, Any] = {"vehicles": [v.name for v in result.vehicles], "completed": result.completed,
-                            "results": {v.name: v.headline() for v in result.vehicles}}
+    failed = [v.name for v in result.vehicles if not v.completed]
+    status = final_status(None if not failed else "aborted",
+                          f"{len(failed)} of {len(result.vehicles)} vehicles did not complete ({', '.join(failed)})")
+    data: dict[str, Any] = {**format_fields(FLEET_FORMAT), **status, "vehicles": [v.name for v in result.vehicles],
+                            "completed": result.completed, "results": {v.name: v.headline() for v in result.vehicles}}
     if loop is not None:
         data["loop"] = dict(loop)
-    path.write_text(json.dumps(data, indent=2, default=str) + "\n", encoding="utf-8")
+    return _write_atomic(result.record_dir / FLEET_FILE, data)
+
+
+def _write_atomic(path: Path, data: Mapping[str, Any]) -> Path:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
     return path
 
 

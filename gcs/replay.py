@@ -13,7 +13,8 @@ The viewer is the ``rerun`` binary of the rerun-sdk install: native by default; 
 web viewer on 127.0.0.1 only and prints the URL to open in a browser; ``--print-command`` prints what
 would be launched (after writing the blueprint and overlay files) and exits, for scripts and tests.
 Generated files go to ``RUN_A/replay/`` (``--out`` to choose; a temporary folder when that is not
-writable).
+writable), and only once every folder given is checked to be a recording or a fleet
+(:mod:`gcs.recordings`): a folder of other files is refused, nothing written into it.
 
 ``gcs replay FLEET`` (a fleet recording's folder: fleet.json and one recording per vehicle) opens every
 vehicle's flight.rrd together as ONE recording on :func:`gcs.dashboard.fleet_blueprint`: the vehicles'
@@ -40,9 +41,9 @@ from typing import Annotated, Any
 import typer
 
 from gcs import dashboard
-from gcs.cli import app
+from gcs.cli import app, exit_codes_epilog
 from gcs.errors import UserFacingError
-from gcs.rerun_log import read_rrd, web_viewer_url
+from gcs.rerun_log import ViewerUnavailable, read_rrd, web_viewer_url
 
 RRD_FILE = "flight.rrd"
 BLUEPRINT_FILE = "dashboard.rbl"
@@ -50,7 +51,10 @@ APPLICATION_ID = "hodfc-gcs"
 
 
 class ReplayError(UserFacingError, ValueError):
-    """A run folder without a readable flight.rrd, or no viewer to open it with."""
+    """A run folder without a readable flight.rrd."""
+
+
+_WANTED = "a flight's recording folder (see `gcs runs`)"
 
 
 @dataclass(frozen=True)
@@ -71,10 +75,26 @@ def load_replay_run(path: Path) -> ReplayRun:
     """Check ``path`` is a flight folder with a readable ``flight.rrd`` (raises :class:`ReplayError`)."""
     import json
 
+    from gcs.recordings import (
+        RECORDING_FORMAT,
+        NotARecording,
+        check_format,
+        looks_like_recording,
+        not_a_recording_message,
+        read_json_object,
+    )
+
     path = Path(path)
     if not path.is_dir():
-        raise ReplayError(f"{path} is not a folder: give a flight's recording folder (see `gcs runs`)")
+        raise ReplayError(not_a_recording_message(path, wanted=_WANTED))
+    if (path / "metrics.json").is_file():
+        try:
+            check_format(read_json_object(path / "metrics.json"), path / "metrics.json", RECORDING_FORMAT)
+        except NotARecording as exc:
+            raise ReplayError(str(exc)) from None
     rrd = path / RRD_FILE
+    if not rrd.is_file() and not looks_like_recording(path):
+        raise ReplayError(not_a_recording_message(path, wanted=_WANTED))
     if not rrd.is_file():
         raise ReplayError(f"{path} has no {RRD_FILE}: not a flight recording, or one made without Rerun")
     try:
@@ -103,7 +123,8 @@ def viewer_executable() -> str:
 
     exe = find()
     if exe is None:
-        raise ReplayError("the Rerun viewer is not installed (it comes with rerun-sdk: pip install rerun-sdk)")
+        raise ViewerUnavailable("the Rerun viewer is not installed beside gcs nor on the PATH (it comes with rerun-sdk: "
+                            "pip install rerun-sdk)")
     return exe
 
 
@@ -356,17 +377,19 @@ def plan_replay(paths: Sequence[Path], *, serve: bool = False, separate: bool = 
                 web_port: int | None = None, grpc_port: int | None = None) -> ReplayPlan:
     """Check the runs, write the blueprint (and the overlay), and build the viewer command. One fleet
     recording's folder: :func:`plan_fleet_replay`."""
-    if len(paths) == 1 and Path(paths[0]).is_dir() and not (Path(paths[0]) / RRD_FILE).exists():
-        from gcs.report import fleet_members
+    from gcs.recordings import kind_of, not_a_recording_message
 
-        try:
-            is_fleet = fleet_members(Path(paths[0])) is not None
-        except Exception:  # an unreadable fleet.json: plan_fleet_replay says so
-            is_fleet = True
-        if is_fleet:
-            return plan_fleet_replay(Path(paths[0]), serve=serve, out=out, web_port=web_port, grpc_port=grpc_port)
+    kinds = [kind_of(Path(p)) for p in paths]
+    if kinds == ["fleet"]:
+        return plan_fleet_replay(Path(paths[0]), serve=serve, out=out, web_port=web_port, grpc_port=grpc_port)
     if not 1 <= len(paths) <= 2:
         raise ReplayError(f"give one or two flight folders, not {len(paths)}")
+    for p, kind in zip(paths, kinds, strict=True):
+        if kind == "fleet":
+            raise ReplayError(f"{p} is a fleet recording: it is replayed on its own (all its vehicles together), "
+                              "or give its vehicles' folders")
+        if kind != "recording":
+            raise ReplayError(not_a_recording_message(Path(p), wanted=_WANTED))
     runs = [load_replay_run(p) for p in paths]
     if len(runs) == 2 and runs[0].path.resolve() == runs[1].path.resolve():
         raise ReplayError(f"{runs[0].path} is given twice: give two different flights to overlay")
@@ -397,7 +420,10 @@ def plan_replay(paths: Sequence[Path], *, serve: bool = False, separate: bool = 
     return _viewer_plan(exe, files, serve=serve, web_port=web_port, grpc_port=grpc_port)
 
 
-@app.command()
+@app.command(epilog=exit_codes_epilog(0, 2, 4, notes={
+    0: "the viewer was opened and closed (or --print-command printed it)",
+    2: "a folder that is not a flight's or a fleet's recording, or no readable flight.rrd; nothing was written",
+    4: "no rerun viewer installed, or the viewer failed"}))
 def replay(
     runs: Annotated[list[Path], typer.Argument(help="One flight folder, or two to overlay (e.g. HODFC vs PID), "
                                                     "or one fleet folder (all its vehicles together).")],
@@ -444,4 +470,4 @@ def replay(
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
     if rc not in (0, -signal.SIGTERM):
-        raise ReplayError(f"the Rerun viewer exited with status {rc} (command: {shlex.join(plan.command)})")
+        raise ViewerUnavailable(f"the Rerun viewer exited with status {rc} (command: {shlex.join(plan.command)})")

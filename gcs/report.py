@@ -7,8 +7,14 @@ metric, the paper's "PID / HODFC" when the baseline is the HODFC flight.
 
 A fleet recording (``gcs fly --vehicles N`` or a ``[[vehicle]]`` config: ``fleet.json`` plus one
 ordinary recording per vehicle in ``<fleet>/<vehicle>/``) is reported vehicle by vehicle, then in
-one fleet table (outcome, xy / z / yaw MAE per vehicle). The vehicles are those fleet.json lists, or,
-without it, the sub-folders holding a recording (:func:`fleet_members`).
+one fleet table (outcome, xy / z / yaw MAE per vehicle). The vehicles are those fleet.json lists
+(:func:`fleet_members`; the fleet writes it when its flights start).
+
+Every folder is checked before anything is read or written (:mod:`gcs.recordings`: a recording or a
+fleet by its files and format version); a recording's status (completed, aborted and why, in
+progress, unfinished) is said beside its numbers. Runs compared in one table must have flown the
+same trajectory for the same time (``--force`` compares them anyway): a ratio between a 10 s and a
+20 s flight, or a circle and a hover, says nothing about the controllers.
 """
 
 from __future__ import annotations
@@ -25,9 +31,23 @@ import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
-from gcs.cli import app
+from gcs.cli import app, exit_codes_epilog
 from gcs.errors import UserFacingError
+from gcs.recordings import (
+    COMPLETED,
+    FLEET_FORMAT,
+    RECORDING_FORMAT,
+    NotARecording,
+    Status,
+    check_format,
+    kind_of,
+    looks_like_recording,
+    not_a_recording_message,
+    read_json_object,
+    status_of,
+)
 
 CHANNELS: tuple[str, ...] = ("x", "y", "z", "yaw", "xy")
 METRICS: tuple[str, ...] = ("mae", "iae", "itae")
@@ -43,6 +63,7 @@ class Run:
     path: Path
     meta: dict[str, Any]
     columns: dict[str, np.ndarray]
+    status: Status = Status(COMPLETED)
 
     @property
     def label(self) -> str:
@@ -59,16 +80,33 @@ REQUIRED_COLUMNS: tuple[str, ...] = ("t", "x", "y", "z", "yaw", "x_ref", "y_ref"
 FLEET_FILE = "fleet.json"
 
 
+def read_metrics(path: Path) -> dict[str, Any] | None:
+    """A recording's metrics.json, format checked (None: it has none). :class:`ReportError` if it is
+    not a gcs recording's (not JSON, another format, a newer format version)."""
+    mpath = Path(path) / "metrics.json"
+    if not mpath.exists():
+        return None
+    try:
+        meta = read_json_object(mpath)
+        check_format(meta, mpath, RECORDING_FORMAT)
+    except NotARecording as exc:
+        raise ReportError(str(exc)) from None
+    return meta
+
+
 def load_run(path: Path) -> Run:
     """Read a flight folder (samples.parquet required, metrics.json optional: a killed flight has none)."""
     import pyarrow.parquet as pq
 
-    if not path.is_dir():
-        raise ReportError(f"{path} is not a folder: give a flight's (or a fleet's) recording folder")
+    path = Path(path)
+    if not path.is_dir() or not looks_like_recording(path):
+        raise ReportError(not_a_recording_message(path))
+    checked = read_metrics(path)
+    status = status_of(checked)
     samples = path / "samples.parquet"
     if not samples.exists():
-        raise ReportError(f"{path} has no samples.parquet: not a flight recording (nor a fleet recording: "
-                          f"no {FLEET_FILE} and no vehicle folders with recordings)")
+        why = f" (it is {status.describe()})" if checked is not None else ""
+        raise ReportError(f"{path} has no samples.parquet: the flight recorded no tick to report{why}")
     try:
         table = pq.read_table(samples)
     except Exception as exc:  # pyarrow raises several types for damaged files
@@ -78,14 +116,8 @@ def load_run(path: Path) -> Run:
         raise ReportError(f"{samples} lacks the column(s) {', '.join(missing)}: not a gcs flight's samples")
     columns = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
     meta: dict[str, Any] = {}
-    mpath = path / "metrics.json"
-    if mpath.exists():
-        try:
-            meta = json.loads(mpath.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ReportError(f"{mpath} is not valid JSON: {exc}") from None
-        if not isinstance(meta, dict):
-            raise ReportError(f"{mpath} does not hold a JSON object: not a gcs flight's metrics")
+    if checked is not None:
+        meta = checked
     else:
         meta = {"controller": "?", "trajectory": "?", "incomplete": True}
         cfg = path / "config.json"
@@ -97,7 +129,7 @@ def load_run(path: Path) -> Run:
                             rate_hz=(c.get("loop") or {}).get("rate_hz", 120.0))
             except (json.JSONDecodeError, AttributeError):
                 pass
-    return Run(path, meta, columns)
+    return Run(path, meta, columns, status)
 
 
 # --- fleets --------------------------------------------------------------------------------------
@@ -118,26 +150,28 @@ def _natural_key(name: str) -> list[Any]:
 
 
 def _is_recording(path: Path) -> bool:
-    return (path / "samples.parquet").is_file() or (path / "metrics.json").is_file()
+    return looks_like_recording(path)
 
 
 def fleet_members(path: Path) -> list[FleetMember] | None:
     """The vehicles of the fleet recording at ``path``, in fleet order, or ``None`` if ``path`` is not one.
 
-    With ``fleet.json`` (written by the fleet flight: ``{"vehicles": [names], "results": {name:
-    {"outcome", "record_dir", ...}}}``) its vehicles in its order; without it (a fleet station killed
-    before writing it), the sub-folders holding a recording, in natural order. A folder that is itself
-    a flight recording is not a fleet. Raises :class:`ReportError` for an unreadable fleet.json."""
+    A fleet is a folder with ``fleet.json`` (written by the fleet flight when its vehicles' flights
+    start, ``"status": "in progress"``, and again at the end: ``{"vehicles": [names], "results":
+    {name: {"outcome", "record_dir", ...}}}``): its vehicles in its order, natural order of names when
+    it lists none yet. A folder that is itself a flight recording is not a fleet. Raises
+    :class:`ReportError` for an unreadable fleet.json."""
     path = Path(path)
     if not path.is_dir() or _is_recording(path):
         return None
     fj = path / FLEET_FILE
     if fj.is_file():
         try:
-            data = json.loads(fj.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ReportError(f"{fj} cannot be read as JSON: {exc}") from None
-        names = data.get("vehicles") if isinstance(data, dict) else None
+            data = read_json_object(fj)
+            check_format(data, fj, FLEET_FORMAT)
+        except NotARecording as exc:
+            raise ReportError(str(exc)) from None
+        names = data.get("vehicles")
         if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
             raise ReportError(f"{fj} has no \"vehicles\" list of names: not a gcs fleet recording")
         raw = data.get("results")
@@ -150,8 +184,7 @@ def fleet_members(path: Path) -> list[FleetMember] | None:
             outcome = str(res["outcome"]) if isinstance(res.get("outcome"), str) else None
             members.append(FleetMember(name, path / Path(folder).name, outcome))
         return members
-    subs = sorted((d for d in path.iterdir() if d.is_dir() and _is_recording(d)), key=lambda d: _natural_key(d.name))
-    return [FleetMember(d.name, d) for d in subs] or None
+    return None
 
 
 def _outcome(member: FleetMember, run: Run | None) -> str:
@@ -159,8 +192,8 @@ def _outcome(member: FleetMember, run: Run | None) -> str:
         return member.outcome
     if run is None:
         return "no samples"
-    if run.meta.get("incomplete"):
-        return "incomplete"
+    if run.status.state != COMPLETED:
+        return run.status.state
     return str(run.meta.get("outcome", "?"))
 
 
@@ -202,9 +235,7 @@ def report_fleet(path: Path, members: Sequence[FleetMember], *, console: Console
         table = metrics_table([run], [res])
         table.title = f"{m.name}: tracking metrics (track phase only; paper eqs. 26-28)"
         console.print(table)
-        if run.meta.get("incomplete"):
-            console.print(f"[yellow]note:[/] {run.path} has no metrics.json (the flight did not finish); "
-                          "metrics are from the samples that were saved")
+        _status_note(console, run)
         for tm, text in disturbance_marks(run):
             console.print(f"disturbance at t = {tm:.3f} s in {m.name}: {text}", soft_wrap=True, markup=False,
                           highlight=False)
@@ -221,6 +252,71 @@ def report_fleet(path: Path, members: Sequence[FleetMember], *, console: Console
     if json_out is not None:
         json_out.write_text(json.dumps({m.name: {"path": str(m.path), "outcome": _outcome(m, r), "metrics": res}
                                         for m, r, res in zip(members, runs, results, strict=True)}, indent=2))
+
+
+def _status_note(console: Console, run: Run) -> None:
+    """A line under the table when the recording is not a completed flight's."""
+    state = run.status
+    if state.state == COMPLETED:
+        return
+    what = {"aborted": "the flight was aborted", "in progress": "the flight is still being recorded",
+            "unfinished": "the flight did not finish"}.get(state.state, state.state)
+    why = f" ({state.reason})" if state.reason else ""
+    console.print(f"note: {run.path} is {state.state}: {what}{why}; metrics are from the samples that were "
+                  "saved", soft_wrap=True, markup=False, highlight=False)
+
+
+#: Durations that differ by less than this (s) are the same (one 120 Hz tick and rounding).
+SAME_DURATION_S = 0.02
+
+
+def trajectory_of(run: Run) -> tuple[str, dict[str, Any]]:
+    """The trajectory a run flew: its name, and its parameters from config.json (``{}`` if unknown)."""
+    name = str(run.meta.get("trajectory", "?"))
+    params: dict[str, Any] = {}
+    try:
+        cfg = json.loads((run.path / "config.json").read_text(encoding="utf-8"))
+        traj = cfg.get("trajectory") if isinstance(cfg, dict) else None
+        if isinstance(traj, dict) and isinstance(traj.get("params"), dict):
+            params = dict(traj["params"])
+            if name == "?" and isinstance(traj.get("name"), str):
+                name = traj["name"]
+    except (OSError, ValueError):
+        pass
+    return name, params
+
+
+def duration_of(run: Run) -> float | None:
+    """How long the run tracked, s: metrics.json's ``duration_s`` (the plan), else the samples' track span."""
+    d = run.meta.get("duration_s")
+    if isinstance(d, int | float) and not isinstance(d, bool) and math.isfinite(d):
+        return float(d)
+    t, phase = run.columns.get("t"), run.columns.get("phase")
+    if t is None or phase is None:
+        return None
+    mask = np.array([p == "track" for p in phase], dtype=bool)
+    return float(np.nanmax(t[mask]) - np.nanmin(t[mask]) + 1.0 / run.rate_hz) if mask.any() else None
+
+
+def comparison_problems(runs: Sequence[Run]) -> list[str]:
+    """Why the runs' ratios would compare unlike with unlike: another trajectory, other parameters or
+    another duration than the first (the baseline). Empty when they are comparable."""
+    problems: list[str] = []
+    base = runs[0]
+    b_name, b_params = trajectory_of(base)
+    b_dur = duration_of(base)
+    for run in runs[1:]:
+        name, params = trajectory_of(run)
+        if name != b_name:
+            problems.append(f"{run.path.name} flew {name}, {base.path.name} flew {b_name}")
+        elif params and b_params and params != b_params:
+            diff = sorted(k for k in set(params) | set(b_params) if params.get(k) != b_params.get(k))
+            problems.append(f"{run.path.name} flew {name} with other parameters than {base.path.name} "
+                            f"({', '.join(diff)})")
+        dur = duration_of(run)
+        if dur is not None and b_dur is not None and abs(dur - b_dur) > SAME_DURATION_S:
+            problems.append(f"{run.path.name} tracked {dur:g} s, {base.path.name} {b_dur:g} s")
+    return problems
 
 
 def disturbance_marks(run: Run) -> list[tuple[float, str]]:
@@ -339,15 +435,23 @@ def plot_runs(runs: Sequence[Run], out_dir: Path) -> list[Path]:
     return written
 
 
-@app.command()
+@app.command(epilog=exit_codes_epilog(0, 2, notes={
+    2: "a folder that is not a recording or a fleet, runs of different trajectories or durations (without "
+       "--force), an unwritable --plots or --json; nothing was written"}))
 def report(
-    runs: Annotated[list[Path], typer.Argument(help="Flight folders; the first is the baseline for ratios.")],
-    plots: Annotated[Path | None, typer.Option("--plots", help="Folder for PNG plots (default: RUN/report).")] = None,
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN...", help="Flight folders (or one fleet folder); the first is the baseline for ratios.")],
+    plots: Annotated[Path | None, typer.Option("--plots", metavar="DIR", help="Folder for PNG plots. (default: RUN/report)")] = None,
     no_plots: Annotated[bool, typer.Option("--no-plots", help="Only print the table.")] = False,
-    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the recomputed metrics here.")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", metavar="FILE", help="Also write the recomputed metrics here.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Compare runs of different trajectories or durations anyway.")] = False,
 ) -> None:
     """Recompute MAE/IAE/ITAE per channel from samples.parquet, print the paper-style table, write plots.
-    A fleet's folder gets each vehicle's table and a fleet table."""
+    A fleet's folder gets each vehicle's table and a fleet table. Runs compared must have flown the same
+    trajectory for the same time (--force: compare anyway)."""
+    for p in runs:
+        if kind_of(p) not in ("recording", "fleet"):
+            raise ReportError(not_a_recording_message(p))
+    _check_outputs(plots, json_out)
     fleets = [fleet_members(p) for p in runs]
     if any(f is not None for f in fleets):
         if len(runs) != 1:
@@ -357,13 +461,19 @@ def report(
         report_fleet(runs[0], members, console=Console(), plots=plots, no_plots=no_plots, json_out=json_out)
         return
     loaded = [load_run(p) for p in runs]
+    if len(loaded) > 1 and len({r.path.resolve() for r in loaded}) < len(loaded):
+        raise ReportError("a run is given twice: give different flights to compare")
+    problems = comparison_problems(loaded) if len(loaded) > 1 else []
+    if problems and not force:
+        raise ReportError("the runs did not fly the same: " + "; ".join(problems) + ": their ratios would compare "
+                          "unlike with unlike (give runs of the same trajectory and duration, or --force)")
     results = [recompute(r) for r in loaded]
     console = Console()
     console.print(metrics_table(loaded, results))
+    for problem in problems:
+        console.print(f"note: compared anyway (--force): {problem}", soft_wrap=True, markup=False, highlight=False)
     for run in loaded:
-        if run.meta.get("incomplete"):
-            console.print(f"[yellow]note:[/] {run.path} has no metrics.json (the flight did not finish); "
-                          "metrics are from the samples that were saved")
+        _status_note(console, run)
     for run in loaded:
         for tm, text in disturbance_marks(run):
             console.print(f"disturbance at t = {tm:.3f} s in {run.path.name}: {text}", soft_wrap=True, markup=False,
@@ -376,19 +486,61 @@ def report(
             console.print(f"wrote {p}")
 
 
-@app.command("runs")
+def _check_outputs(plots: Path | None, json_out: Path | None) -> None:
+    """--plots and --json can be written, before anything is read (a mistyped path costs nothing)."""
+    if plots is not None and plots.exists() and not plots.is_dir():
+        raise ReportError(f"--plots {plots} is a file, not a folder")
+    if json_out is not None:
+        if json_out.is_dir():
+            raise ReportError(f"--json {json_out} is a folder: give a file name")
+        parent = json_out.parent if str(json_out.parent) else Path(".")
+        if not parent.is_dir():
+            raise ReportError(f"--json {json_out}: the folder {parent} does not exist")
+
+
+def _number(v: Any) -> float | None:
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def run_row(label: str, folder: Path) -> list[str]:
+    """One line of `gcs runs`: folder, controller, trajectory, duration, xy / z / yaw MAE, status.
+    Never raises: an unreadable recording is a row that says so."""
+    try:
+        m = read_metrics(folder)
+    except ReportError as exc:
+        return [label, "?", "?", "-", "-", "-", "-", f"unreadable: {exc}"]
+    st = status_of(m)
+    m = m or {}
+    raw = m.get("metrics")
+    mm: dict[str, Any] = raw if isinstance(raw, dict) else {}
+
+    def mae(ch: str) -> str:
+        vals = mm.get(ch)
+        return _fmt(_number(vals.get("mae"))) if isinstance(vals, dict) else "-"
+
+    status = st.describe()
+    if len(status) > 70:
+        status = status[:69] + "…"
+    return [label, str(m.get("controller", "?")), str(m.get("trajectory", "?")), _fmt(_number(m.get("duration_s"))),
+            mae("xy"), mae("z"), mae("yaw"), status]
+
+
+@app.command("runs", epilog=exit_codes_epilog(0, 2, notes={2: "ROOT does not exist or is not a folder"}))
 def list_runs(
-    root: Annotated[Path, typer.Argument(help="Folder holding flight folders.")] = Path("recordings"),
+    root: Annotated[Path, typer.Argument(metavar="ROOT", help="Folder holding flight (and fleet) folders, or one of them.")] = Path("recordings"),
 ) -> None:
-    """List recorded flights: time, controller, trajectory, duration and headline errors."""
-    if not root.is_dir():
-        raise ReportError(f"{root} is not a folder")
+    """List recorded flights: time, controller, trajectory, duration, headline errors and status
+    (completed; aborted and why; in progress; unfinished: its station stopped without closing it)."""
+    kind = kind_of(root)
+    if kind in ("missing", "file"):
+        raise ReportError(not_a_recording_message(root, wanted="a folder of recordings (default: recordings)"))
     table = Table(title=f"Flights in {root}")
     for col in ("folder", "controller", "trajectory", "duration s", "xy MAE m", "z MAE m", "yaw MAE rad", "status"):
         table.add_column(col)
-    count = 0
     folders: list[tuple[str, Path]] = []
-    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+    others = 0
+    candidates = [root] if kind in ("recording", "fleet") else sorted(p for p in root.iterdir() if p.is_dir())
+    for d in candidates:
         if _is_recording(d):
             folders.append((d.name, d))
             continue
@@ -396,24 +548,17 @@ def list_runs(
             members = fleet_members(d)
         except ReportError:
             members = None
+        if members is None:
+            others += 1
+            continue
         # A fleet's vehicles are listed as <fleet>/<vehicle>, each one a flight of its own.
-        folders += [(f"{d.name}/{m.name}", m.path) for m in members or () if _is_recording(m.path)]
+        folders += [(f"{d.name}/{m.name}", m.path) for m in members if _is_recording(m.path)]
     for label, d in folders:
-        mpath = d / "metrics.json"
-        count += 1
-        try:
-            m = json.loads(mpath.read_text()) if mpath.exists() else {}
-        except json.JSONDecodeError:
-            m = {}
-        mm = m.get("metrics", {})
-
-        def mae(ch: str, mm: dict[str, Any] = mm) -> str:
-            return _fmt(float(mm[ch]["mae"])) if ch in mm else "-"
-
-        table.add_row(label, str(m.get("controller", "?")), str(m.get("trajectory", "?")),
-                      _fmt(float(m.get("duration_s", float("nan")))), mae("xy"), mae("z"), mae("yaw"),
-                      str(m.get("status", "complete" if m else "incomplete")))
-    Console().print(table if count else f"no flights in {root}")
+        table.add_row(*(Text(cell) for cell in run_row(label, d)))  # Text: a name with [brackets] is no markup
+    console = Console()
+    console.print(table if folders else f"no flights in {root}", markup=False, highlight=False)
+    if others:
+        console.print(f"({others} folder(s) in {root} hold no recording)", markup=False, highlight=False)
 
 
 # `gcs replay` (gcs.replay) is registered with the report commands it belongs with.

@@ -20,7 +20,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from gcs import dashboard
-from gcs.fleet import FleetResult, VehicleResult, write_fleet_json
+from gcs.fleet import FleetResult, VehicleResult, write_fleet_json, write_fleet_start
 from gcs.fusion import FusedPose
 from gcs.recorder import FlightRecorder
 from gcs.replay import viewer_executable
@@ -124,17 +124,22 @@ def test_report_fleet_reports_each_vehicle_and_the_fleet_table(fleet: dict[str, 
     assert saved["drone2"]["metrics"]["xy"]["mae"] > 2 * saved["drone1"]["metrics"]["xy"]["mae"]
 
 
-def test_report_fleet_without_fleet_json_reads_the_vehicle_folders(fleet: dict[str, Any], tmp_path: Path) -> None:
+def test_report_of_a_killed_fleet_reads_the_vehicles_its_fleet_json_names(fleet: dict[str, Any],
+                                                                           tmp_path: Path) -> None:
+    """A station killed mid-flight leaves fleet.json as the fleet started it (in progress, its vehicles
+    in order) and a vehicle without metrics.json: reported as unfinished, its samples counted."""
     root = tmp_path / "killed_fleet"
+    root.mkdir()
+    write_fleet_start(root, ["drone2", "drone10"])
     fly_vehicle(root, "drone10", 0.1, 240)
     fly_vehicle(root, "drone2", 0.2, 240, finish=False)
     (root / "notes").mkdir()  # not a recording: ignored
     proc = gcs("report", str(root), "--plots", str(tmp_path / "plots"))
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.index("drone2: tracking") < proc.stdout.index("drone10: tracking")  # natural order
+    assert proc.stdout.index("drone2: tracking") < proc.stdout.index("drone10: tracking")  # fleet order
     assert _row(proc.stdout, "drone10")[2] == "completed"
-    assert _row(proc.stdout, "drone2")[2] == "incomplete"
-    assert "has no metrics.json" in proc.stdout
+    assert _row(proc.stdout, "drone2")[2] == "unfinished"
+    assert "is unfinished: the flight did not finish" in proc.stdout
     assert (tmp_path / "plots" / "drone2" / "xy.png").is_file() and (tmp_path / "plots" / "drone10" / "z.png").is_file()
 
 
@@ -157,11 +162,11 @@ def test_report_refuses_what_is_not_a_recording_in_one_sentence(fleet: dict[str,
     shutil.copytree(fleet["root"], only_broken)
     for v in ("drone1", "drone2"):
         (only_broken / v / "samples.parquet").write_bytes(b"damaged")
-    cases = [(tmp_path / "missing", "is not a folder"), (empty, "not a flight recording (nor a fleet recording"),
+    cases = [(tmp_path / "missing", "does not exist"), (empty, "is an empty folder, not a recording"),
              (bad_json, "fleet.json cannot be read as JSON"), (no_names, 'has no "vehicles" list'),
              (foreign, "lacks the column(s) t, x"), (garbage, "cannot be read"),
              (only_broken, "none of its vehicles has readable samples"),
-             (fleet["root"] / "drone1" / "samples.parquet", "is not a folder")]
+             (fleet["root"] / "drone1" / "samples.parquet", "is a file, not a folder")]
     for path, message in cases:
         proc = gcs("report", str(path), "--no-plots")
         assert proc.returncode == 2, (path, proc.stdout, proc.stderr)
@@ -186,6 +191,8 @@ def test_replay_fleet_opens_every_vehicle_as_one_recording(fleet: dict[str, Any]
 
 def test_replay_fleet_merges_vehicles_recorded_separately(tmp_path: Path) -> None:
     root = tmp_path / "old_fleet"
+    root.mkdir()
+    write_fleet_start(root, ["drone1", "drone2"])
     fly_vehicle(root, "drone1", 0.1, 120, prefixed=False)
     fly_vehicle(root, "drone2", 0.1, 90, prefixed=False)
     proc = gcs("replay", str(root), "--print-command")

@@ -127,8 +127,12 @@ def test_report_marks_the_disturbances(runs: dict[str, Path], tmp_path: Path) ->
     marks = disturbance_marks(run)
     assert [text for _, text in marks] == ["impulse z -0.4 [cli]"] and marks[0][0] == pytest.approx(2.0)
     assert disturbance_marks(load_run(runs["hodfc"])) == []
-    proc = gcs("report", str(runs["hodfc"]), str(runs["hodfc2"]), "--plots", str(tmp_path))
+    # The two tracked 5 s and 2.5 s: compared only with --force, and the table says so.
+    refused = gcs("report", str(runs["hodfc"]), str(runs["hodfc2"]), "--plots", str(tmp_path))
+    assert refused.returncode == 2 and "tracked 2.5 s" in refused.stderr and not any(tmp_path.iterdir())
+    proc = gcs("report", str(runs["hodfc"]), str(runs["hodfc2"]), "--plots", str(tmp_path), "--force")
     assert proc.returncode == 0, proc.stderr
+    assert "compared anyway (--force)" in proc.stdout
     assert f"disturbance at t = 2.000 s in {runs['hodfc2'].name}: impulse z -0.4 [cli]" in proc.stdout
     assert (tmp_path / "z.png").stat().st_size > 10_000
 
@@ -200,19 +204,27 @@ def test_replay_separate_opens_both_recordings(runs: dict[str, Path], tmp_path: 
 
 
 @pytest.mark.parametrize(("setup", "message"), [
-    ("missing", "is not a folder"),
-    ("empty", "has no flight.rrd: not a flight recording"),
+    ("missing", "does not exist"),
+    ("empty", "is an empty folder, not a recording"),
+    ("no_rrd", "has no flight.rrd: not a flight recording"),
     ("garbage", "cannot be read as a Rerun recording"),
 ])
-def test_replay_refuses_what_is_not_a_recording(tmp_path: Path, setup: str, message: str) -> None:
+def test_replay_refuses_what_is_not_a_recording(runs: dict[str, Path], tmp_path: Path, setup: str,
+                                                message: str) -> None:
+    import shutil
+
     folder = tmp_path / "run"
-    if setup != "missing":
+    if setup == "empty":
         folder.mkdir()
-    if setup == "garbage":
-        (folder / "flight.rrd").write_bytes(b"not an rrd file at all" * 10)
+    elif setup in ("no_rrd", "garbage"):  # a recording whose Rerun file is gone or damaged
+        shutil.copytree(runs["hodfc"], folder, ignore=shutil.ignore_patterns("replay", "report"))
+        (folder / "flight.rrd").unlink()
+        if setup == "garbage":
+            (folder / "flight.rrd").write_bytes(b"not an rrd file at all" * 10)
     proc = gcs("replay", str(folder), "--print-command")
     assert proc.returncode == 2
     assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert not (folder / "replay").exists()
 
 
 def test_replay_refuses_three_runs_or_one_twice(runs: dict[str, Path]) -> None:

@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from gcs.cli import app
+from gcs.cli import app, exit_codes_epilog
 from gcs.errors import UserFacingError
 
 _ROOT = Path(__file__).resolve().parents[1]
@@ -32,18 +32,18 @@ def _benchmarks_importable() -> None:
         sys.path.insert(0, str(_ROOT))
 
 
-@app.command()
+@app.command(epilog=exit_codes_epilog(0, 1, 2, notes={
+    0: "every benchmark ran (targets missed are reported, not failures)",
+    1: "a benchmark failed (its JSON says why)",
+    2: "an unknown benchmark name, or no benchmarks/ folder to run them from"}))
 def bench(
     names: Annotated[list[str] | None, typer.Argument(help="Benchmarks to run: controllers, pipeline, jitter, lockstep, logging. (default: all)")] = None,
     quick: Annotated[bool, typer.Option("--quick", help="Short runs, one repeat: proves each benchmark runs; the figures are not worth comparing.")] = False,
-    out: Annotated[Path, typer.Option("--out", help="Folder for the JSON results (one <name>.json per benchmark).")] = Path("bench-results"),
+    out: Annotated[Path, typer.Option("--out", metavar="DIR", help="Folder for the JSON results (one <name>.json per benchmark).")] = Path("bench-results"),
     repeats: Annotated[int | None, typer.Option("--repeats", min=1, max=20, help="Runs of each measurement. (default: 3, 1 with --quick)")] = None,
     wait_idle: Annotated[float, typer.Option("--wait-idle", min=0.0, max=3600.0, help="Before each benchmark, wait up to this many seconds for the machine to be under 25 % busy.")] = 0.0,
 ) -> int:
-    """Run the performance benchmarks: print a table per benchmark and write JSON.
-
-    Exit 0 when every benchmark ran (targets missed are reported, not failures); 1 if one failed.
-    """
+    """Run the performance benchmarks: print a table per benchmark and write JSON."""
     _benchmarks_importable()
     from benchmarks import NAMES
     from benchmarks.common import run_benchmarks

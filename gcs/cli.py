@@ -52,9 +52,12 @@ app = typer.Typer(
 def exit_codes_epilog(*codes: int, notes: dict[int, str] | None = None) -> str:
     """An ``Exit codes`` section for a command's help: each code with its meaning (``notes`` for a
     command's own wording). Click keeps a paragraph that starts with ``\\b`` as it is written."""
+    import textwrap
+
     lines = ["\b", "Exit codes:"]
     for code in codes:
-        lines.append(f"  {code:<4} {(notes or {}).get(code, EXIT_CODES[code])}")
+        text = (notes or {}).get(code, EXIT_CODES[code])
+        lines += textwrap.wrap(text, width=76, initial_indent=f"  {code:<4} ", subsequent_indent=" " * 7)
     return "\n".join(lines)
 
 
@@ -128,6 +131,23 @@ def _default_text(value: Any) -> str | None:
     return str(value)
 
 
+def _plain_argument(param: Any) -> None:
+    """An argument shown as ``SUITE`` / ``RUN...`` (``[ROOT]`` when optional) in the usage line and in
+    its help, without typer's ``{SUITE}`` and ``<list[Path]>``; its default written as options' are."""
+    name = (param.metavar or param.name.upper()).removesuffix("...")
+    shown = name + ("..." if param.nargs == -1 else "")
+    usage = shown if param.required else f"[{shown}]"
+    param.metavar = shown
+    # typer draws these three itself (not click's metavar); the instance's own answers replace them.
+    param.display_type_rich = lambda ctx: None
+    param._rich_display_name = lambda: shown
+    param._usage_display_name = lambda: usage
+    default = _default_text(param.default)
+    if default is not None and "(default:" not in (param.help or ""):
+        param.help = f"{(param.help or '').rstrip()} (default: {default})".strip()
+    param.show_default = False
+
+
 def _click() -> Any:
     """The click typer runs on: its own copy (typer 0.29 vendors it), else the click package."""
     try:
@@ -143,6 +163,9 @@ def polish(command: Any, ctx: Any = None) -> None:
     click = _click()
     ctx = ctx or click.Context(command, info_name=command.name)
     for param in getattr(command, "params", []):
+        if param.param_type_name == "argument":
+            _plain_argument(param)
+            continue
         if param.param_type_name != "option" or getattr(param, "is_flag", False):
             continue
         if param.name in ("help", "version"):

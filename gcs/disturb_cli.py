@@ -17,14 +17,20 @@ from typing import Annotated, Any
 import typer
 
 from gcs import simproto
-from gcs.cli import app
+from gcs.cli import app, exit_codes_epilog
 from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
-from gcs.errors import UserFacingError
+from gcs.errors import EXIT_FAILED, EnvironmentProblem, UserFacingError
 from gcs.zenoh_conf import DEFAULT_ENDPOINT, as_options, open_session
 
 
 class DisturbError(UserFacingError, RuntimeError):
-    """Nothing answered, or the receiver refused the request."""
+    """The receiver refused the request (exit 3)."""
+
+    exit_code = EXIT_FAILED
+
+
+class NoAnswer(EnvironmentProblem):
+    """Nothing answered the request before the timeout (exit 4): no plant or flight reachable."""
 
 
 class Target(StrEnum):
@@ -46,11 +52,19 @@ class Axis(StrEnum):
     yaw = "yaw"
 
 
+#: The exit codes of every `gcs disturb` command (its --help lists them).
+DISTURB_EXIT_CODES = exit_codes_epilog(0, 2, 3, 4, notes={
+    0: "acknowledged: the disturbance took effect",
+    2: "a bad value or option; nothing was sent",
+    3: "the receiver refused it (a flight without --allow-command-disturb, a value it does not take)",
+    4: "nothing answered before --timeout (no plant or flight reachable), or the --zenoh-listen port is in use"})
+
 disturb_app = typer.Typer(
     help="Inject a disturbance into a flying vehicle (SITL plant by default).\n\n"
     "Axes and directions are in the ENU world frame. Each request is acknowledged with the sim time "
-    "it took effect; with no answer before --timeout the command fails (exit 4).",
+    "it took effect; with no answer before --timeout the command fails (exit 4); a refusal exits 3.",
     no_args_is_help=True,
+    epilog=DISTURB_EXIT_CODES,
 )
 app.add_typer(disturb_app, name="disturb")
 
@@ -106,7 +120,7 @@ def send_disturbance(
             # retrying a get could apply an impulse twice.
             while not querier.matching_status.matching:
                 if time.monotonic() > deadline:
-                    raise DisturbError(
+                    raise NoAnswer(
                         f"nothing answered on {key} within {timeout_s:g} s: is the "
                         f"{'plant (gcs sim / gcs fly --sim)' if target is Target.plant else 'flight (gcs fly)'} "
                         f"running and reachable at {', '.join(eps or list(listen or []))}?"
@@ -127,7 +141,7 @@ def send_disturbance(
         if not body.get("ok"):
             raise DisturbError(f"{key} refused the disturbance: {body.get('error', 'no reason given')}")
         return dict(body)
-    raise DisturbError(f"no acknowledgement on {key} within {timeout_s:g} s (the receiver is there but did not answer)")
+    raise NoAnswer(f"no acknowledgement on {key} within {timeout_s:g} s (the receiver is there but did not answer)")
 
 
 def _run(dist: simproto.Disturbance, vehicle: str, connect: list[str] | None, listen: list[str] | None,
@@ -145,7 +159,7 @@ def _new_id() -> str:
     return uuid.uuid4().hex[:12]
 
 
-@disturb_app.command()
+@disturb_app.command(epilog=DISTURB_EXIT_CODES)
 def impulse(
     axis: Annotated[Axis, typer.Option("--axis", help="x, y, z (m/s) or yaw (rad/s).")],
     value: Annotated[float, typer.Option("--value", help="Velocity change: m/s, or rad/s for yaw.")],
@@ -160,7 +174,7 @@ def impulse(
          vehicle, zenoh_connect, zenoh_listen, target, timeout)
 
 
-@disturb_app.command()
+@disturb_app.command(epilog=DISTURB_EXIT_CODES)
 def force(
     axis: Annotated[Axis, typer.Option("--axis", help="x, y, z (N) or yaw (N*m about world z).")],
     value: Annotated[float, typer.Option("--value", help="Force in N, or torque in N*m for yaw.")],
@@ -176,7 +190,7 @@ def force(
                               source="cli"), vehicle, zenoh_connect, zenoh_listen, target, timeout)
 
 
-@disturb_app.command()
+@disturb_app.command(epilog=DISTURB_EXIT_CODES)
 def wind(
     speed: Annotated[float, typer.Option("--speed", min=0.0, help="Steady wind speed, m/s.")],
     direction: Annotated[float, typer.Option("--direction", help="Direction the air moves toward, degrees "
@@ -195,7 +209,7 @@ def wind(
          vehicle, zenoh_connect, zenoh_listen, target, timeout)
 
 
-@disturb_app.command()
+@disturb_app.command(epilog=DISTURB_EXIT_CODES)
 def clear(
     vehicle: VehicleOpt = simproto.DEFAULT_VEHICLE,
     zenoh_connect: ConnectOpt = None,

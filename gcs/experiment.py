@@ -19,6 +19,12 @@ Metrics are recomputed from each flight's ``samples.parquet`` with :func:`gcs.fl
 that failed (non-zero exit, a tracking phase shorter than planned, scheduled disturbances that left
 no trace) is reported as failed with its error sentence, never dropped.
 
+An experiment flies into a new (or empty) folder only: one that holds another experiment, or other
+files, is refused (:func:`check_out_dir`). ``report_only`` rebuilds the outputs of an experiment
+folder (``results.json`` of format ``gcs-experiment``) only from recordings of the suite and options
+asked for, and never replaces a report with one that counts fewer completed flights
+(:func:`check_report_only`, :func:`check_not_worse`).
+
 Public API::
 
     suite = load_suite(resolve_suite("paper"))
@@ -55,6 +61,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from gcs.errors import UserFacingError
+from gcs.recordings import EXPERIMENT_FORMAT, format_fields
 
 CONTROLLERS: tuple[str, ...] = ("hodfc", "pid", "adrc")
 METRICS: tuple[str, ...] = ("mae", "iae", "itae")
@@ -451,10 +458,11 @@ def _disturbance_ends(data: Mapping[str, Any], duration_s: float) -> tuple[tuple
 
 
 def plan_runs(suite: Suite, *, controllers: Sequence[str], seeds: int, out_dir: Path, short: bool = False,
-              only: Sequence[str] | None = None) -> list[RunSpec]:
+              only: Sequence[str] | None = None, write_files: bool = True) -> list[RunSpec]:
     """Every flight of the experiment, checked before anything flies (a bad scenario is a
     :class:`ScenarioError` naming the file, the scenario and the key). Writes the reference CSV of
-    scenarios with a start-pose override into ``OUT/runs/<id>/reference.csv``."""
+    scenarios with a start-pose override into ``OUT/runs/<id>/reference.csv`` (``write_files=False``:
+    writes nothing; the flights' configurations name the same paths)."""
     if seeds < 1:
         raise ScenarioError(f"--seeds = {seeds}: must be >= 1")
     controllers = parse_controllers(controllers)
@@ -472,16 +480,17 @@ def plan_runs(suite: Suite, *, controllers: Sequence[str], seeds: int, out_dir: 
             base = flight_data(suite, scenario, controller=controllers[0], seed=0, duration_s=duration,
                                run_dir=scen_dir / "probe")
             csv_path = scen_dir / REFERENCE_CSV
-            write_reference_csv(csv_path, base["trajectory"]["name"], base["trajectory"].get("params") or {},
-                                duration_s=duration, start_pos_enu_m=scenario.start_pos_enu_m,
-                                start_yaw_rad=scenario.start_yaw_rad)
+            if write_files:
+                write_reference_csv(csv_path, base["trajectory"]["name"], base["trajectory"].get("params") or {},
+                                    duration_s=duration, start_pos_enu_m=scenario.start_pos_enu_m,
+                                    start_yaw_rad=scenario.start_yaw_rad)
             traj_name = f"csv:{csv_path}"
         for seed in range(seeds):
             for controller in controllers:
                 run_dir = scen_dir / f"{controller}_seed{seed}"
                 data = flight_data(suite, scenario, controller=controller, seed=seed, duration_s=duration,
                                    run_dir=run_dir, trajectory_name=traj_name)
-                if traj_name is not None and seed == 0:
+                if traj_name is not None and seed == 0 and write_files:
                     _check_flight(suite.path, where, data)
                 specs.append(RunSpec(scenario, controller, seed, run_dir, float(duration), data,
                                      _describe_disturbances(data), _disturbance_ends(data, duration)))
@@ -631,8 +640,10 @@ class FlightRunner:
         out = RunOutcome(spec)
         if self._stopping.is_set():
             return out
-        if spec.run_dir.exists():
-            shutil.rmtree(spec.run_dir)  # a previous experiment's flight in the same --out: replaced
+        if spec.run_dir.exists():  # check_out_dir keeps this from happening in gcs experiment
+            out.status, out.error = "failed", (f"{spec.run_dir} exists already: an experiment never flies over "
+                                               "another flight's folder")
+            return out
         spec.run_dir.mkdir(parents=True)
         t0 = time.monotonic()
         for attempt in (1, 2):
@@ -1333,6 +1344,7 @@ def write_outputs(suite: Suite, specs: Sequence[RunSpec], outcomes: Sequence[Run
                              [(d["t_s"], d["what"]) for d in sc["disturbances"] + sc["disturbance_ends"]])
         results["figures"][sid] = [{"caption": cap, "path": os.path.relpath(p, out_dir)} for cap, p in figs]
     out_dir.mkdir(parents=True, exist_ok=True)
+    results = {**format_fields(EXPERIMENT_FORMAT), **results}
     (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=_json_default) + "\n",
                                           encoding="utf-8")
     (out_dir / "report.md").write_text(render_report(results), encoding="utf-8")
@@ -1372,14 +1384,10 @@ def run_experiment(suite: Suite, specs: Sequence[RunSpec], *, out_dir: Path, con
     started: str | None = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     t0 = time.monotonic()
     if report_only:
+        prev = check_report_only(suite, specs, out_dir=Path(out_dir), controllers=controllers, seeds=seeds,
+                                 short=short)
         outcomes, interrupted = [reload_outcome(s) for s in specs], False
-        old = Path(out_dir) / "results.json"
-        prev: dict[str, Any] = {}
-        if old.exists():
-            try:
-                prev = json.loads(old.read_text(encoding="utf-8"))
-            except (OSError, json.JSONDecodeError):
-                prev = {}
+        check_not_worse(prev, outcomes, Path(out_dir))
         started, wall, jobs = prev.get("started_utc"), prev.get("wall_s"), int(prev.get("jobs") or jobs)
         walls = {r.get("dir"): r.get("wall_s") for r in prev.get("runs", []) if isinstance(r, dict)}
         for o in outcomes:
@@ -1392,6 +1400,113 @@ def run_experiment(suite: Suite, specs: Sequence[RunSpec], *, out_dir: Path, con
     results = write_outputs(suite, specs, outcomes, out_dir=out_dir, controllers=controllers, seeds=seeds,
                             short=short, interrupted=interrupted, started_utc=started, wall_s=wall, jobs=jobs)
     return ExperimentResult(Path(out_dir).resolve(), results, list(outcomes), interrupted)
+
+
+class ExperimentFolderError(UserFacingError, ValueError):
+    """An --out folder that the command must not write into, or whose recordings are not what was asked."""
+
+
+def check_out_dir(out_dir: Path) -> None:
+    """An experiment flies into a new or empty folder only: never over another experiment's flights
+    (report.md, results.json, runs/), nor into a folder of other files."""
+    from gcs.recordings import kind_of
+
+    out_dir = Path(out_dir)
+    kind = kind_of(out_dir)
+    if kind in ("missing", "empty"):
+        if kind == "missing":
+            probe = out_dir.parent
+            while not probe.exists() and probe.parent != probe:
+                probe = probe.parent
+            if not probe.is_dir():
+                raise ExperimentFolderError(f"cannot make --out {out_dir}: {probe} is a file, not a folder")
+        return
+    if kind == "file":
+        raise ExperimentFolderError(f"--out {out_dir} is a file, not a folder")
+    if kind == "experiment":
+        raise ExperimentFolderError(f"--out {out_dir} holds an experiment already (results.json, runs/): an "
+                                    "experiment never flies over another; give a new --out, or add --report-only to "
+                                    "redraw its report from its recordings")
+    raise ExperimentFolderError(f"--out {out_dir} is not empty (and holds no experiment): give a new or empty folder")
+
+
+def check_report_only(suite: Suite, specs: Sequence[RunSpec], *, out_dir: Path, controllers: Sequence[str],
+                      seeds: int, short: bool) -> dict[str, Any]:
+    """Before ``--report-only`` reads or writes anything: ``out_dir`` is an experiment (its
+    results.json, of format ``gcs-experiment``), of the suite, controllers, seeds and ``--short``
+    asked for, and every planned flight that it holds was flown with the configuration the plan gives
+    it now. Returns the existing results.json. Raises :class:`ExperimentFolderError` naming what differs."""
+    from gcs.config import toml_dumps
+    from gcs.recordings import NotARecording, check_format, kind_of, read_json_object
+
+    out_dir = Path(out_dir)
+    kind = kind_of(out_dir)
+    if kind == "missing":
+        raise ExperimentFolderError(f"--out {out_dir} does not exist: --report-only redraws the report of an "
+                                    "experiment folder")
+    results = out_dir / "results.json"
+    if not results.is_file():
+        raise ExperimentFolderError(f"--out {out_dir} holds no experiment (no results.json): --report-only redraws "
+                                    "the report of an experiment folder")
+    try:
+        prev = read_json_object(results)
+        check_format(prev, results, EXPERIMENT_FORMAT)
+    except NotARecording as exc:
+        raise ExperimentFolderError(str(exc)) from None
+    differ: list[str] = []
+    if prev.get("suite") not in (None, suite.name):
+        differ.append(f"it is of the suite {prev.get('suite')!r}, not {suite.name!r}")
+    if isinstance(prev.get("short"), bool) and prev["short"] != short:
+        differ.append("it is a --short run: add --short" if prev["short"] else "it is a full run: leave out --short")
+    if isinstance(prev.get("controllers"), list) and list(prev["controllers"]) != list(controllers):
+        differ.append(f"it flew --controllers {','.join(map(str, prev['controllers']))}, not {','.join(controllers)}")
+    if isinstance(prev.get("seeds"), list) and len(prev["seeds"]) != seeds:
+        differ.append(f"it flew --seeds {len(prev['seeds'])}, not {seeds}")
+    if isinstance(prev.get("scenarios"), dict):
+        had, asked = sorted(prev["scenarios"]), sorted({s.scenario.id for s in specs})
+        if had != asked and not differ:
+            differ.append(f"it holds the scenarios {', '.join(had)}, not {', '.join(asked)} (--scenario)")
+    if differ:
+        raise ExperimentFolderError(f"--report-only: the recordings in {out_dir} are not the experiment asked for: "
+                                    + "; ".join(differ))
+    present = 0
+    for spec in specs:
+        flown = spec.run_dir / FLIGHT_CONFIG_FILE
+        if not flown.is_file():
+            continue
+        present += 1
+        try:
+            data = tomllib.loads(flown.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise ExperimentFolderError(f"--report-only: {flown} cannot be read: {exc}") from None
+        for key in ("mavlink", "zenoh"):  # the ports each flight was given
+            data.pop(key, None)
+        # As the runner writes it (TOML leaves out what is None).
+        want = tomllib.loads(toml_dumps({k: v for k, v in spec.config.items() if k not in ("mavlink", "zenoh")}))
+        if data != want:
+            keys = sorted(k for k in set(data) | set(want) if data.get(k) != want.get(k))
+            raise ExperimentFolderError(f"--report-only: {spec.label} in {out_dir} was flown with another "
+                                        f"configuration than the one asked for ({', '.join(keys)} differ)")
+    if not present:
+        scenarios = ", ".join(sorted({s.scenario.id for s in specs}))
+        raise ExperimentFolderError(f"--report-only: {out_dir} holds none of the {len(specs)} flight(s) of {scenarios} "
+                                    "asked for")
+    return prev
+
+
+def check_not_worse(prev: Mapping[str, Any], outcomes: Sequence[RunOutcome], out_dir: Path) -> None:
+    """Refuse to replace a report whose results.json counts more completed flights than the recordings
+    give now (a recording removed or damaged since): the better report is kept, nothing is written."""
+    runs = prev.get("runs")
+    if not isinstance(runs, list):
+        return
+    before = sum(1 for r in runs if isinstance(r, dict) and r.get("status") == "ok")
+    now = sum(1 for o in outcomes if o.ok)
+    if now < before:
+        lost = [o.spec.label for o in outcomes if not o.ok]
+        raise ExperimentFolderError(f"--report-only: the recordings in {out_dir} give {now} completed flight(s) where "
+                                    f"its report counts {before} (not ok now: {', '.join(lost[:5])}"
+                                    f"{', ...' if len(lost) > 5 else ''}): the report is not replaced")
 
 
 def default_out_dir(suite_name: str, short: bool, now_utc: datetime | None = None) -> Path:

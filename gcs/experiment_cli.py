@@ -21,10 +21,15 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from gcs.cli import app
+from gcs.cli import app, exit_codes_epilog
 
 
-@app.command()
+@app.command(epilog=exit_codes_epilog(0, 2, 3, 130, notes={
+    0: "every flight completed; the report is written",
+    2: "a bad scenario file or option, an --out that holds another experiment or other files, or (--report-only) "
+       "recordings that are not the experiment asked for or would make a worse report; nothing was written",
+    3: "some flights failed (the report lists them)",
+    130: "Ctrl-C: the flights in the air were landed; the report shows what ran"}))
 def experiment(
     suite: Annotated[str, typer.Argument(help="'paper' (the built-in suite: the paper's Section 4) or a scenario file "
                                               "(.toml, see gcs/data/scenarios/paper.toml for the format).")],
@@ -59,7 +64,12 @@ def experiment(
     if report_only and out is None:
         raise ex.ScenarioError("--report-only needs --out DIR (the folder of an earlier experiment)")
     out_dir = out if out is not None else ex.default_out_dir(loaded.name, short)
-    specs = ex.plan_runs(loaded, controllers=ctls, seeds=seeds, out_dir=out_dir, short=short, only=scenario)
+    if not report_only:
+        ex.check_out_dir(out_dir)  # before plan_runs writes the reference CSVs into it
+    specs = ex.plan_runs(loaded, controllers=ctls, seeds=seeds, out_dir=out_dir, short=short, only=scenario,
+                         write_files=not report_only)
+    if report_only:  # before a word is printed: a refusal is the only line
+        ex.check_report_only(loaded, specs, out_dir=out_dir, controllers=ctls, seeds=seeds, short=short)
     err = Console(stderr=True)
     n_scen = len({s.scenario.id for s in specs})
     def n(k: int, word: str) -> str:

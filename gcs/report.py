@@ -439,7 +439,7 @@ def plot_runs(runs: Sequence[Run], out_dir: Path) -> list[Path]:
     2: "a folder that is not a recording or a fleet, runs of different trajectories or durations (without "
        "--force), an unwritable --plots or --json; nothing was written"}))
 def report(
-    runs: Annotated[list[Path], typer.Argument(metavar="RUN...", help="Flight folders (or one fleet folder); the first is the baseline for ratios.")],
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN", help="Flight folders (or one fleet folder); the first is the baseline for ratios.")],
     plots: Annotated[Path | None, typer.Option("--plots", metavar="DIR", help="Folder for PNG plots. (default: RUN/report)")] = None,
     no_plots: Annotated[bool, typer.Option("--no-plots", help="Only print the table.")] = False,
     json_out: Annotated[Path | None, typer.Option("--json", metavar="FILE", help="Also write the recomputed metrics here.")] = None,

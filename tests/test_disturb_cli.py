@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import pytest
 
 from gcs import simproto
-from gcs.disturb_cli import DisturbError, Target, send_disturbance
+from gcs.disturb_cli import DisturbError, NoAnswer, Target, send_disturbance
 from gcs.zenoh_conf import as_options, open_session
 from tests.helpers import free_tcp_port
 
@@ -59,13 +59,13 @@ def test_refusal_is_reported_in_words(receiver: tuple[str, list[simproto.Disturb
 
 def test_nobody_listening_fails_within_deadline() -> None:
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    with pytest.raises(DisturbError, match="nothing answered on sim/drone1/disturb"):
+    with pytest.raises(NoAnswer, match="nothing answered on sim/drone1/disturb"):
         send_disturbance(simproto.Disturbance(kind="clear"), connect=[ep], timeout_s=0.5)
 
 
 def test_command_target_uses_the_ground_station_key() -> None:
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    with pytest.raises(DisturbError, match="gcs/drone1/disturb"):
+    with pytest.raises(NoAnswer, match="gcs/drone1/disturb"):
         send_disturbance(simproto.Disturbance(kind="clear"), connect=[ep], target=Target.command, timeout_s=0.3)
 
 
@@ -81,7 +81,7 @@ def test_cli_no_plant_clear_sentence_and_nonzero_exit() -> None:
          "--zenoh-connect", ep, "--timeout", "0.5"],
         capture_output=True, text=True, timeout=60,
     )
-    assert proc.returncode != 0
+    assert proc.returncode == 4  # as `gcs disturb --help` says
     assert "nothing answered" in proc.stderr
     assert "Traceback" not in proc.stderr
 

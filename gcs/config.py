@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from gcs import simproto
-from gcs.errors import UserFacingError
+from gcs.errors import UserFacingError, did_you_mean
 from gcs.zenoh_conf import DEFAULT_ENDPOINT, ZenohOptions, check_endpoint
 
 if TYPE_CHECKING:
@@ -892,7 +892,10 @@ def _sentences(exc: ValidationError) -> list[str]:
             if bounds:
                 what += f" (allowed: {bounds})"
         elif etype in ("literal_error", "enum"):
-            what = f"must be one of {ctx.get('expected', '?')}"
+            expected = str(ctx.get("expected", "?"))
+            what = f"must be one of {expected}"
+            if isinstance(value, str):
+                what += did_you_mean(value, re.findall(r"'([^']*)'", expected))
         elif etype == "value_error":
             cause = ctx.get("error")
             if isinstance(cause, ConfigError):
@@ -910,7 +913,7 @@ def _sentences(exc: ValidationError) -> list[str]:
                 sub = (*loc, *param.split("."))
                 problems.append(f"config: {_loc_str(sub)} = {_fmt_value(getattr(cause, 'value', None))}: {reason}")
                 continue
-            what = str(cause) if cause is not None else str(err.get("msg", ""))
+            what = str(cause) if cause is not None else re.sub(r"^Value error, ", "", str(err.get("msg", "")))
         elif etype in ("finite_number",):
             what = "must be a finite number"
         elif etype.endswith("_parsing") or etype.endswith("_type"):
@@ -923,7 +926,7 @@ def _sentences(exc: ValidationError) -> list[str]:
         elif etype in ("too_long", "too_short"):
             what = f"wrong number of values ({err.get('msg', '')})"
         else:
-            what = err.get("msg", etype)
+            what = re.sub(r"^(Value error|Assertion failed), ", "", str(err.get("msg", etype)))
         if loc and loc[-1] == "[key]":
             problems.append(f"config: unknown key {_loc_str(loc[:-1])!r}: {what}")
         elif key:

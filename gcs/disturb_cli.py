@@ -151,6 +151,12 @@ def _run(dist: simproto.Disturbance, vehicle: str, connect: list[str] | None, li
     except simproto.DisturbanceError as exc:
         raise typer.BadParameter(str(exc)) from exc
     ack = send_disturbance(dist, vehicle=vehicle, connect=connect, listen=listen, target=target, timeout_s=timeout_s)
+    flight_t = ack.get("flight_time_s")
+    if isinstance(flight_t, int | float) and not isinstance(flight_t, bool):
+        # A flight's answer: on its own clock, the time its console and events.jsonl show.
+        typer.echo(f"acknowledged: {dist.kind} applied at flight time {flight_t:.3f} s (tick {ack.get('step', '?')}) "
+                   f"on {vehicle} [{target.value}]")
+        return
     typer.echo(f"acknowledged: {dist.kind} applied at sim time {ack.get('sim_time_s', float('nan')):.3f} s "
                f"(step {ack.get('step', '?')}) on {vehicle} [{target.value}]")
 

@@ -133,10 +133,15 @@ class CommandDisturbServer:
             out.append(self._refusals.get_nowait())
         return out
 
-    def ack(self, query: Any, dist: simproto.Disturbance, *, sim_time_s: float, step: int) -> None:
-        """Reply that ``dist`` took effect at flight-clock time ``sim_time_s`` (tick ``step``)."""
+    def ack(self, query: Any, dist: simproto.Disturbance, *, sim_time_s: float, step: int,
+            flight_time_s: float | None = None) -> None:
+        """Reply that ``dist`` took effect at flight-clock time ``sim_time_s`` (tick ``step``);
+        ``flight_time_s``: the same instant as the flight's console and events.jsonl stamp it (s since
+        its clock started)."""
         body = json.loads(simproto.ack_json(dist, sim_time_s=sim_time_s, step=step))
         body["target"] = "command"
+        if flight_time_s is not None:
+            body["flight_time_s"] = flight_time_s
         self._count("applied")
         self._reply(query, json.dumps(body).encode())
 

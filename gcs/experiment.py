@@ -60,7 +60,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from gcs.errors import UserFacingError
+from gcs.errors import UserFacingError, did_you_mean
 from gcs.recordings import EXPERIMENT_FORMAT, format_fields
 
 CONTROLLERS: tuple[str, ...] = ("hodfc", "pid", "adrc")
@@ -359,7 +359,8 @@ def parse_controllers(text: str | Sequence[str]) -> tuple[str, ...]:
         raise ScenarioError("--controllers is empty; give some of " + ", ".join(CONTROLLERS))
     for c in items:
         if c not in CONTROLLERS:
-            raise ScenarioError(f"--controllers: unknown controller {c!r} (known: {', '.join(CONTROLLERS)})")
+            raise ScenarioError(f"--controllers: unknown controller {c!r}{did_you_mean(c, CONTROLLERS)} "
+                                f"(known: {', '.join(CONTROLLERS)})")
     if len(set(items)) != len(items):
         raise ScenarioError(f"--controllers lists a controller twice: {','.join(items)}")
     return tuple(items)

@@ -1201,7 +1201,7 @@ class Flight:
                     continue
                 self._apply_command_disturbance(now, dist)
                 step = self._tick_info.step if self.mode == "lockstep" and self._tick_info is not None else self._ticks
-                self._cmd_server.ack(query, dist, sim_time_s=now, step=step)
+                self._cmd_server.ack(query, dist, sim_time_s=now, step=step, flight_time_s=now - seq.t0_s)
         while (self._next_scheduled < len(self.schedule) and seq.phase is Phase.TRACK
                and self._t_traj(now) >= self.schedule[self._next_scheduled].t_s):
             due = self.schedule[self._next_scheduled]

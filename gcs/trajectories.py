@@ -430,9 +430,12 @@ def trajectory_params(name: str) -> dict[str, float]:
 
 
 def _unknown(name: str) -> TrajectoryError:
+    from gcs.errors import did_you_mean
+
     known = ", ".join(TRAJECTORY_NAMES)
-    return TrajectoryError(f"unknown trajectory {name!r} (known: {known})", param="name", value=name,
-                           reason=f"unknown trajectory (known: {known})")
+    hint = did_you_mean(name, [n for n in TRAJECTORY_NAMES if n != "csv:PATH"])
+    return TrajectoryError(f"unknown trajectory {name!r}{hint} (known: {known})", param="name", value=name,
+                           reason=f"unknown trajectory{hint} (known: {known})")
 
 
 def make_trajectory(name: str, params: Mapping[str, float] = _NO_PARAMS) -> Trajectory:

@@ -325,8 +325,9 @@ def poked(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"rec": rec, "plant": plant, "command": command, "stdout": out, "stderr": err}
 
 
-def _ack_time(proc: subprocess.CompletedProcess[str]) -> float:
-    m = re.search(r"applied at sim time ([0-9.]+) s \(step (\d+)\)", proc.stdout)
+def _ack_time(proc: subprocess.CompletedProcess[str], clock: str = "sim time") -> float:
+    """The time the acknowledgement gives: the plant's sim time, or a flight's own flight time."""
+    m = re.search(rf"applied at {clock} ([0-9.]+) s \((step|tick) (\d+)\)", proc.stdout)
     assert proc.returncode == 0 and m, f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
     return float(m.group(1))
 
@@ -358,18 +359,20 @@ def test_plant_disturbance_is_acknowledged_recorded_and_recovered(poked: dict[st
     texts = [v[0] for c in RrdReader(poked["rec"] / "flight.rrd").store().stream() if c.entity_path == "/events"
              for n in c.to_record_batch().schema.names if n.endswith("TextLog:text")
              for v in c.to_record_batch().column(n).to_pylist()]
-    assert any(t.startswith("disturbance: impulse z -0.5 applied by the plant") for t in texts), texts
+    # Stamped with the flight clock, as the console and events.jsonl stamp it.
+    ev_time = [e["time_s"] for e in _events(poked["rec"]) if "impulse z -0.5 applied by the plant" in e["text"]]
+    assert any(t.startswith(f"{ev_time[0]:.2f} s  disturbance: impulse z -0.5 applied by the plant") for t in texts), texts
 
 
 @pytest.mark.e2e
 def test_command_target_is_applied_with_the_flag(poked: dict[str, Any]) -> None:
-    t_ack = _ack_time(poked["command"])
+    t_ack = _ack_time(poked["command"], "flight time")  # the flight answers on its own clock
     assert "[command]" in poked["command"].stdout
     s = samples(poked["rec"])
     cmd_marks = [i for i, m in marks(s) if m == "impulse x 0.3 [command, cli]"]
     assert len(cmd_marks) == 1, marks(s)
     i = cmd_marks[0]
-    assert s["clock_s"][i] == pytest.approx(t_ack, abs=0.0006)  # applied and recorded on the same tick (the CLI prints ms)
+    assert s["time_s"][i] == pytest.approx(t_ack, abs=0.0006)  # applied and recorded on the same tick (the CLI prints ms)
     # The offset decays linearly over 0.5 s; the command sent carries it; the laws' share does not.
     t = s["time_s"]
     assert s["u_dist_x"][i] == pytest.approx(0.3, abs=0.3 / 60 + 1e-9)

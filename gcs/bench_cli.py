@@ -15,7 +15,7 @@ from typing import Annotated
 import typer
 
 from gcs.cli import app, exit_codes_epilog
-from gcs.errors import UserFacingError
+from gcs.errors import UserFacingError, did_you_mean
 
 _ROOT = Path(__file__).resolve().parents[1]
 
@@ -51,7 +51,10 @@ def bench(
     chosen = list(names or NAMES)
     unknown = [n for n in chosen if n not in NAMES]
     if unknown:
-        raise BenchUsageError(f"unknown benchmark(s) {', '.join(unknown)}; choose from {', '.join(NAMES)}")
+        raise BenchUsageError(f"unknown benchmark(s) {', '.join(unknown)}{did_you_mean(unknown[0], NAMES)}; "
+                              f"choose from {', '.join(NAMES)}")
+    if out.exists() and not out.is_dir():
+        raise BenchUsageError(f"--out {out} is a file: give a folder for the JSON results")
     records = run_benchmarks(chosen, quick=quick, out_dir=out, repeats=repeats, wait_idle_s=wait_idle)
     failed = [r["benchmark"] for r in records if r.get("error")]
     if failed:

@@ -84,7 +84,7 @@ def _root(
         raise typer.Exit(EXIT_OK)
 
 
-@app.command(epilog=exit_codes_epilog(0))
+@app.command(epilog=exit_codes_epilog(0, 2, notes={2: "an argument or option it does not take"}))
 def version() -> None:
     """Print the installed version."""
     typer.echo(f"gcs {__version__}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
+from collections.abc import Sequence
 from contextlib import ExitStack
 from enum import StrEnum
 from pathlib import Path
@@ -163,24 +164,31 @@ def with_record_dir(cfg: FlightConfig, *, suffix: bool) -> FlightConfig:
     return cfg.model_copy(update={"record": cfg.record.model_copy(update={"dir": chosen})})
 
 
-def check_environment(cfg: FlightConfig, *, sim: bool) -> None:
-    """What this machine must give the flight, checked before anything is opened, sent or recorded
-    (:class:`gcs.errors.EnvironmentProblem`, one sentence naming the option to change): the viewer
-    (:func:`gcs.rerun_log.check_viewer`) and, with ``--sim``, the Zenoh ports the plant will listen on."""
-    from gcs.rerun_log import check_viewer
+def check_environment(cfgs: Sequence[FlightConfig], *, sim: bool) -> None:
+    """What this machine must give the flight (every vehicle's, for a fleet), checked before anything is
+    opened, sent or recorded (:class:`gcs.errors.EnvironmentProblem`, one sentence naming the options to
+    change): the ports it will own (each MAVLink ``udpin`` port; with ``--sim`` the Zenoh ports the
+    plant listens on; its own ``--zenoh-listen``), then the viewer (:func:`gcs.rerun_log.ensure_viewer`,
+    which starts a spawned one)."""
+    from gcs.mavlink_link import udp_port_taken
 
-    check_viewer(cfg.viewer, cfg.viewer_url)
+    cfg = cfgs[0]
+    taken: list[str] = []
+    for c in cfgs:
+        if udp_port_taken(c.mavlink.connection):
+            host = c.mavlink.connection.split(":", 1)[1].rsplit(":", 1)[0]
+            where = "--mavlink" if len(cfgs) == 1 else f"{c.vehicle}'s mavlink.connection"
+            taken.append(f"MAVLink {c.mavlink.connection} (move it with {where} udpin:{host}:PORT)")
     if sim:
-        for ep in cfg.zenoh.connect:
-            if _tcp_port_taken(ep):
-                raise EnvironmentProblem(
-                    f"the SITL plant cannot listen on {ep}, where this flight's Zenoh connects: the port is in use "
-                    "by another program (another gcs fly --sim or gcs sim?); give this flight another with "
-                    f"--zenoh-connect {ep.rsplit(':', 1)[0]}:PORT")
-    for ep in cfg.zenoh.listen:
-        if _tcp_port_taken(ep):
-            raise EnvironmentProblem(f"cannot listen on {ep} (--zenoh-listen): the port is in use by another program; "
-                                     "give this flight another")
+        taken += [f"Zenoh {ep}, where its SITL plant listens (move it with --zenoh-connect {ep.rsplit(':', 1)[0]}:PORT)"
+                  for ep in cfg.zenoh.connect if _tcp_port_taken(ep)]
+    taken += [f"Zenoh {ep} (move it with --zenoh-listen)" for ep in cfg.zenoh.listen if _tcp_port_taken(ep)]
+    if taken:
+        who = "another gcs fly --sim or gcs sim" if sim else "another gcs fly, QGroundControl, MAVProxy"
+        raise EnvironmentProblem(f"another program ({who}?) holds the ports this flight needs: {'; '.join(taken)}")
+    from gcs.rerun_log import ensure_viewer
+
+    ensure_viewer(cfg.viewer, cfg.viewer_url)
 
 
 def _tcp_port_taken(endpoint: str) -> bool:
@@ -312,7 +320,7 @@ def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, loc
         with_record_dir(cfg, suffix=record_suffix)
     record_dir = Path(cfg.record.dir) if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, f"{cfg.trajectory.name}_x{len(fleet)}")
-    check_environment(cfg, sim=sim)
+    check_environment(fleet, sim=sim)
     out = Console()
     err = Console(stderr=True)
     show_progress = not quiet and err.is_terminal
@@ -526,7 +534,7 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
     cfg = with_record_dir(cfg, suffix=record_suffix)
     record_dir = cfg.record.dir if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, cfg.trajectory.name)
-    check_environment(cfg, sim=sim)
+    check_environment([cfg], sim=sim)
 
     out = Console()
     err = Console(stderr=True)

@@ -78,6 +78,25 @@ def _udp_listen_address(connection: str) -> str | None:
     return None
 
 
+def udp_port_taken(connection: str) -> bool:
+    """Whether the UDP port a station would listen on for ``connection`` (``udpin:``/``udp:``) is held
+    by another socket: the check :class:`MavlinkLink` makes when it opens, made without keeping it."""
+    import socket
+
+    listen = _udp_listen_address(connection)
+    if listen is None:
+        return False
+    host, _, port = listen.rpartition(":")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((host, int(port)))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+        except ValueError:  # not a port number: the config check says so
+            return False
+    return False
+
+
 class _ExclusiveUdpIn(mavutil.mavudp):  # type: ignore[misc]  # pymavlink is untyped
     """pymavlink's ``udpin`` socket without ``SO_REUSEADDR``: the station owns its port.
 

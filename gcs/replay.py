@@ -373,15 +373,14 @@ class ReplayPlan:
     url: str | None = None
 
 
-def plan_replay(paths: Sequence[Path], *, serve: bool = False, separate: bool = False, out: Path | None = None,
-                web_port: int | None = None, grpc_port: int | None = None) -> ReplayPlan:
-    """Check the runs, write the blueprint (and the overlay), and build the viewer command. One fleet
-    recording's folder: :func:`plan_fleet_replay`."""
+def check_replay_paths(paths: Sequence[Path]) -> str:
+    """What ``gcs replay`` is given, checked before anything is written: ``"fleet"`` (one fleet folder)
+    or ``"recordings"`` (one or two flight folders); :class:`ReplayError` otherwise."""
     from gcs.recordings import kind_of, not_a_recording_message
 
     kinds = [kind_of(Path(p)) for p in paths]
     if kinds == ["fleet"]:
-        return plan_fleet_replay(Path(paths[0]), serve=serve, out=out, web_port=web_port, grpc_port=grpc_port)
+        return "fleet"
     if not 1 <= len(paths) <= 2:
         raise ReplayError(f"give one or two flight folders, not {len(paths)}")
     for p, kind in zip(paths, kinds, strict=True):
@@ -390,6 +389,15 @@ def plan_replay(paths: Sequence[Path], *, serve: bool = False, separate: bool = 
                               "or give its vehicles' folders")
         if kind != "recording":
             raise ReplayError(not_a_recording_message(Path(p), wanted=_WANTED))
+    return "recordings"
+
+
+def plan_replay(paths: Sequence[Path], *, serve: bool = False, separate: bool = False, out: Path | None = None,
+                web_port: int | None = None, grpc_port: int | None = None) -> ReplayPlan:
+    """Check the runs, write the blueprint (and the overlay), and build the viewer command. One fleet
+    recording's folder: :func:`plan_fleet_replay`."""
+    if check_replay_paths(paths) == "fleet":
+        return plan_fleet_replay(Path(paths[0]), serve=serve, out=out, web_port=web_port, grpc_port=grpc_port)
     runs = [load_replay_run(p) for p in paths]
     if len(runs) == 2 and runs[0].path.resolve() == runs[1].path.resolve():
         raise ReplayError(f"{runs[0].path} is given twice: give two different flights to overlay")
@@ -441,6 +449,13 @@ def replay(
                                                                         "without launching it.")] = False,
 ) -> None:
     """Open saved flights in the Rerun viewer with the dashboard layout; two runs are overlaid."""
+    from gcs.rerun_log import has_display
+
+    check_replay_paths(runs)
+    if not serve and not print_command and not has_display():
+        # Checked first: nothing is written for a window that cannot open.
+        raise ViewerUnavailable("the native Rerun viewer opens a window, but there is no display (DISPLAY and "
+                                "WAYLAND_DISPLAY are not set): add --serve and open the URL it prints in a browser")
     plan = plan_replay(runs, serve=serve, separate=separate, out=out, web_port=web_port, grpc_port=grpc_port)
     if print_command:
         typer.echo(shlex.join(plan.command))

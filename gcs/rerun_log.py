@@ -47,9 +47,9 @@ bound to 127.0.0.1 only, ``viewer_url`` its address, plus the web viewer for a
 browser, also on 127.0.0.1 only: ``web_url`` is the page to open; the web viewer
 is a child process, stopped by ``close``), ``connect`` (stream to
 a running viewer at ``url``, default ``rerun+http://127.0.0.1:9876/proxy``).
-:func:`check_viewer` tells before a flight whether the mode can work here (a
-display and the ``rerun`` executable for ``spawn``, a free port for ``serve``, a
-viewer that answers for ``connect``); a viewer that still cannot be reached at
+:func:`ensure_viewer` tells before a flight whether the mode can work here (a
+display and the ``rerun`` executable for ``spawn``, whose viewer it starts then, a
+free port for ``serve``, a viewer that answers for ``connect``); a viewer that still cannot be reached at
 ``open`` leaves the file sink working, the problem in ``viewer_problems`` (the
 recording is whole: ``errors`` are the recording's own).
 
@@ -321,13 +321,15 @@ def _bindable(port: int) -> bool:
 _SERVE_INSTEAD = "use --viewer serve and open the URL it prints in a browser"
 
 
-def check_viewer(mode: str, url: str | None) -> None:
-    """What ``--viewer mode`` needs, checked before a flight starts; :class:`ViewerUnavailable` with
-    one sentence saying what to do otherwise.
+def ensure_viewer(mode: str, url: str | None) -> None:
+    """What ``--viewer mode`` needs, checked (and for ``spawn`` started) before a flight starts;
+    :class:`ViewerUnavailable` with one sentence saying what to do otherwise.
 
-    ``spawn``: a viewer already answering on the URL's port (it is used), or a display and the
-    ``rerun`` executable (:func:`viewer_executable`); ``serve``: the ``rerun`` executable (it hosts
-    the web viewer) and the URL's port free on 127.0.0.1; ``connect``: a viewer that answers."""
+    ``spawn``: a viewer already answering on the URL's port (it is used), else a display and the
+    ``rerun`` executable (:func:`viewer_executable`), and the viewer is started now
+    (:func:`spawn_viewer`: a window that cannot open is found here, not mid-flight); ``serve``: the
+    ``rerun`` executable (it hosts the web viewer) and the URL's port free on 127.0.0.1;
+    ``connect``: a viewer that answers."""
     if mode == "none":
         return
     if mode == "connect":
@@ -351,6 +353,7 @@ def check_viewer(mode: str, url: str | None) -> None:
         if not _bindable(port):
             raise ViewerUnavailable(f"--viewer spawn: port {port} on 127.0.0.1 is taken by another program: "
                                     "give the viewer another with --viewer-url rerun+http://127.0.0.1:PORT/proxy")
+        spawn_viewer(port)
         return
     if mode == "serve":
         if viewer_executable() is None:
@@ -493,7 +496,7 @@ class RerunLog:
         self.web_url: str | None = None
         self._web_viewer: subprocess.Popen[bytes] | None = None
         self.errors: list[str] = []
-        #: Why the live viewer is not shown (the file records regardless); see :func:`check_viewer`.
+        #: Why the live viewer is not shown (the file records regardless); see :func:`ensure_viewer`.
         self.viewer_problems: list[str] = []
         self.failures = 0
         self.dropped = 0

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 #: Ports handed to tests come from below the kernel's ephemeral range (32768-60999 here; see
 #: /proc/sys/net/ipv4/ip_local_port_range). A port taken with bind(0) is an ephemeral one: until
@@ -60,3 +61,22 @@ def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, poll_s: floa
             return
         time.sleep(poll_s)
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def tree_state(*roots: Path) -> dict[str, str]:
+    """Every file and folder under ``roots``: relative path -> SHA-256 of the file's bytes (``"dir"``
+    for a folder), so that two states compare equal only if nothing was written, added or removed."""
+    import hashlib
+
+    state: dict[str, str] = {}
+    for root in roots:
+        if not root.exists():
+            state[str(root)] = "missing"
+            continue
+        if root.is_file():
+            state[str(root)] = hashlib.sha256(root.read_bytes()).hexdigest()
+            continue
+        for path in sorted(root.rglob("*")):
+            key = str(path)
+            state[key] = "dir" if path.is_dir() else hashlib.sha256(path.read_bytes()).hexdigest()
+    return state

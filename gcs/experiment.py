@@ -798,6 +798,9 @@ def check_recording(out: RunOutcome) -> None:
         out.status = "failed"
         out.error = f"the flight ended {meta.get('outcome')}: {meta.get('outcome_message', '')}"
         return
+    if run.status.state != "completed":  # in progress, or its station stopped without closing it
+        out.status, out.error = "failed", f"its recording is {run.status.describe()}"
+        return
     if n_track < MIN_TRACK_SHARE * spec.duration_s * rate:
         out.status = "failed"
         out.error = f"tracked only {out.track_s:.2f} s of the planned {spec.duration_s:g} s"

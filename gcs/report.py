@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -144,11 +143,6 @@ class FleetMember:
     outcome: str | None = None
 
 
-def _natural_key(name: str) -> list[Any]:
-    """drone2 before drone10."""
-    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
-
-
 def _is_recording(path: Path) -> bool:
     return looks_like_recording(path)
 
@@ -158,9 +152,9 @@ def fleet_members(path: Path) -> list[FleetMember] | None:
 
     A fleet is a folder with ``fleet.json`` (written by the fleet flight when its vehicles' flights
     start, ``"status": "in progress"``, and again at the end: ``{"vehicles": [names], "results":
-    {name: {"outcome", "record_dir", ...}}}``): its vehicles in its order, natural order of names when
-    it lists none yet. A folder that is itself a flight recording is not a fleet. Raises
-    :class:`ReportError` for an unreadable fleet.json."""
+    {name: {"outcome", "record_dir", ...}}}``): its vehicles in its order. A folder that is itself a
+    flight recording is not a fleet. Raises :class:`ReportError` for an unreadable fleet.json (or one
+    of another format or a newer version)."""
     path = Path(path)
     if not path.is_dir() or _is_recording(path):
         return None

@@ -27,7 +27,9 @@ What the flight loop calls (all thread-safe, never raising, a few microseconds e
 * :meth:`RerunLog.log_reference_path`, :meth:`RerunLog.log_geofence` — once, before the flight.
 
 Timelines: ``flight_time`` (duration, s since the trajectory started: the
-``t_s`` passed in) and ``wall_time`` (timestamp, when the call was made).
+``t_s`` passed in) and ``wall_time`` (timestamp, when the call was made). An
+event's line starts with the flight clock the console and events.jsonl stamp it
+with (``log_event(..., clock_s=...)``: ``12.58 s  phase: track -> land``).
 
 Fleets (issue 8): ``entity_prefix="vehicles/<name>"`` puts every entity this log writes under
 ``/vehicles/<name>/...`` (the single-vehicle layout one level down; ``""`` is the layout at the root),
@@ -48,10 +50,10 @@ browser, also on 127.0.0.1 only: ``web_url`` is the page to open; the web viewer
 is a child process, stopped by ``close``), ``connect`` (stream to
 a running viewer at ``url``, default ``rerun+http://127.0.0.1:9876/proxy``).
 :func:`ensure_viewer` tells before a flight whether the mode can work here (a
-display and the ``rerun`` executable for ``spawn``, whose viewer it starts then, a
-free port for ``serve``, a viewer that answers for ``connect``); a viewer that still cannot be reached at
-``open`` leaves the file sink working, the problem in ``viewer_problems`` (the
-recording is whole: ``errors`` are the recording's own).
+display and the ``rerun`` executable for ``spawn``, whose viewer it starts then,
+a free port for ``serve``, a viewer that answers for ``connect``); a viewer that
+still cannot be reached at ``open`` leaves the file sink working, the problem in
+``viewer_problems`` (the recording is whole: ``errors`` are the recording's own).
 
 ``close`` flushes (waiting at most ``timeout_s`` for a slow viewer), then
 rewrites flight.rrd with its chunks merged (about 4x smaller; ``rerun rrd optimize`` in a child
@@ -389,6 +391,7 @@ def spawn_viewer(port: int) -> None:
                 log.seek(0)
                 lines = [_ANSI.sub("", ln).strip() for ln in log.read().decode("utf-8", "replace").splitlines()]
                 last = next((ln for ln in reversed(lines) if ln), "no output")
+                last = re.sub(r" at /\S+\.rs:\d+:?", "", last)  # the viewer's build paths say nothing here
                 raise ViewerUnavailable(f"the rerun viewer exited with code {proc.returncode} at start ({last[:200]}); "
                                         f"{_SERVE_INSTEAD}")
             if time.monotonic() > deadline:

@@ -37,9 +37,9 @@ ENV = {**{k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_D
        "COLUMNS": "200", "NO_COLOR": "1"}
 
 
-def gcs(*args: str, timeout_s: float = 240.0) -> subprocess.CompletedProcess[str]:
+def gcs(*args: str, timeout_s: float = 240.0, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "gcs", *args], capture_output=True, text=True, timeout=timeout_s,
-                          env=ENV, stdin=subprocess.DEVNULL)
+                          env={**ENV, **(env or {})}, stdin=subprocess.DEVNULL)
 
 
 def _ports() -> list[str]:
@@ -161,9 +161,10 @@ class Case:
     code: int
     says: str
     hold: Callable[[World], Any] | None = None
+    env: dict[str, str] | None = None
 
 
-def P(w: World, name: str) -> str:  # noqa: N802 - reads like a path in the table
+def P(w: World, name: str) -> str:
     return w[name]
 
 
@@ -213,6 +214,10 @@ CASES: list[Case] = [
                                               *_ports()], 4, "(move it with --zenoh-listen)", zenoh_port_taken),
     Case("fly-viewer-spawn-without-display", lambda w: ["fly", "--viewer", "spawn", *_ports()], 4,
          "there is no display (DISPLAY and WAYLAND_DISPLAY are not set): use --viewer serve"),
+    Case("fly-viewer-spawn-display-unreachable", lambda w: ["fly", "--viewer", "spawn", "--viewer-url",
+                                                            f"rerun+http://127.0.0.1:{free_tcp_port()}/proxy", *_ports()],
+         4, "the rerun viewer exited with code 1 at start (Error: winit EventLoopError: os error Failed to open "
+         "connection to X server); use --viewer serve", env={"DISPLAY": ":77"}),
     Case("fly-viewer-url-nothing-listening", lambda w: ["fly", "--viewer", f"rerun+http://127.0.0.1:{free_tcp_port()}"
                                                         "/proxy", *_ports()], 4,
          "no Rerun viewer answers at rerun+http://127.0.0.1:"),
@@ -311,7 +316,7 @@ def test_a_mistake_is_one_line_an_exit_code_and_nothing_on_disk(world: World, ca
     with case.hold(world) if case.hold is not None else contextlib.nullcontext():
         args = case.args(world)
         before = tree_state(world.root)
-        proc = gcs(*args)
+        proc = gcs(*args, env=case.env)
         after = tree_state(world.root)
     assert proc.returncode == case.code, (args, proc.returncode, proc.stdout, proc.stderr)
     assert "Traceback" not in proc.stdout + proc.stderr
@@ -405,3 +410,22 @@ def test_help_conventions() -> None:
     # HODFC as the README writes it: accepted (refused only later, for the plan, with exit 3).
     upper = gcs("fly", "--controller", "HODFC", "--traj", "circle", "--traj-param", "radius_m=5", *_ports())
     assert upper.returncode == 3 and "outside the geofence" in upper.stderr
+
+
+def test_the_rerun_viewer_is_found_beside_gcs_with_the_venv_not_on_the_path(tmp_path: Path) -> None:
+    """As the README runs it (.venv/bin/gcs, the virtualenv not activated): `--viewer serve` finds the
+    rerun executable installed beside gcs, hosts the web viewer, and the recording is whole."""
+    import json
+
+    port = free_tcp_port()
+    env = {**ENV, "PATH": "/usr/bin:/bin"}
+    rec = tmp_path / "rec"
+    proc = subprocess.run([sys.executable, "-m", "gcs", "fly", "--sim", "--lockstep", "--traj", "hover", "--duration",
+                           "1", "--viewer", "serve", "--viewer-url", f"rerun+http://127.0.0.1:{port}/proxy",
+                           "--record", str(rec), *_ports()], capture_output=True, text=True, timeout=240, env=env,
+                          stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr
+    assert "Rerun web viewer at http://127.0.0.1:" in proc.stderr
+    assert "recording incomplete" not in proc.stdout and "viewer:" not in proc.stderr
+    metrics = json.loads((rec / "metrics.json").read_text())
+    assert metrics["status"] == "completed" and "recorder_errors" not in metrics

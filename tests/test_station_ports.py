@@ -200,3 +200,23 @@ def test_the_link_refuses_a_taken_port_and_holds_its_own() -> None:
     finally:
         vehicle.close()
         link.close()
+
+
+def test_a_plant_that_cannot_listen_says_why_in_one_sentence_naming_the_flights_option(tmp_path: Path) -> None:
+    """Behind gcs fly's own check (a port taken between the check and the plant's start): the plant's
+    one-line error, with the option of gcs fly that moves it, and nothing of its stderr besides."""
+    from gcs.sim_child import PlantPortInUse, SimChild
+    from gcs.zenoh_conf import as_options, open_session
+
+    port = free_tcp_port()
+    other = open_session(as_options(listen=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        child = SimChild({"zenoh_listen": [f"tcp/127.0.0.1:{port}"], "mavlink": f"udpout:127.0.0.1:{free_udp_port()}"})
+        with pytest.raises(PlantPortInUse) as refused:
+            child.start()
+    finally:
+        other.close()
+    assert str(refused.value) == (f"the SITL plant cannot listen on tcp/127.0.0.1:{port}, where this flight's Zenoh "
+                                  "connects: the port is in use by another program (another gcs fly --sim or gcs "
+                                  "sim?); give this flight another with --zenoh-connect tcp/127.0.0.1:PORT")
+    assert refused.value.exit_code == 4 and child.returncode is not None

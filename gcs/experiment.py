@@ -83,7 +83,9 @@ RUNNER_KEYS: tuple[str, ...] = (
 MIN_TRACK_SHARE = 0.98
 #: A printed ratio that differs from the one its values give by more than this (relative) is flagged.
 PRINTED_RATIO_TOL = 0.005
-_ADDRESS_IN_USE = re.compile(r"address already in use|address in use|os error 98", re.IGNORECASE)
+#: A flight refused because another program took one of its ports meanwhile (gcs fly's sentences).
+_ADDRESS_IN_USE = re.compile(r"holds the ports this flight needs|the port is in use|address already in use|"
+                             r"os error 98", re.IGNORECASE)
 
 
 class ScenarioError(UserFacingError, ValueError):
@@ -1457,6 +1459,8 @@ def check_report_only(suite: Suite, specs: Sequence[RunSpec], *, out_dir: Path, 
         check_format(prev, results, EXPERIMENT_FORMAT)
     except NotARecording as exc:
         raise ExperimentFolderError(str(exc)) from None
+    if "format" not in prev and not isinstance(prev.get("runs"), list):  # written before the format key: by its keys
+        raise ExperimentFolderError(f"{results} is not a gcs experiment's results (no format, no runs)")
     differ: list[str] = []
     if prev.get("suite") not in (None, suite.name):
         differ.append(f"it is of the suite {prev.get('suite')!r}, not {suite.name!r}")
@@ -1483,10 +1487,9 @@ def check_report_only(suite: Suite, specs: Sequence[RunSpec], *, out_dir: Path, 
             data = tomllib.loads(flown.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise ExperimentFolderError(f"--report-only: {flown} cannot be read: {exc}") from None
-        for key in ("mavlink", "zenoh"):  # the ports each flight was given
-            data.pop(key, None)
         # As the runner writes it (TOML leaves out what is None).
-        want = tomllib.loads(toml_dumps({k: v for k, v in spec.config.items() if k not in ("mavlink", "zenoh")}))
+        want = _comparable(tomllib.loads(toml_dumps(spec.config)))
+        data = _comparable(data)
         if data != want:
             keys = sorted(k for k in set(data) | set(want) if data.get(k) != want.get(k))
             raise ExperimentFolderError(f"--report-only: {spec.label} in {out_dir} was flown with another "
@@ -1496,6 +1499,22 @@ def check_report_only(suite: Suite, specs: Sequence[RunSpec], *, out_dir: Path, 
         raise ExperimentFolderError(f"--report-only: {out_dir} holds none of the {len(specs)} flight(s) of {scenarios} "
                                     "asked for")
     return prev
+
+
+def _comparable(flight: Mapping[str, Any]) -> dict[str, Any]:
+    """A flight's configuration without what says only where it ran: its ports, its recording folder,
+    and the experiment folder in a reference CSV's path (an experiment folder may have been moved)."""
+    out = {k: v for k, v in flight.items() if k != "record"}
+    for section, keys in (("mavlink", ("connection",)), ("zenoh", ("connect", "listen"))):
+        rest = {k: v for k, v in dict(out.pop(section, None) or {}).items() if k not in keys}
+        if rest:
+            out[section] = rest
+    traj = dict(out.get("trajectory") or {})
+    name = traj.get("name")
+    if isinstance(name, str) and name.startswith("csv:") and "/runs/" in name:
+        traj["name"] = "csv:runs/" + name.rsplit("/runs/", 1)[1]
+        out["trajectory"] = traj
+    return out
 
 
 def check_not_worse(prev: Mapping[str, Any], outcomes: Sequence[RunOutcome], out_dir: Path) -> None:

@@ -68,16 +68,16 @@ def experiment(
         ex.check_out_dir(out_dir)  # before plan_runs writes the reference CSVs into it
     specs = ex.plan_runs(loaded, controllers=ctls, seeds=seeds, out_dir=out_dir, short=short, only=scenario,
                          write_files=not report_only)
-    if report_only:  # before a word is printed: a refusal is the only line
-        ex.check_report_only(loaded, specs, out_dir=out_dir, controllers=ctls, seeds=seeds, short=short)
     err = Console(stderr=True)
     n_scen = len({s.scenario.id for s in specs})
     def n(k: int, word: str) -> str:
         return f"{k} {word}{'' if k == 1 else 's'}"
 
     doing = "report from the recordings in" if report_only else f"{jobs} at a time, into"
-    err.print(f"experiment {escape(loaded.name)}: {n(len(specs), 'flight')} ({n(n_scen, 'scenario')} x "
-              f"{n(len(ctls), 'controller')} x {n(seeds, 'seed')}), {doing} {escape(str(out_dir))}", soft_wrap=True)
+    header = (f"experiment {escape(loaded.name)}: {n(len(specs), 'flight')} ({n(n_scen, 'scenario')} x "
+              f"{n(len(ctls), 'controller')} x {n(seeds, 'seed')}), {doing} {escape(str(out_dir))}")
+    if not report_only:  # --report-only says it once its checks passed: a refusal is the only line
+        err.print(header, soft_wrap=True)
     running: list[str] = []
     progress = Progress(TextColumn("[bold]flights"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                         TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.description}"),
@@ -105,6 +105,7 @@ def experiment(
     if report_only:
         result = ex.run_experiment(loaded, specs, out_dir=out_dir, controllers=ctls, seeds=seeds, short=short,
                                    jobs=jobs, report_only=True)
+        err.print(header, soft_wrap=True)
     else:
         with progress:
             result = ex.run_experiment(loaded, specs, out_dir=out_dir, controllers=ctls, seeds=seeds, short=short,

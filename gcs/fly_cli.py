@@ -320,7 +320,6 @@ def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, loc
         with_record_dir(cfg, suffix=record_suffix)
     record_dir = Path(cfg.record.dir) if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, f"{cfg.trajectory.name}_x{len(fleet)}")
-    check_environment(fleet, sim=sim)
     out = Console()
     err = Console(stderr=True)
     show_progress = not quiet and err.is_terminal
@@ -348,6 +347,7 @@ def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, loc
     flight = FleetFlight(fleet, record_dir=record_dir, sim=sim, lockstep=lockstep, sim_overrides=sim_overrides,
                          log=log, progress=progress if show_progress else None,
                          allow_command_disturb=allow_command_disturb)
+    check_environment(fleet, sim=sim)
     if not quiet:
         where = f"one SITL plant{' (lockstep)' if lockstep else ''}" if sim else "their own MAVLink links"
         err.print(f"flying {len(fleet)} vehicles ({', '.join(flight.names)}) on {cfg.trajectory.name} for "
@@ -534,7 +534,6 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
     cfg = with_record_dir(cfg, suffix=record_suffix)
     record_dir = cfg.record.dir if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, cfg.trajectory.name)
-    check_environment([cfg], sim=sim)
 
     out = Console()
     err = Console(stderr=True)
@@ -571,6 +570,8 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
                     plant_stderr=child.stderr_tail if child is not None else None, meta=meta,
                     allow_command_disturb=allow_command_disturb,
                     command_disturb_endpoint=None if disturb_endpoint == "none" else check_endpoint(disturb_endpoint))
+    # The plan is accepted (Flight checks it): now what the machine must give it, before a word is printed.
+    check_environment([cfg], sim=sim)
     if not quiet:
         where = f"SITL plant ({expected.value if expected else 'px4'}{', lockstep' if lockstep else ''})" if sim \
             else cfg.mavlink.connection

@@ -21,10 +21,15 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from gcs.cli import app
+from gcs.cli import app, exit_codes_epilog
 
 
-@app.command()
+@app.command(epilog=exit_codes_epilog(0, 2, 3, 130, notes={
+    0: "every flight completed; the report is written",
+    2: "a bad scenario file or option, an --out that holds another experiment or other files, or (--report-only) "
+       "recordings that are not the experiment asked for or would make a worse report; nothing was written",
+    3: "some flights failed (the report lists them)",
+    130: "Ctrl-C: the flights in the air were landed; the report shows what ran"}))
 def experiment(
     suite: Annotated[str, typer.Argument(help="'paper' (the built-in suite: the paper's Section 4) or a scenario file "
                                               "(.toml, see gcs/data/scenarios/paper.toml for the format).")],
@@ -59,6 +64,8 @@ def experiment(
     if report_only and out is None:
         raise ex.ScenarioError("--report-only needs --out DIR (the folder of an earlier experiment)")
     out_dir = out if out is not None else ex.default_out_dir(loaded.name, short)
+    if not report_only:
+        ex.check_out_dir(out_dir)
     specs = ex.plan_runs(loaded, controllers=ctls, seeds=seeds, out_dir=out_dir, short=short, only=scenario)
     err = Console(stderr=True)
     n_scen = len({s.scenario.id for s in specs})
@@ -66,8 +73,10 @@ def experiment(
         return f"{k} {word}{'' if k == 1 else 's'}"
 
     doing = "report from the recordings in" if report_only else f"{jobs} at a time, into"
-    err.print(f"experiment {escape(loaded.name)}: {n(len(specs), 'flight')} ({n(n_scen, 'scenario')} x "
-              f"{n(len(ctls), 'controller')} x {n(seeds, 'seed')}), {doing} {escape(str(out_dir))}", soft_wrap=True)
+    header = (f"experiment {escape(loaded.name)}: {n(len(specs), 'flight')} ({n(n_scen, 'scenario')} x "
+              f"{n(len(ctls), 'controller')} x {n(seeds, 'seed')}), {doing} {escape(str(out_dir))}")
+    if not report_only:  # --report-only says it once its checks passed: a refusal is the only line
+        err.print(header, soft_wrap=True)
     running: list[str] = []
     progress = Progress(TextColumn("[bold]flights"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                         TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.description}"),
@@ -95,6 +104,7 @@ def experiment(
     if report_only:
         result = ex.run_experiment(loaded, specs, out_dir=out_dir, controllers=ctls, seeds=seeds, short=short,
                                    jobs=jobs, report_only=True)
+        err.print(header, soft_wrap=True)
     else:
         with progress:
             result = ex.run_experiment(loaded, specs, out_dir=out_dir, controllers=ctls, seeds=seeds, short=short,

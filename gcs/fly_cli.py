@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
+from collections.abc import Sequence
 from contextlib import ExitStack
 from enum import StrEnum
 from pathlib import Path
@@ -22,10 +23,10 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from gcs.cli import app
+from gcs.cli import app, exit_codes_epilog
 from gcs.config import MAX_FLEET, FlightConfig, load_config
 from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
-from gcs.errors import UserFacingError
+from gcs.errors import EnvironmentProblem, UserFacingError
 from gcs.sequencer import Flavour
 from gcs.zenoh_conf import check_endpoint
 
@@ -146,6 +147,70 @@ def build_config(*, config: Path | None, controller: str | None, traj: str | Non
     return cfg
 
 
+def with_record_dir(cfg: FlightConfig, *, suffix: bool) -> FlightConfig:
+    """``cfg`` with its recording folder checked before anything starts (:func:`gcs.recorder.prepare_record_dir`:
+    ``record.dir`` must not hold a recording already, or with ``suffix`` becomes ``DIR-2``, ...;
+    ``record.root`` must be a writable folder to be). Raises :class:`gcs.recorder.RecorderError`."""
+    from gcs.recorder import check_record_root, prepare_record_dir
+
+    if cfg.record.dir is None:
+        if suffix:
+            raise FlyUsageError("--record-suffix chooses DIR-2 when --record DIR holds a recording: it needs --record")
+        check_record_root(cfg.record.root)
+        return cfg
+    chosen = prepare_record_dir(Path(cfg.record.dir), suffix=suffix)
+    if chosen == Path(cfg.record.dir):
+        return cfg
+    return cfg.model_copy(update={"record": cfg.record.model_copy(update={"dir": chosen})})
+
+
+def check_environment(cfgs: Sequence[FlightConfig], *, sim: bool) -> None:
+    """What this machine must give the flight (every vehicle's, for a fleet), checked before anything is
+    opened, sent or recorded (:class:`gcs.errors.EnvironmentProblem`, one sentence naming the options to
+    change): the ports it will own (each MAVLink ``udpin`` port; with ``--sim`` the Zenoh ports the
+    plant listens on; its own ``--zenoh-listen``), then the viewer (:func:`gcs.rerun_log.ensure_viewer`,
+    which starts a spawned one)."""
+    from gcs.mavlink_link import udp_port_taken
+
+    cfg = cfgs[0]
+    taken: list[str] = []
+    for c in cfgs:
+        if udp_port_taken(c.mavlink.connection):
+            host = c.mavlink.connection.split(":", 1)[1].rsplit(":", 1)[0]
+            where = "--mavlink" if len(cfgs) == 1 else f"{c.vehicle}'s mavlink.connection"
+            taken.append(f"MAVLink {c.mavlink.connection} (move it with {where} udpin:{host}:PORT)")
+    if sim:
+        taken += [f"Zenoh {ep}, where its SITL plant listens (move it with --zenoh-connect {ep.rsplit(':', 1)[0]}:PORT)"
+                  for ep in cfg.zenoh.connect if _tcp_port_taken(ep)]
+    taken += [f"Zenoh {ep} (move it with --zenoh-listen)" for ep in cfg.zenoh.listen if _tcp_port_taken(ep)]
+    if taken:
+        who = "another gcs fly --sim or gcs sim" if sim else "another gcs fly, QGroundControl, MAVProxy"
+        raise EnvironmentProblem(f"another program ({who}?) holds the ports this flight needs: {'; '.join(taken)}")
+    from gcs.rerun_log import ensure_viewer
+
+    ensure_viewer(cfg.viewer, cfg.viewer_url)
+
+
+def _tcp_port_taken(endpoint: str) -> bool:
+    """Whether a ``tcp/HOST:PORT`` endpoint is held by a listener (other protocols: not checked here;
+    the session says so when it opens)."""
+    import errno
+    import socket
+
+    proto, _, rest = endpoint.partition("/")
+    host, _, port = rest.split("#", 1)[0].rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        return False
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # As a listener binds (SO_REUSEADDR): only another listener makes this fail, not TIME_WAIT.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host.strip("[]"), int(port)))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False
+
+
 def _is_fleet_file(config: Path | None) -> bool:
     """Whether the config file has [[vehicle]] tables (unreadable: no; load_fleet/load_config say why)."""
     if config is None:
@@ -240,11 +305,19 @@ def print_fleet_summary(console: Console, result: Any, cfg: FlightConfig) -> Non
 
 
 def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, lockstep: bool, quiet: bool,
-               allow_command_disturb: bool, sim_overrides: dict[str, Any]) -> None:
+               allow_command_disturb: bool, sim_overrides: dict[str, Any], record_suffix: bool = False) -> None:
     from gcs.fleet import FleetFlight
-    from gcs.recorder import default_run_dir
+    from gcs.recorder import default_run_dir, remove_unused_record_dir
 
     cfg = fleet[0]
+    if cfg.record.dir is not None:
+        chosen = with_record_dir(cfg, suffix=record_suffix)
+        if chosen.record.dir != cfg.record.dir:
+            fleet = [f.model_copy(update={"record": f.record.model_copy(update={"dir": chosen.record.dir})})
+                     for f in fleet]
+            cfg = fleet[0]
+    else:
+        with_record_dir(cfg, suffix=record_suffix)
     record_dir = Path(cfg.record.dir) if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, f"{cfg.trajectory.name}_x{len(fleet)}")
     out = Console()
@@ -274,12 +347,16 @@ def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, loc
     flight = FleetFlight(fleet, record_dir=record_dir, sim=sim, lockstep=lockstep, sim_overrides=sim_overrides,
                          log=log, progress=progress if show_progress else None,
                          allow_command_disturb=allow_command_disturb)
+    check_environment(fleet, sim=sim)
     if not quiet:
         where = f"one SITL plant{' (lockstep)' if lockstep else ''}" if sim else "their own MAVLink links"
         err.print(f"flying {len(fleet)} vehicles ({', '.join(flight.names)}) on {cfg.trajectory.name} for "
                   f"{flight.duration_s:g} s with {cfg.controller} via {where}; recording to {record_dir}")
     holder.attach(flight)
+    created = not record_dir.exists()
     with ExitStack() as stack:
+        if created:
+            stack.callback(remove_unused_record_dir, record_dir)
         if show_progress:
             live = stack.enter_context(Live(Text(""), console=err, auto_refresh=False, transient=True))
         result = flight.run()
@@ -349,7 +426,13 @@ def print_summary(console: Console, result: Any, cfg: FlightConfig) -> None:
         console.print(Text(line, style="bold red"), soft_wrap=True)
 
 
-@app.command()
+@app.command(epilog=exit_codes_epilog(0, 2, 3, 4, 130, notes={
+    0: "the flight completed (every vehicle's, for a fleet)",
+    2: "bad option or config file, a --record folder that holds a recording or cannot be made; nothing was "
+       "sent or recorded",
+    3: "the flight could not start or did not complete (no heartbeat, no mocap, refused command, failsafe)",
+    4: "a port is in use (MAVLink, Zenoh, the viewer's), no display or viewer for --viewer; nothing was sent",
+    130: "Ctrl-C: landed under control (or, a second Ctrl-C, left holding)"}))
 def fly(
     controller: Annotated[Controller | None, typer.Option("--controller", help="Control law for all four channels. (default: hodfc)")] = None,
     traj: Annotated[str | None, typer.Option("--traj", help="Trajectory: hover, step-z, step-yaw, sine-z, sine-yaw, circle, figure8, helix or csv:PATH. (default: hover)")] = None,
@@ -366,8 +449,9 @@ def fly(
     zenoh_listen: Annotated[list[str] | None, typer.Option("--zenoh-listen", help="Zenoh endpoint to listen on (repeatable).")] = None,
     viewer: Annotated[str | None, typer.Option("--viewer", help="Rerun viewer: spawn, serve, connect (URL via --viewer-url or connect=URL, or give the URL), none. (default: none)")] = None,
     viewer_url: Annotated[str | None, typer.Option("--viewer-url", help="Viewer URL for --viewer connect (or the port to use for spawn/serve).")] = None,
-    record: Annotated[Path | None, typer.Option("--record", help="Write the flight's files directly into DIR. (default: a new folder under recordings/)")] = None,
-    config: Annotated[Path | None, typer.Option("--config", help="Flight configuration TOML (gcs/data/default.toml lists every key); options override it.")] = None,
+    record: Annotated[Path | None, typer.Option("--record", metavar="DIR", help="Write the flight's files directly into DIR; refused if DIR holds a recording already. (default: a new folder under recordings/)")] = None,
+    record_suffix: Annotated[bool, typer.Option("--record-suffix", help="With --record DIR: if DIR holds a recording already, record into DIR-2 (DIR-3, ...) instead of refusing.")] = False,
+    config: Annotated[Path | None, typer.Option("--config", metavar="FILE", help="Flight configuration TOML (gcs/data/default.toml lists every key); options override it.")] = None,
     vehicle: Annotated[str | None, typer.Option("--vehicle", help="Vehicle name (default mocap key vrpn_mocap/NAME/pose). (default: drone1)")] = None,
     loop_mode: Annotated[LoopMode | None, typer.Option("--loop-mode", help="Tick on each mocap frame, on a fixed-rate timer, or on the plant's lockstep clock. (default: mocap; lockstep with --sim --lockstep)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No live progress line and no event log; the summary still prints.")] = False,
@@ -396,7 +480,7 @@ def fly(
              mocap_key=mocap_key, zenoh_connect=zenoh_connect, zenoh_listen=zenoh_listen, viewer=viewer,
              viewer_url=viewer_url, record=record, config=config, vehicle=vehicle, loop_mode=loop_mode, quiet=quiet,
              disturb=disturb, allow_command_disturb=allow_command_disturb, disturb_endpoint=disturb_endpoint,
-             vehicles=vehicles, spacing=spacing, gains=gains)
+             vehicles=vehicles, spacing=spacing, record_suffix=record_suffix, gains=gains)
     except KeyboardInterrupt:  # a Ctrl-C that arrived before this handler was installed
         raise FlightInterrupted("Ctrl-C before the flight started: stopped; nothing was commanded") from None
     finally:
@@ -432,10 +516,10 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
          config: Path | None, vehicle: str | None, loop_mode: LoopMode | None, quiet: bool,
          disturb: list[str] | None = None, allow_command_disturb: bool = False,
          disturb_endpoint: str = "none", vehicles: int | None = None, spacing: float | None = None,
-         gains: str | None = None) -> None:
+         record_suffix: bool = False, gains: str | None = None) -> None:
     from gcs.flight import Flight
     from gcs.gain_sets import with_gain_set
-    from gcs.recorder import default_run_dir
+    from gcs.recorder import default_run_dir, remove_unused_record_dir
 
     if not sim and (autopilot is not None or airframe is not None or seed is not None):
         raise FlyUsageError("--autopilot, --airframe and --seed describe the SITL plant: they need --sim")
@@ -451,7 +535,7 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
         fleet = [with_gain_set(f, gains, sim_airframe=_sim_airframe(f, airframe) if sim else None) for f in fleet]
         _fly_fleet(holder, fleet, sim=sim, lockstep=lockstep, quiet=quiet, allow_command_disturb=allow_command_disturb,
                    sim_overrides={"autopilot": autopilot.value if autopilot else None, "airframe": airframe,
-                                  "seed": seed})
+                                  "seed": seed}, record_suffix=record_suffix)
         return
     cfg = build_config(config=config, controller=controller.value if controller else None, traj=traj,
                        duration=duration, traj_param=traj_param, mavlink=mavlink, mocap_key=mocap_key,
@@ -459,6 +543,7 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
                        record=record, vehicle=vehicle, loop_mode=loop_mode.value if loop_mode else None,
                        sim=sim, lockstep=lockstep, disturb=disturb)
     cfg = with_gain_set(cfg, gains, sim_airframe=_sim_airframe(cfg, airframe) if sim else None)
+    cfg = with_record_dir(cfg, suffix=record_suffix)
     record_dir = cfg.record.dir if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, cfg.controller, cfg.trajectory.name)
 
@@ -497,6 +582,8 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
                     plant_stderr=child.stderr_tail if child is not None else None, meta=meta,
                     allow_command_disturb=allow_command_disturb,
                     command_disturb_endpoint=None if disturb_endpoint == "none" else check_endpoint(disturb_endpoint))
+    # The plan is accepted (Flight checks it): now what the machine must give it, before a word is printed.
+    check_environment([cfg], sim=sim)
     if not quiet:
         where = f"SITL plant ({expected.value if expected else 'px4'}{', lockstep' if lockstep else ''})" if sim \
             else cfg.mavlink.connection
@@ -505,6 +592,7 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
 
     holder.attach(flight)
     # Created only once the plan is accepted; the plant writes truth.csv into it from its first step.
+    created = not Path(record_dir).exists()
     Path(record_dir).mkdir(parents=True, exist_ok=True)
 
     def start_plant() -> None:
@@ -512,6 +600,10 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
             child.start()  # Ctrl-C meanwhile is counted; the loop stops before takeoff
 
     with ExitStack() as stack:
+        if created:
+            # A flight that never opened its recording (a port in use, a plant that did not start)
+            # leaves no folder behind.
+            stack.callback(remove_unused_record_dir, Path(record_dir))
         if child is not None:
             stack.callback(child.stop)
         if show_progress:

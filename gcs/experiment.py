@@ -398,6 +398,10 @@ def flight_data(suite: Suite, scenario: Scenario, *, controller: str, seed: int,
     ``start_yaw_rad``). Disturbances due at or after ``duration_s`` are left out (they would never fire)."""
     data = _merge(suite.model.defaults, scenario.config)
     data["controller"] = controller
+    if "gains" not in data:
+        from gcs.gain_sets import PAPER_DESCRIPTION
+
+        data["gain_set"] = PAPER_DESCRIPTION  # the paper's gains, not the SITL's tuned default
     traj = dict(data.get("trajectory") or {})
     traj["duration_s"] = float(duration_s)
     if scenario.start_pos_enu_m is not None:

@@ -8,7 +8,7 @@
   configuration file's ``[gains]`` works).
 
 Without ``--gains``: ``gcs fly --sim`` flies the shipped tuned gains of its airframe, unless the
-configuration sets gains of its own; a real vehicle flies the configuration's gains (default: the
+configuration sets gains of its own or names its gain set (``gain_set``); a real vehicle flies the configuration's gains (default: the
 paper's) until ``gcs tune`` has made its own.
 """
 
@@ -58,7 +58,7 @@ def with_gain_set(cfg: FlightConfig, spec: str | None, *, sim_airframe: str | No
     airframe with ``--sim``, None for a real vehicle."""
     data = cfg.resolved_dict()
     if spec is None:
-        if sim_airframe is None or cfg.gains:
+        if sim_airframe is None or cfg.gains or cfg.gain_set is not None:
             return cfg
         path = shipped_tuned(sim_airframe)
         if path is None:

@@ -295,11 +295,39 @@ SPAWN_TIMEOUT_S = 30.0
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 
-def has_display() -> bool:
-    """Whether a native window can open: on Linux and the BSDs an X or Wayland display is set."""
-    if sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
-        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    return True
+def display_problem() -> str | None:
+    """Why a native window cannot open here, in words (None: it can): no display set, or the one set
+    does not answer. The X display's socket is tried (``/tmp/.X11-unix/X<N>``, the abstract one, or
+    TCP 6000 + N for ``host:N``), a Wayland display's socket is looked for; a viewer started against
+    a display that is not there fails only after it has begun to listen, too late to say so."""
+    if not sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
+        return None
+    x, wayland = os.environ.get("DISPLAY"), os.environ.get("WAYLAND_DISPLAY")
+    if not x and not wayland:
+        return "there is no display (DISPLAY and WAYLAND_DISPLAY are not set)"
+    if wayland:
+        runtime = os.environ.get("XDG_RUNTIME_DIR", "")
+        socket_path = Path(wayland) if wayland.startswith("/") else Path(runtime) / wayland
+        if socket_path.exists():
+            return None
+        if not x:
+            return f"the Wayland display WAYLAND_DISPLAY={wayland!r} does not answer (no socket at {socket_path})"
+    assert x is not None
+    match = re.fullmatch(r"([^:]*):(\d+)(?:\.\d+)?", x)
+    if match is None:
+        return f"DISPLAY={x!r} is not an X display name (HOST:N or :N)"
+    host, number = match.group(1), int(match.group(2))
+    if host in ("", "unix"):
+        path = f"/tmp/.X11-unix/X{number}"
+        for address in (path, "\0" + path):  # the file, then the abstract socket of the same name
+            with contextlib.suppress(OSError), socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+                sock.settimeout(0.5)
+                sock.connect(address)
+                return None
+        return f"the X display DISPLAY={x!r} does not answer (no X server at {path})"
+    if _answers(host, 6000 + number):
+        return None
+    return f"the X display DISPLAY={x!r} does not answer (nothing on {host}:{6000 + number})"
 
 
 def _answers(host: str, port: int, timeout_s: float = 0.5) -> bool:
@@ -345,9 +373,9 @@ def ensure_viewer(mode: str, url: str | None) -> None:
     if mode == "spawn":
         if _answers("127.0.0.1", port):
             return  # a viewer is up on that port already: the flight streams to it
-        if not has_display():
-            raise ViewerUnavailable("--viewer spawn opens a window, but there is no display (DISPLAY and "
-                                    f"WAYLAND_DISPLAY are not set): {_SERVE_INSTEAD}")
+        problem = display_problem()
+        if problem is not None:
+            raise ViewerUnavailable(f"--viewer spawn opens a window, but {problem}: {_SERVE_INSTEAD}")
         if viewer_executable() is None:
             raise ViewerUnavailable(f"--viewer spawn needs the rerun viewer, which is not installed beside gcs "
                                     f"({Path(sys.executable).parent}) nor on the PATH: pip install rerun-sdk, "

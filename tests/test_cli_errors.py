@@ -216,8 +216,8 @@ CASES: list[Case] = [
          "there is no display (DISPLAY and WAYLAND_DISPLAY are not set): use --viewer serve"),
     Case("fly-viewer-spawn-display-unreachable", lambda w: ["fly", "--viewer", "spawn", "--viewer-url",
                                                             f"rerun+http://127.0.0.1:{free_tcp_port()}/proxy", *_ports()],
-         4, "the rerun viewer exited with code 1 at start (Error: winit EventLoopError: os error Failed to open "
-         "connection to X server); use --viewer serve", env={"DISPLAY": ":77"}),
+         4, "--viewer spawn opens a window, but the X display DISPLAY=':77' does not answer (no X server at "
+         "/tmp/.X11-unix/X77): use --viewer serve", env={"DISPLAY": ":77"}),
     Case("fly-viewer-url-nothing-listening", lambda w: ["fly", "--viewer", f"rerun+http://127.0.0.1:{free_tcp_port()}"
                                                         "/proxy", *_ports()], 4,
          "no Rerun viewer answers at rerun+http://127.0.0.1:"),

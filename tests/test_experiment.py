@@ -310,9 +310,10 @@ dropouts = [[6.0, 60.0]]
     assert good["status"] == "ok" and good["disturbances_heard"] == 1
     first = load_run(out / good["dir"]).columns
     i = next(i for i, ph in enumerate(first["phase"]) if ph == "track")
-    # Approached the overridden start pose (0.5, 0, 1) before t = 0, then the hover's own reference (0, 0, 1).
-    assert first["x_ref"][i] == pytest.approx(0.5) and first["x"][i] > 0.3
-    assert first["x_ref"][i + 1] == pytest.approx(0.0)
+    # Waited at the overridden start pose (0.5, 0, 1) before t = 0; from t = 0 the hover's own
+    # reference (0, 0, 1): the jump is the first tick of the tracking phase.
+    assert first["x_ref"][i - 1] == pytest.approx(0.5) and first["x"][i] > 0.3
+    assert first["x_ref"][i] == pytest.approx(0.0)
     report = (out / "report.md").read_text()
     assert "## Failed flights (1)" in report and runs["blind"]["error"] in report
     assert results["scenarios"]["blind"]["stats"]["z"]["pid"]["mae"] is None

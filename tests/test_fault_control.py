@@ -43,10 +43,15 @@ def _metrics(rec: Path) -> dict[str, Any]:
 
 
 @pytest.mark.e2e
-def test_motor_saturation_and_a_strong_gust(tmp_path: Path) -> None:
+@pytest.mark.parametrize("gains", ["paper", "tuned"])
+def test_motor_saturation_and_a_strong_gust(tmp_path: Path, gains: str) -> None:
+    """A 14 N downward push (the heavy airframe's rotors cannot hold it: it sinks to the floor) and a
+    severe 8 m/s gust, with the commands at their limits. With the paper's gains the climb back
+    never overshoots; the tuned laws arrive at the climb limit and brake behind the autopilot's lag,
+    and their integral, which held the gust, takes a moment to let go: both stay bounded."""
     rec = tmp_path / "rec"
     proc = run_fly(rec, "--sim", "--lockstep", "--airframe", "heavy", "--traj", "hover", "--duration", "14",
-                   "--disturb", "t=2 force z -14 1.5", "--disturb", "t=6 wind 8 0 2 severe")
+                   "--disturb", "t=2 force z -14 1.5", "--disturb", "t=6 wind 8 0 2 severe", "--gains", gains)
     assert proc.returncode == 0, proc.stderr
     s, truth = read_samples(rec / "samples.parquet"), read_truth(rec / "truth.csv")
     _commands_within_limits(s)
@@ -59,10 +64,12 @@ def test_motor_saturation_and_a_strong_gust(tmp_path: Path) -> None:
     assert float(np.min(s["z"][push])) < 0.5 and np.any(s["u_z"][push] == LIMITS["u_z"])
     gust = _track(s, 6.0, 8.0)
     assert float(np.min(s["u_raw_x"][gust])) < -LIMITS["u_x"]
-    # No wind-up: once the force is gone the climb back never overshoots the 1 m reference, and
-    # after the gust the vehicle does not swing past the reference to the west.
-    assert float(np.max(s["z"][_track(s, 3.5)])) < 1.05
-    assert float(np.min(s["x"][_track(s, 8.0)])) > -0.05
+    # No wind-up: once the force is gone the climb back does not overshoot the 1 m reference by
+    # more than the braking from the climb limit takes, and after the gust the vehicle does not
+    # swing far past the reference to the west.
+    overshoot, swing = (0.05, 0.05) if gains == "paper" else (0.2, 0.25)
+    assert float(np.max(s["z"][_track(s, 3.5)])) < 1.0 + overshoot
+    assert float(np.min(s["x"][_track(s, 8.0)])) > -swing
     # And the hover is regained (true position).
     t_end = float(s["time_s"][s["phase"] == "track"].max())
     w = (truth["t"] > t_end - 1.0) & (truth["t"] < t_end)

@@ -449,13 +449,13 @@ def replay(
                                                                         "without launching it.")] = False,
 ) -> None:
     """Open saved flights in the Rerun viewer with the dashboard layout; two runs are overlaid."""
-    from gcs.rerun_log import has_display
+    from gcs.rerun_log import display_problem
 
     check_replay_paths(runs)
-    if not serve and not print_command and not has_display():
-        # Checked first: nothing is written for a window that cannot open.
-        raise ViewerUnavailable("the native Rerun viewer opens a window, but there is no display (DISPLAY and "
-                                "WAYLAND_DISPLAY are not set): add --serve and open the URL it prints in a browser")
+    problem = None if serve or print_command else display_problem()
+    if problem is not None:  # checked before anything is written: no files for a window that cannot open
+        raise ViewerUnavailable(f"the native Rerun viewer opens a window, but {problem}: add --serve and open the "
+                                "URL it prints in a browser")
     plan = plan_replay(runs, serve=serve, separate=separate, out=out, web_port=web_port, grpc_port=grpc_port)
     if print_command:
         typer.echo(shlex.join(plan.command))

@@ -292,14 +292,54 @@ class ViewerUnavailable(EnvironmentProblem):
 
 #: Wall seconds a spawned viewer may take to listen (it starts slowly on a busy 2-core machine).
 SPAWN_TIMEOUT_S = 30.0
+#: ... and must then stay up this long to count as started (its window opens after it listens).
+SPAWN_SETTLE_S = 2.5
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 
 def has_display() -> bool:
-    """Whether a native window can open: on Linux and the BSDs an X or Wayland display is set."""
-    if sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
-        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    """Whether a native window can open: on Linux and the BSDs a display is set and answers (its
+    Wayland socket, or its X server: the local socket, or TCP 6000 + N for ``host:N``)."""
+    return display_problem() is None
+
+
+def display_problem() -> str | None:
+    """Why no native window can open here, in words (None: it can, as far as a socket tells)."""
+    if not sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
+        return None
+    wayland, x11 = os.environ.get("WAYLAND_DISPLAY"), os.environ.get("DISPLAY")
+    if not wayland and not x11:
+        return "there is no display (DISPLAY and WAYLAND_DISPLAY are not set)"
+    if wayland:
+        path = Path(wayland) if wayland.startswith("/") else Path(os.environ.get("XDG_RUNTIME_DIR", "/run/user")) / wayland
+        if _unix_answers(str(path)):
+            return None
+    if x11 and _x11_answers(x11):
+        return None
+    shown = ", ".join(f"{k}={v}" for k, v in (("WAYLAND_DISPLAY", wayland), ("DISPLAY", x11)) if v)
+    return f"there is no display ({shown} set, but nothing answers there)"
+
+
+def _unix_answers(path: str) -> bool:
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(0.5)
+            s.connect(path)
+    except OSError:
+        return False
     return True
+
+
+def _x11_answers(display: str) -> bool:
+    """Whether the X server of ``display`` (``[host]:N[.screen]``) accepts a connection."""
+    m = re.match(r"^(?P<host>[^:]*):(?P<n>\d+)(\.\d+)?$", display)
+    if m is None:
+        return False
+    host, n = m.group("host"), int(m.group("n"))
+    if host in ("", "unix"):
+        sock = f"/tmp/.X11-unix/X{n}"
+        return _unix_answers(sock) or (sys.platform.startswith("linux") and _unix_answers("\0" + sock))
+    return _answers(host, 6000 + n)
 
 
 def _answers(host: str, port: int, timeout_s: float = 0.5) -> bool:
@@ -345,9 +385,9 @@ def ensure_viewer(mode: str, url: str | None) -> None:
     if mode == "spawn":
         if _answers("127.0.0.1", port):
             return  # a viewer is up on that port already: the flight streams to it
-        if not has_display():
-            raise ViewerUnavailable("--viewer spawn opens a window, but there is no display (DISPLAY and "
-                                    f"WAYLAND_DISPLAY are not set): {_SERVE_INSTEAD}")
+        problem = display_problem()
+        if problem is not None:
+            raise ViewerUnavailable(f"--viewer spawn opens a window, but {problem}: {_SERVE_INSTEAD}")
         if viewer_executable() is None:
             raise ViewerUnavailable(f"--viewer spawn needs the rerun viewer, which is not installed beside gcs "
                                     f"({Path(sys.executable).parent}) nor on the PATH: pip install rerun-sdk, "
@@ -385,8 +425,13 @@ def spawn_viewer(port: int) -> None:
         log.close()
         raise ViewerUnavailable(f"cannot start the rerun viewer ({exe}): {exc.strerror or exc}") from None
     deadline = time.monotonic() + SPAWN_TIMEOUT_S
+    settled: float | None = None
     try:
-        while not _answers("127.0.0.1", port, 0.2):
+        # Up once it listens and is still running a moment later: the viewer listens before it opens
+        # its window, and a window that cannot open ends it then.
+        while settled is None or time.monotonic() < settled:
+            if settled is None and _answers("127.0.0.1", port, 0.2):
+                settled = time.monotonic() + SPAWN_SETTLE_S
             if proc.poll() is not None:
                 log.seek(0)
                 lines = [_ANSI.sub("", ln).strip() for ln in log.read().decode("utf-8", "replace").splitlines()]
@@ -402,6 +447,12 @@ def spawn_viewer(port: int) -> None:
             time.sleep(0.05)
     finally:
         log.close()
+    _DETACHED.append(proc)
+
+
+#: Viewers started by :func:`spawn_viewer`: left running for the operator (kept here so that they are
+#: not reaped as forgotten children).
+_DETACHED: list[subprocess.Popen[bytes]] = []
 
 
 def web_viewer_url(web_port: int, grpc_port: int, *, renderer: str | None = None) -> str:

@@ -154,6 +154,37 @@ def refusing_flight(w: World) -> Iterator[None]:
         session.close()
 
 
+@contextlib.contextmanager
+def not_an_x_server(w: World) -> Iterator[None]:
+    """A display that answers but is no X server (a stale forwarded DISPLAY): the viewer's window
+    cannot open, and it says so only once started."""
+    import socket
+    import threading
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", free_tcp_port()))
+        s.listen()
+        s.settimeout(0.1)
+        w.paths["x_port"] = Path(str(s.getsockname()[1]))
+        stop = threading.Event()
+
+        def hang_up() -> None:  # every client is let in and dropped at once
+            while not stop.is_set():
+                try:
+                    conn, _ = s.accept()
+                except OSError:
+                    continue
+                conn.close()
+
+        t = threading.Thread(target=hang_up, daemon=True)
+        t.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            t.join(5)
+
+
 @dataclass(frozen=True)
 class Case:
     id: str
@@ -161,7 +192,7 @@ class Case:
     code: int
     says: str
     hold: Callable[[World], Any] | None = None
-    env: dict[str, str] | None = None
+    env: Callable[[World], dict[str, str]] | None = None
 
 
 def P(w: World, name: str) -> str:
@@ -216,8 +247,12 @@ CASES: list[Case] = [
          "there is no display (DISPLAY and WAYLAND_DISPLAY are not set): use --viewer serve"),
     Case("fly-viewer-spawn-display-unreachable", lambda w: ["fly", "--viewer", "spawn", "--viewer-url",
                                                             f"rerun+http://127.0.0.1:{free_tcp_port()}/proxy", *_ports()],
-         4, "the rerun viewer exited with code 1 at start (Error: winit EventLoopError: os error Failed to open "
-         "connection to X server); use --viewer serve", env={"DISPLAY": ":77"}),
+         4, "--viewer spawn opens a window, but there is no display (DISPLAY=:77 set, but nothing answers there): "
+         "use --viewer serve", env=lambda w: {"DISPLAY": ":77"}),
+    Case("fly-viewer-spawn-window-cannot-open", lambda w: ["fly", "--viewer", "spawn", "--viewer-url",
+                                                           f"rerun+http://127.0.0.1:{free_tcp_port()}/proxy", *_ports()],
+         4, "the rerun viewer exited with code 1 at start (Error: winit EventLoopError: os error", hold=not_an_x_server,
+         env=lambda w: {"DISPLAY": f"127.0.0.1:{int(P(w, 'x_port')) - 6000}"}),
     Case("fly-viewer-url-nothing-listening", lambda w: ["fly", "--viewer", f"rerun+http://127.0.0.1:{free_tcp_port()}"
                                                         "/proxy", *_ports()], 4,
          "no Rerun viewer answers at rerun+http://127.0.0.1:"),
@@ -316,7 +351,7 @@ def test_a_mistake_is_one_line_an_exit_code_and_nothing_on_disk(world: World, ca
     with case.hold(world) if case.hold is not None else contextlib.nullcontext():
         args = case.args(world)
         before = tree_state(world.root)
-        proc = gcs(*args, env=case.env)
+        proc = gcs(*args, env=case.env(world) if case.env is not None else None)
         after = tree_state(world.root)
     assert proc.returncode == case.code, (args, proc.returncode, proc.stdout, proc.stderr)
     assert "Traceback" not in proc.stdout + proc.stderr

@@ -123,15 +123,17 @@ def test_ground_station_killed_mid_flight(tmp_path: Path, plants: list[PlantProc
         assert np.all(truth["armed"][later] == 1.0) and np.all(np.abs(truth["z"][later] - 1.0) < 0.2)
         assert set(truth["mode"][later]) == {"GUIDED"}
 
-    # The recording of the killed ground station: readable, no metrics.json, ends near the kill.
-    assert not (rec / "metrics.json").exists()
+    # The recording of the killed ground station: readable, still "in progress" (its station is gone:
+    # readers show it as unfinished), ends near the kill.
+    assert json.loads((rec / "metrics.json").read_text())["status"] == "in progress"
     stamps = pq.read_table(rec / "samples.parquet").column("stamp").to_numpy()
     last_stamp = float(np.nanmax(stamps))  # mocap stamps are the plant's sim time here
     assert last_stamp > t_kill - 2.5, f"the recording ends {t_kill - last_stamp:.1f} s before the kill"
     report = subprocess.run([sys.executable, "-m", "gcs", "report", str(rec), "--no-plots"], capture_output=True,
                             text=True, timeout=120, stdin=subprocess.DEVNULL, env={**os.environ, "COLUMNS": "200"})
     assert report.returncode == 0, report.stderr
-    assert "has no metrics.json (the flight did not finish)" in " ".join(report.stdout.split())
+    assert f"note: {rec} is unfinished: the flight did not finish (the station (pid {gcs.pid}) stopped without " \
+        "closing it)" in " ".join(report.stdout.split())
 
 
 @pytest.mark.e2e

@@ -236,4 +236,6 @@ def test_port_in_use_is_one_sentence() -> None:
     finally:
         holder.close()
     assert res.returncode != 0 and "Traceback" not in res.stderr
-    assert "cannot open Zenoh session" in " ".join(res.stderr.split())
+    assert res.returncode == 4 and res.stderr.splitlines() == [
+        f"error: cannot listen on {ep}: the port is in use by another program (another gcs sim or gcs fly --sim? give "
+        "this plant another with --zenoh-listen tcp/127.0.0.1:PORT)"]

@@ -379,7 +379,10 @@ def _ticks_on_all_clocks(ep: str, names: list[str], timeout_s: float) -> dict[st
 
 
 def _port_free(port: int) -> bool:
+    """No listener holds ``port`` (SO_REUSEADDR, as a listener binds: the closed session's connections
+    may linger in TIME_WAIT, which is not a listener)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:

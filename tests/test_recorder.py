@@ -351,8 +351,11 @@ def test_serve_binds_loopback_only_and_connect_survives_no_viewer(tmp_path: Path
                 lg.log_tick(t, pose, ref, {})
             lg.close()
             assert entity_rows(lg.path)["/channels/z/ref"] == 30  # the file is complete either way
-        assert live.errors == []
-        assert len(dead.errors) == 1 and dead.errors[0].startswith("no Rerun viewer at rerun+http://127.0.0.1:")
+        assert live.errors == [] and live.viewer_problems == []
+        # A viewer that does not answer is no recording error: the file is whole.
+        assert dead.errors == [] and dead.viewer_url is None
+        assert len(dead.viewer_problems) == 1
+        assert dead.viewer_problems[0].startswith("no Rerun viewer answers at rerun+http://127.0.0.1:")
     finally:
         served.close()
 

@@ -282,7 +282,7 @@ def _format_error(exc: ValidationError, model: type[BaseModel], *, prefix: str =
             allowed = ", ".join(parent.model_fields)
             parts.append(f"unknown key {loc!r} (allowed here: {allowed})")
         else:
-            msg = str(err["msg"]).removeprefix("Value error, ")
+            msg = str(err["msg"]).removeprefix("Value error, ").replace("Input should be", "must be")
             if err["loc"]:
                 parts.append(f"{loc} = {err['input']!r} is not allowed: {msg}")
             elif prefix:

@@ -77,7 +77,7 @@ def test_single_vehicle_default_system_id_is_one() -> None:
          r"vehicle\[1\]\.zenoh_listen is not allowed per vehicle: the fleet shares one Zenoh session"),
         (lambda d: d["vehicle"][1].pop("vehicle"), r"vehicle\[1\] has no 'vehicle' name"),
         (lambda d: d["vehicle"][0].update(system_id=0),
-         r"vehicle\[0\]\.system_id = 0 is not allowed: Input should be greater than or equal to 1"),
+         r"vehicle\[0\]\.system_id = 0 is not allowed: must be greater than or equal to 1"),
         (lambda d: d["vehicle"][1].update(mavlink="serial"), r"vehicle\[1\]\.mavlink = 'serial' is not allowed: must be"),
         (lambda d: d.update(rate_hz=-1), r"^plant config: rate_hz = -1 is not allowed"),  # top level: named once
         (lambda d: d.update(vehicle=[]), r"'vehicle' must be a non-empty array of tables"),

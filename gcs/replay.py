@@ -453,10 +453,9 @@ def replay(
 
     check_replay_paths(runs)
     problem = None if serve or print_command else display_problem()
-    if problem is not None:
-        # Checked first: nothing is written for a window that cannot open.
-        raise ViewerUnavailable(f"the native Rerun viewer opens a window, but {problem}: add --serve and open "
-                                "the URL it prints in a browser")
+    if problem is not None:  # checked before anything is written: no files for a window that cannot open
+        raise ViewerUnavailable(f"the native Rerun viewer opens a window, but {problem}: add --serve and open the "
+                                "URL it prints in a browser")
     plan = plan_replay(runs, serve=serve, separate=separate, out=out, web_port=web_port, grpc_port=grpc_port)
     if print_command:
         typer.echo(shlex.join(plan.command))

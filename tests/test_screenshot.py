@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import io
+import json
 import signal
 import subprocess
 import sys
@@ -65,7 +66,9 @@ def render_dashboard(runs: list[Path], out_png: Path, *, work_dir: Path, control
     try:
         assert server.stdout is not None
         lines = [server.stdout.readline() for _ in range(2)]
-        assert lines[1].startswith("open http://127.0.0.1:"), lines
+        if not lines[1].startswith("open http://127.0.0.1:"):
+            server.wait(20)
+            raise AssertionError(f"gcs replay --serve did not serve: {lines} {server.stderr.read()!r}")
         url = lines[1].split()[1] + "&renderer=webgl"
         wait_for(lambda: _accepts(web), 30.0, "the web viewer's HTTP port")
         with sync_playwright() as pw:
@@ -144,12 +147,17 @@ def test_dashboard_renders_a_flight(tmp_path: Path) -> None:
 def test_fleet_dashboard_renders_every_vehicle(tmp_path: Path) -> None:
     """``gcs replay FLEET`` draws the three vehicles of a fleet in one 3-D view, each in its own colour
     (drone1's channel plots in the first tab)."""
+    from gcs.fleet import FleetResult, VehicleResult, write_fleet_json
     from tests.test_fleet_dashboard_cli import fly_vehicle
 
     fleet = tmp_path / "20260101T000000Z_hodfc_circle"
     names = ("drone1", "drone2", "drone3")
+    results = []
     for name, x in zip(names, (-1.0, 0.0, 1.0), strict=True):
-        fly_vehicle(fleet, name, 0.2, 900, offset_enu_m=(x, 0.0, 0.3 * x), vehicles=names)
+        folder = fly_vehicle(fleet, name, 0.2, 900, offset_enu_m=(x, 0.0, 0.3 * x), vehicles=names)
+        metrics = json.loads((folder / "metrics.json").read_text())
+        results.append(VehicleResult(name, folder, "completed", "landed", metrics))
+    write_fleet_json(FleetResult(fleet, results))  # as a fleet flight ends: what makes the folder a fleet
     img = render_dashboard([fleet], tmp_path / "fleet.png", work_dir=tmp_path / "replay")
     assert float(img.std()) > 25.0, float(img.std())
     world = img[:, : VIEWPORT["width"] * 2 // 5]

@@ -392,15 +392,23 @@ def _config_problem(path: Path, where: str, exc: Exception) -> ScenarioError:
 
 
 def flight_data(suite: Suite, scenario: Scenario, *, controller: str, seed: int, duration_s: float,
-                run_dir: Path) -> dict[str, Any]:
+                run_dir: Path, airframe: str | None = None, gains: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The FlightConfig data of one flight, without ports: [defaults], the scenario's config, then
     the runner's keys (a start-pose override becomes ``trajectory.start_pos_enu_m`` /
-    ``start_yaw_rad``). Disturbances due at or after ``duration_s`` are left out (they would never fire)."""
+    ``start_yaw_rad``). ``airframe`` (``--airframe``) replaces ``sim.airframe``; ``gains`` (a
+    :func:`table_gains` result: ``gains``, ``gain_set``, ``tune``) replaces the gains, else the
+    scenario's own gains fly, else the paper's. Disturbances due at or after ``duration_s`` are left
+    out (they would never fire)."""
+    from gcs.gain_sets import PAPER_DESCRIPTION
+
     data = _merge(suite.model.defaults, scenario.config)
     data["controller"] = controller
-    if "gains" not in data:
-        from gcs.gain_sets import PAPER_DESCRIPTION
-
+    if gains is not None:
+        if "gains" in data:
+            raise ScenarioError(f"{suite.path}: scenario {scenario.id!r} sets [gains] of its own; --gains would "
+                                "replace them: give one or the other")
+        data.update({"gains": dict(gains["gains"]), "gain_set": gains["gain_set"], "tune": dict(gains.get("tune") or {})})
+    elif "gains" not in data:
         data["gain_set"] = PAPER_DESCRIPTION  # the paper's gains, not the SITL's tuned default
     traj = dict(data.get("trajectory") or {})
     traj["duration_s"] = float(duration_s)
@@ -413,6 +421,8 @@ def flight_data(suite: Suite, scenario: Scenario, *, controller: str, seed: int,
     data["loop"] = {**dict(data.get("loop") or {}), "mode": "lockstep"}
     data["record"] = {"dir": str(run_dir)}
     data["sim"] = {**dict(data.get("sim") or {}), "seed": int(seed)}
+    if airframe is not None:
+        data["sim"]["airframe"] = airframe
     if "disturbances" in data:
         data["disturbances"] = [d for d in data["disturbances"]
                                 if not (isinstance(d, Mapping) and isinstance(d.get("t_s"), int | float)
@@ -464,12 +474,96 @@ def _disturbance_ends(data: Mapping[str, Any], duration_s: float) -> tuple[tuple
     return tuple(sorted(out))
 
 
+def check_airframe(name: str | None) -> str | None:
+    """``--airframe``: one of the plant's airframes (``plant_sim.airframes.AIRFRAME_NAMES``) or None."""
+    from plant_sim.airframes import AIRFRAME_NAMES
+
+    if name is not None and name not in AIRFRAME_NAMES:
+        raise ScenarioError(f"--airframe: unknown airframe {name!r} (known: {', '.join(AIRFRAME_NAMES)})")
+    return name
+
+
+FEEDFORWARD = ("on", "off")
+
+
+def table_gains(spec: str, airframe: str | None, feedforward: str | None = None) -> dict[str, Any]:
+    """The gain set ``spec`` (``paper``, ``tuned``: the airframe's shipped ``gcs tune`` file, or a gain
+    file) for flights on ``airframe``, as ``gains``, ``gain_set`` and ``tune``; ``feedforward`` "off"
+    takes every law's feed-forward away (kff = 0, no lead), "on" gives every law kff = 1 (keeping a
+    lead the file has), None keeps the set's own."""
+    from gcs.config import config_from_dict
+    from gcs.gain_sets import GainSetError, with_gain_set
+    from plant_sim.airframes import DEFAULT_AIRFRAME
+
+    try:
+        cfg = with_gain_set(config_from_dict({"controller": "hodfc"}), spec, sim_airframe=airframe or DEFAULT_AIRFRAME)
+    except GainSetError as exc:
+        raise ScenarioError(str(exc)) from None
+    gains: dict[str, Any] = {}
+    for law in CONTROLLERS:
+        table = cfg.gains_for(law)
+        if feedforward is not None:
+            table = {ch: dict(table.get(ch, {})) for ch in ("z", "yaw", "x", "y")}
+            for params in table.values():
+                params["kff"] = 1.0 if feedforward == "on" else 0.0
+                if law != "adrc" and feedforward == "off":
+                    params["tff_s"] = 0.0
+        if table:
+            gains[law] = table
+    gain_set = cfg.describe_gains() + ("" if feedforward is None else f", feed-forward {feedforward}")
+    return {"gains": gains, "gain_set": gain_set, "tune": dict(cfg.tune)}
+
+
+@dataclass(frozen=True)
+class Table:
+    """One headline table of an experiment: every scenario flown on ``airframe`` with the gain set
+    ``gains`` (``paper``, ``tuned`` or a file); None: what the scenario file says (its ``[sim]``
+    airframe, its ``[gains]``), else the plant's default airframe and the paper's gains. ``id``
+    names its folder when there are several."""
+
+    id: str
+    title: str
+    airframe: str | None
+    gains: str | None
+    feedforward: str | None = None
+
+
+def plan_tables(airframe: str | None, gains: str | None, feedforward: str | None = None, *,
+                paper_suite: bool = True) -> list[Table]:
+    """The headline tables to fly. For the paper's suite without ``--airframe`` and ``--gains``: three
+    (the paper's gains on the default SITL, the paper's gains on the ``paper`` platform, every
+    controller tuned by ``gcs tune`` on that platform with its feed-forward); with either of them,
+    or for a user's own scenario file: the one table they name (the default airframe, the paper's
+    gains, or what the scenario file sets, for what is left out)."""
+    from plant_sim.airframes import DEFAULT_AIRFRAME
+
+    check_airframe(airframe)
+    if feedforward is not None and feedforward not in FEEDFORWARD:
+        raise ScenarioError(f"--feedforward {feedforward!r} must be on or off")
+    if not paper_suite and airframe is None and gains is None:
+        return [Table("scenarios", "the scenario file's plant and gains", None, None, feedforward)]
+    if airframe is None and gains is None:
+        return [Table("paper-gains_indoor", f"the paper's gains on the default SITL (`{DEFAULT_AIRFRAME}`)",
+                      DEFAULT_AIRFRAME, "paper", feedforward),
+                Table("paper-gains_paper", "the paper's gains on the `paper` platform", "paper", "paper", feedforward),
+                Table("tuned_paper", "every controller tuned by gcs tune on the `paper` platform, with feed-forward",
+                      "paper", "tuned", feedforward)]
+    af = airframe or DEFAULT_AIRFRAME
+    g = gains or "paper"
+    what = {"paper": "the paper's gains", "tuned": "every controller tuned by gcs tune"}.get(g.lower(), f"the gains of {g}")
+    return [Table(f"{g.lower() if g.lower() in ('paper', 'tuned') else 'file'}_{af}", f"{what} on `{af}`", af, g,
+                  feedforward)]
+
+
 def plan_runs(suite: Suite, *, controllers: Sequence[str], seeds: int, out_dir: Path, short: bool = False,
-              only: Sequence[str] | None = None) -> list[RunSpec]:
+              only: Sequence[str] | None = None, airframe: str | None = None,
+              gains: Mapping[str, Any] | None = None) -> list[RunSpec]:
     """Every flight of the experiment, checked before anything flies (a bad scenario is a
-    :class:`ScenarioError` naming the file, the scenario and the key). Writes nothing."""
+    :class:`ScenarioError` naming the file, the scenario and the key). Writes nothing. ``airframe``
+    and ``gains``: the plant's airframe and the gain set of every flight (:func:`flight_data`)."""
     if seeds < 1:
         raise ScenarioError(f"--seeds = {seeds}: must be >= 1")
+    check_airframe(airframe)
     controllers = parse_controllers(controllers)
     out_dir = Path(out_dir).resolve()
     specs: list[RunSpec] = []
@@ -479,12 +573,13 @@ def plan_runs(suite: Suite, *, controllers: Sequence[str], seeds: int, out_dir: 
         scen_dir = out_dir / "runs" / scenario.id
         for controller in controllers:
             _check_flight(suite.path, where, flight_data(suite, scenario, controller=controller, seed=0,
-                                                          duration_s=duration, run_dir=scen_dir / "probe"))
+                                                          duration_s=duration, run_dir=scen_dir / "probe",
+                                                          airframe=airframe, gains=gains))
         for seed in range(seeds):
             for controller in controllers:
                 run_dir = scen_dir / f"{controller}_seed{seed}"
                 data = flight_data(suite, scenario, controller=controller, seed=seed, duration_s=duration,
-                                   run_dir=run_dir)
+                                   run_dir=run_dir, airframe=airframe, gains=gains)
                 specs.append(RunSpec(scenario, controller, seed, run_dir, float(duration), data,
                                      _describe_disturbances(data), _disturbance_ends(data, duration)))
     if not specs:
@@ -964,8 +1059,11 @@ def analyse(suite: Suite, specs: Sequence[RunSpec], outcomes: Sequence[RunOutcom
             "runs": {"ok": sum(o.ok for o in mine), "total": len(mine)},
         }
     failed = [r for r in runs if r["status"] != "ok"]
+    airframes = sorted({flight_airframe(s) for s in specs})
+    gain_sets = sorted({str(s.config.get("gain_set") or "the scenario's") for s in specs})
     return {
         "suite": suite.name, "suite_file": str(suite.path), "title": suite.model.title, "about": suite.model.about,
+        "airframe": ", ".join(airframes), "gain_set": "; ".join(gain_sets),
         "controllers": list(controllers), "seeds": list(range(seeds)), "short": short, "jobs": jobs,
         "started_utc": started_utc, "wall_s": wall_s, "interrupted": interrupted,
         "plant_overridden": bool(suite.model.defaults.get("sim"))
@@ -973,6 +1071,13 @@ def analyse(suite: Suite, specs: Sequence[RunSpec], outcomes: Sequence[RunOutcom
         "runs_total": len(runs), "runs_failed": len(failed), "code": code_version(), "scenarios": scen_out,
         "runs": runs, "figures": {},
     }
+
+
+def flight_airframe(spec: RunSpec) -> str:
+    """The plant airframe a flight flies: its ``sim.airframe``, else the plant's default."""
+    from plant_sim.airframes import DEFAULT_AIRFRAME
+
+    return str((spec.config.get("sim") or {}).get("airframe", DEFAULT_AIRFRAME))
 
 
 # --- figures ----------------------------------------------------------------------------------------
@@ -1113,19 +1218,37 @@ def _ratio_cell(r: dict[str, Any] | None) -> str:
     return fmt(r["value"])
 
 
-def honesty_note(plant_overridden: bool) -> str:
-    """The report's opening caveat. ``plant_overridden``: some scenario sets ``[sim]`` keys."""
+#: What the report's caveat says of the plant, per airframe (``--airframe``).
+PLANT_WORDS: dict[str, str] = {
+    "indoor": "the default `indoor` airframe, a 0.55 kg Hummingbird-like quadrotor behind a PX4-like\n"
+              "semi-autopilot (velocity and yaw-rate loops; it also holds the yaw angle itself), with mocap noise of\n"
+              "0.3 mm / 2 mrad and 4 ms latency, in lockstep at 120 Hz",
+    "heavy": "the `heavy` airframe, a 1.8 kg x500-like quadrotor with slow motors behind a PX4-like\n"
+             "semi-autopilot, with mocap noise of 0.3 mm / 2 mrad and 4 ms latency, in lockstep at 120 Hz",
+    "paper": "the `paper` platform: the indoor airframe's physics behind a semi-autopilot that is scaled,\n"
+             "slower and delayed, with a hover wobble and the paper's mocap, calibrated so that PID with Table 2's\n"
+             "gains reproduces the paper's PID column (plant_sim/README.md); HODFC took no part in the fit, so its\n"
+             "numbers with Table 1 test the model",
+}
+
+
+def honesty_note(plant_overridden: bool, airframe: str = "indoor", gain_set: str = "paper") -> str:
+    """The report's opening caveat. ``plant_overridden``: some scenario sets ``[sim]`` keys;
+    ``airframe`` and ``gain_set``: what the flights flew."""
     plant = ("the plant is configured by the scenario file's [sim] tables (each flight's experiment_flight.toml "
              "has them), the same for every controller" if plant_overridden else
-             "the plant is its default configuration, the same for every controller")
+             "the plant is that airframe's configuration, the same for every controller")
+    words = PLANT_WORDS.get(airframe, f"the `{airframe}` airframe(s) (plant_sim/README.md)")
+    if gain_set.startswith("paper"):
+        gains = ("The headline table uses the paper's gains unchanged (Table 1 for HODFC, Table 2 for PID); ADRC "
+                 "is not in the paper and uses the project's default (controllers/defaults.py).")
+    else:
+        gains = (f"The gains are {gain_set}: each controller designed by gcs tune from the model it identified on "
+                 "this plant, to the same bandwidth per channel (each flight's config.toml has the [tune] table).")
     return f"""\
 **Read this first.** These numbers come from the project's software-in-the-loop plant, not from the
-paper's ZY-B/P quadrotor: by default a 0.55 kg Hummingbird-like airframe behind a PX4-like
-semi-autopilot (velocity and yaw-rate loops; it also holds the yaw angle itself), with mocap noise of
-0.3 mm / 2 mrad and 4 ms latency, in lockstep at 120 Hz. Absolute values and even orderings can
-differ from the paper's, and the report says where. The headline table uses the paper's gains
-unchanged (Table 1 for HODFC, Table 2 for PID); ADRC is not in the paper and uses the project's
-default (controllers/defaults.py). Nothing in the simulator was tuned to make a controller win:
+paper's ZY-B/P quadrotor: {words}. Absolute values and even orderings can differ from the paper's,
+and the report says where. {gains} Nothing in the simulator was tuned to make a controller win:
 {plant}, and every controller flies the same seeds (same mocap noise) with the same disturbances
 scheduled at the same times (each scenario says if some were applied late). Where the paper leaves
 a choice open (start state, disturbance sizes and times) the scenario file says what was chosen and
@@ -1136,7 +1259,8 @@ def render_report(results: Mapping[str, Any]) -> str:
     """report.md from results.json's content (so the two always agree)."""
     ctls = list(results["controllers"])
     seeds = results["seeds"]
-    lines = [f"# {results.get('title') or 'Experiment ' + results['suite']}", ""]
+    lines = [f"# {results.get('title') or 'Experiment ' + results['suite']}", "",
+             f"Airframe `{results.get('airframe') or 'indoor'}`; gains: {results.get('gain_set') or 'paper'}.", ""]
     if results.get("about"):
         lines += [results["about"], ""]
     when = results.get("started_utc") or "?"
@@ -1154,7 +1278,8 @@ def render_report(results: Mapping[str, Any]) -> str:
                   + ". Figures show seed 0.", ""]
     if results.get("interrupted"):
         lines += ["**Interrupted (Ctrl-C): flights that did not run are listed as such.**", ""]
-    lines += [honesty_note(bool(results.get("plant_overridden"))), ""]
+    lines += [honesty_note(bool(results.get("plant_overridden")), str(results.get("airframe") or "indoor"),
+                           str(results.get("gain_set") or "paper")), ""]
     if len(seeds) > 1:
         lines += [f"With {len(seeds)} seeds each cell is mean ± sample standard deviation over the seeds; a ratio "
                   "is the ratio of the means, with the range of the per-seed ratios in brackets.", ""]
@@ -1172,7 +1297,7 @@ def _headline(results: Mapping[str, Any], ctls: Sequence[str]) -> list[str]:
     paper_cols = "pid/hodfc" in pairs
     if paper_cols:
         head += ["paper PID/HODFC", "paper's ordering (HODFC < PID)"]
-    lines = ["## Headline: every scenario, paper gains", "",
+    lines = [f"## Headline: every scenario, {'paper gains' if str(results.get('gain_set', 'paper')).startswith('paper') else 'tuned gains'}", "",
              "The headline channel of each scenario (z for height, yaw for yaw, the planar distance xy for the "
              "circle), over the tracking phase. Ratios > 1 mean the second controller did better. "
              "\"paper PID/HODFC\" is computed from the paper's own values.", "",
@@ -1498,3 +1623,149 @@ def headline_rows(results: Mapping[str, Any]) -> Iterable[list[str]]:
             r = (sc["ratios"].get("pid/hodfc") or {}).get(ch, {}).get(m)
             yield [f"{sid} ({ch})" if m == "mae" else "", m.upper(), *[_cell(sc["stats"][ch][c][m]) for c in ctls],
                    _ratio_cell(r), sc["ordering"].get(ch, {}).get(m, "n/a")]
+
+
+# --- several headline tables: one experiment folder each, one report over them -------------------
+
+#: The paper's tracking scenarios (the reference moves): HODFC against ADRC is judged on these.
+TRACKING_SCENARIOS: tuple[str, ...] = ("sine-height", "sine-yaw", "circle")
+#: Agreement asked of the `paper` platform: PID with Table 2 within this of the paper's MAE, HODFC
+#: with Table 1 within the second (it is not fitted).
+PID_AGREEMENT, HODFC_AGREEMENT = 0.25, 0.35
+
+
+def _mae(sc: Mapping[str, Any], ch: str, ctl: str) -> float | None:
+    st = ((sc.get("stats") or {}).get(ch) or {}).get(ctl) or {}
+    mae = st.get("mae") if isinstance(st, Mapping) else None
+    return float(mae["mean"]) if isinstance(mae, Mapping) and mae.get("mean") is not None else None
+
+
+def _paper_mae(sc: Mapping[str, Any], ctl: str) -> float | None:
+    paper = sc.get("paper") or {}
+    v = (paper.get("values") or {}).get(ctl)
+    return float(v["mae"]) if v else None
+
+
+def table_rows(results: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Per scenario (and, for a planar headline, per axis too) the MAE of each controller, the paper's,
+    and whether HODFC < PID held, for the headline table of a set of tables."""
+    ctls = list(results["controllers"])
+    rows: list[dict[str, Any]] = []
+    for sid, sc in results["scenarios"].items():
+        ch = sc["headline"]
+        paper = {c: _paper_mae(sc, c) for c in ("hodfc", "pid")}
+        channels = [ch]
+        if ch == "xy":
+            # The paper's circle metric is ambiguous: its 0.324 m is nearer the per-axis errors.
+            channels += [c for c in ("x", "y") if c in sc["channels"]]
+        for c in channels:
+            mae = {ctl: _mae(sc, c, ctl) for ctl in ctls}
+            rows.append({"scenario": sid, "channel": c, "headline": c == ch, "mae": mae, "paper": paper,
+                         "ordering": (sc.get("ordering") or {}).get(c, {}).get("mae", "n/a")})
+        if ch == "xy" and all(c in sc["channels"] for c in ("x", "y")):
+            mean: dict[str, float | None] = {}
+            for ctl in ctls:
+                ex, ey = _mae(sc, "x", ctl), _mae(sc, "y", ctl)
+                mean[ctl] = None if ex is None or ey is None else 0.5 * (ex + ey)
+            rows.append({"scenario": sid, "channel": "mean of x, y", "headline": False, "mae": mean, "paper": paper,
+                         "ordering": "n/a"})
+    return rows
+
+
+def _rel(sim: float | None, paper: float | None) -> float | None:
+    return None if sim is None or paper is None or paper == 0 else sim / paper - 1.0
+
+
+def reading(table: Table, results: Mapping[str, Any]) -> list[str]:
+    """The table's honest reading: what its numbers say, in sentences, computed from them."""
+    ctls = list(results["controllers"])
+    scen = results["scenarios"]
+    out: list[str] = []
+    if "hodfc" in ctls and "pid" in ctls:
+        held = [sid for sid, sc in scen.items() if str((sc.get("ordering") or {}).get(sc["headline"], {})
+                                                       .get("mae", "")).startswith("held")]
+        rev = [sid for sid in scen if sid not in held]
+        cells = [(sid, m) for sid, sc in scen.items() for m in METRICS
+                 if str((sc.get("ordering") or {}).get(sc["headline"], {}).get(m, "")).startswith("held")]
+        out.append(f"HODFC beats PID in MAE in {len(held)} of {len(scen)} scenarios"
+                   + (f" (not in: {', '.join(rev)})" if rev else "")
+                   + f"; the paper's ordering holds in {len(cells)} of {3 * len(scen)} MAE/IAE/ITAE cells.")
+    if table.gains == "paper" and table.airframe == "paper":
+        for ctl, tol in (("pid", PID_AGREEMENT), ("hodfc", HODFC_AGREEMENT)):
+            if ctl not in ctls:
+                continue
+            rels = {sid: _rel(_mae(sc, sc["headline"], ctl), _paper_mae(sc, ctl)) for sid, sc in scen.items()}
+            inside = [sid for sid, r in rels.items() if r is not None and abs(r) <= tol]
+            outside = [f"{sid} {r * 100:+.0f} %" for sid, r in rels.items() if r is not None and abs(r) > tol]
+            what = "calibrated on it" if ctl == "pid" else "not fitted: a test of the platform model"
+            out.append(f"{ctl.upper()} ({what}) is within ±{tol * 100:.0f} % of the paper's MAE in {len(inside)} of "
+                       f"{len(rels)} scenarios" + (f"; outside: {', '.join(outside)}" if outside else "") + ".")
+    if table.gains != "paper" and "hodfc" in ctls and "adrc" in ctls:
+        worse = [sid for sid in TRACKING_SCENARIOS if sid in scen
+                 and (_mae(scen[sid], scen[sid]["headline"], "hodfc") or 0.0)
+                 > (_mae(scen[sid], scen[sid]["headline"], "adrc") or math.inf)]
+        tracked = [sid for sid in TRACKING_SCENARIOS if sid in scen]
+        if tracked:
+            out.append(f"On the tracking scenarios ({', '.join(tracked)}) HODFC's MAE is at or below ADRC's "
+                       + ("in every one." if not worse else f"except in {', '.join(worse)}: ADRC's observer estimates "
+                          "the autopilot's lag as a disturbance, HODFC's feed-forward inverts the lag's model; "
+                          "where the model is off the observer can win."))
+    if table.gains != "paper" and "static-height" in scen and "hodfc" in ctls and "pid" in ctls:
+        h, p = _mae(scen["static-height"], "z", "hodfc"), _mae(scen["static-height"], "z", "pid")
+        if h is not None and p is not None:
+            out.append(f"Static height: HODFC {h:.4f} m against PID {p:.4f} m (the same placed poles; HODFC's "
+                       "restart keeps the step's proportional share and its clamp anti-windup the climb limit).")
+    if table.gains == "paper" and table.airframe != "paper":
+        out.append("The default SITL's semi-autopilot is kinder than the paper's platform (a unity-gain velocity loop "
+                   "of 0.2-0.3 s, 4 ms of mocap latency), so PID's static steps come out better than the paper's and "
+                   "the paper's ordering can reverse there; Table 1's x/y gains put HODFC's slow closed-loop poles at "
+                   "-0.19 and -0.57 rad/s on a velocity-commanded plant, so it lags the circle.")
+    return out
+
+
+def render_tables_report(title: str, entries: Sequence[tuple[Table, Mapping[str, Any], str]]) -> str:
+    """The report over several tables: one headline table per (airframe, gain set), MAE of the headline
+    channel (per axis too for the circle) beside the paper's values, with each table's reading; the
+    full tables, figures and flights are in each table's own report (``rel/report.md``)."""
+    lines = [f"# {title}", "", "Three headline tables of the same scenarios: the paper's gains on the default SITL, "
+             "the paper's gains on the `paper` platform (calibrated on PID), and every controller tuned by "
+             "`gcs tune` on that platform. Each table's own report has IAE and ITAE, the ratios, the figures and "
+             "every flight.", ""]
+    for i, (table, results, rel) in enumerate(entries, start=1):
+        ctls = list(results["controllers"])
+        lines += [f"## {i}. {table.title[0].upper() + table.title[1:]}", "",
+                  f"Airframe `{results.get('airframe')}`, gains: {results.get('gain_set')}; "
+                  f"{results['runs_total'] - results['runs_failed']} of {results['runs_total']} flights completed. "
+                  f"Full report: [{rel}/report.md]({rel}/report.md).", ""]
+        head = ["scenario (channel)", *[f"{c.upper()} MAE" for c in ctls], "paper HODFC", "paper PID"]
+        if table.airframe == "paper" and table.gains == "paper":
+            head += ["HODFC vs paper", "PID vs paper"]
+        head += ["HODFC < PID"]
+        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for row in table_rows(results):
+            cells = [f"{row['scenario']} ({row['channel']})" if row["headline"] else f"↳ {row['channel']}"]
+            cells += [fmt(row["mae"].get(c)) for c in ctls]
+            cells += [fmt(row["paper"]["hodfc"]), fmt(row["paper"]["pid"])]
+            if table.airframe == "paper" and table.gains == "paper":
+                for c in ("hodfc", "pid"):
+                    r = _rel(row["mae"].get(c), row["paper"][c])
+                    cells.append("—" if r is None else f"{r * 100:+.0f} %")
+            cells.append(str(row["ordering"]))
+            lines.append("| " + " | ".join(cells) + " |")
+        lines += ["", "**Reading.** " + " ".join(reading(table, results)), ""]
+    return "\n".join(lines) + "\n"
+
+
+def write_tables_outputs(out_dir: Path, title: str,
+                         entries: Sequence[tuple[Table, Mapping[str, Any], str]]) -> Path:
+    """The report over several tables (report.md) and its index (results.json: each table's id,
+    airframe, gain set, folder and headline rows)."""
+    out_dir = Path(out_dir)
+    index = {**format_fields(EXPERIMENT_FORMAT), "title": title, "tables": [
+        {"id": t.id, "title": t.title, "airframe": t.airframe, "gains": t.gains, "feedforward": t.feedforward,
+         "gain_set": r.get("gain_set"), "dir": rel, "runs_total": r["runs_total"], "runs_failed": r["runs_failed"],
+         "rows": table_rows(r), "reading": reading(t, r)} for t, r, rel in entries]}
+    (out_dir / "results.json").write_text(json.dumps(index, indent=1, default=_json_default) + "\n", encoding="utf-8")
+    path = out_dir / "report.md"
+    path.write_text(render_tables_report(title, entries), encoding="utf-8")
+    return path

@@ -93,8 +93,8 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> World:
     (root / "not_toml.toml").write_text("controller = [[[\n")
     w.paths["not_toml"] = root / "not_toml.toml"
     exp = root / "experiment"
-    proc = gcs("experiment", "paper", "--short", "--controllers", "hodfc", "--jobs", "2", "--out", str(exp),
-               timeout_s=600.0)
+    proc = gcs("experiment", "paper", "--short", "--controllers", "hodfc", "--gains", "paper", "--jobs", "2",
+               "--out", str(exp), timeout_s=600.0)
     assert proc.returncode == 0, proc.stderr
     w.paths["experiment"] = exp
     # The same experiment after one of its flights lost its samples: its report must not get worse.
@@ -325,16 +325,17 @@ CASES: list[Case] = [
     Case("experiment-report-only-empty-folder", lambda w: ["experiment", "paper", "--report-only", "--out",
                                                            P(w, "empty")], 2, "holds no experiment (no results.json)"),
     Case("experiment-report-only-full-on-a-short-run", lambda w: ["experiment", "paper", "--controllers", "hodfc",
-                                                                  "--report-only", "--out", P(w, "experiment")], 2,
+                                                                  "--gains", "paper", "--report-only", "--out",
+                                                                  P(w, "experiment")], 2,
          "it is a --short run: add --short"),
     Case("experiment-report-only-other-controllers", lambda w: ["experiment", "paper", "--short", "--report-only",
-                                                                "--out", P(w, "experiment")], 2,
+                                                                "--gains", "paper", "--out", P(w, "experiment")], 2,
          "it flew --controllers hodfc, not hodfc,pid,adrc"),
     Case("experiment-report-only-other-seeds", lambda w: ["experiment", "paper", "--short", "--controllers", "hodfc",
-                                                          "--seeds", "2", "--report-only", "--out",
+                                                          "--gains", "paper", "--seeds", "2", "--report-only", "--out",
                                                           P(w, "experiment")], 2, "it flew --seeds 1, not 2"),
     Case("experiment-report-only-would-be-worse", lambda w: ["experiment", "paper", "--short", "--controllers",
-                                                             "hodfc", "--report-only", "--out",
+                                                             "hodfc", "--gains", "paper", "--report-only", "--out",
                                                              P(w, "experiment_damaged")], 2,
          "give 1 completed flight(s) where its report counts 2 (not ok now: circle/hodfc/seed0): the report is not "
          "replaced"),

@@ -223,10 +223,12 @@ def _close(a: Any, b: Any) -> bool:
 @pytest.mark.e2e
 def test_short_paper_suite_end_to_end(tmp_path: Path) -> None:
     out = tmp_path / "paper"
-    proc = run_cli("experiment", "paper", "--short", "--controllers", "hodfc,pid", "--jobs", "2", "--out", str(out))
+    proc = run_cli("experiment", "paper", "--short", "--controllers", "hodfc,pid", "--jobs", "2", "--out", str(out),
+                   "--gains", "paper")
     assert proc.returncode == 0, proc.stderr
     assert "report:" in proc.stdout and "flights" in proc.stderr
     results = json.loads((out / "results.json").read_text())
+    assert results["airframe"] == "indoor" and results["gain_set"].startswith("paper")
     report = (out / "report.md").read_text()
     assert results["runs_total"] == 4 and results["runs_failed"] == 0
     assert {(r["scenario"], r["controller"]) for r in results["runs"]} == {
@@ -324,3 +326,32 @@ dropouts = [[6.0, 60.0]]
     assert rebuilt["scenarios"]["hover-poke"]["stats"] == results["scenarios"]["hover-poke"]["stats"]
     assert rebuilt["started_utc"] == results["started_utc"]
     assert [r["status"] for r in rebuilt["runs"]] == [r["status"] for r in results["runs"]]
+
+
+@pytest.mark.e2e
+def test_the_paper_suite_flies_three_headline_tables_by_default(tmp_path: Path) -> None:
+    """No --airframe, no --gains: the paper's gains on the default SITL and on the `paper` platform,
+    and the tuned gains on that platform; one experiment folder each and a report over them."""
+    out = tmp_path / "three"
+    proc = run_cli("experiment", "paper", "--short", "--controllers", "hodfc,pid", "--jobs", "2", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    index = json.loads((out / "results.json").read_text())
+    assert [(t["airframe"], t["gains"]) for t in index["tables"]] == [
+        ("indoor", "paper"), ("paper", "paper"), ("paper", "tuned")]
+    report = (out / "report.md").read_text()
+    for t in index["tables"]:
+        sub = json.loads((out / t["dir"] / "results.json").read_text())
+        assert sub["runs_failed"] == 0 and sub["airframe"] == t["airframe"]
+        for r in sub["runs"]:
+            own = json.loads((out / t["dir"] / r["dir"] / "metrics.json").read_text())
+            assert own["sim"]["airframe"] == t["airframe"]
+            assert own["gain_set"] == sub["gain_set"]
+        assert f"({t['dir']}/report.md)" in report and t["reading"][0] in report
+    assert index["tables"][2]["gain_set"].startswith("tuned for the SITL 'paper' airframe")
+    rows = index["tables"][0]["rows"]
+    assert [(r["scenario"], r["channel"]) for r in rows] == [
+        ("static-height", "z"), ("circle", "xy"), ("circle", "x"), ("circle", "y"), ("circle", "mean of x, y")]
+    again = run_cli("experiment", "paper", "--short", "--controllers", "hodfc,pid", "--out", str(out), "--report-only",
+                    timeout_s=120)
+    assert again.returncode == 0, again.stderr
+    assert (out / "report.md").read_text() == report

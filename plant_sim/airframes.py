@@ -12,6 +12,9 @@ here are published models of the same class of vehicle:
 * ``heavy``: a 1.8 kg, 0.25 m-arm quadrotor built on PX4's Gazebo ``x500`` model (inertia, c_T,
   momentConstant, maxRotVelocity), with deliberately slow motors (80 ms) and more drag, so that
   the ground station's model independence can be shown on a plant that differs in every term.
+Every airframe can use the command path (``InnerLoopParams.cmd_*``, ``yaw_hold``) and the hover wobble
+(:class:`HoverWobble`); their defaults are the ideal path and no wobble, which is what ``indoor`` and
+``heavy`` have.
 
 ``get_airframe(name)`` returns one of them; an unknown name is a ``ValueError`` listing the names.
 """
@@ -84,6 +87,20 @@ class InnerLoopParams:
     tau_vel_xy_s: float
     tau_vel_z_s: float
     tau_yaw_rate_s: float
+    # --- the command path: how the semi-autopilot receives and follows the station's setpoint ------
+    # The defaults are an ideal path: the setpoint drives the velocity loop at once, unscaled, and the
+    # yaw is held. Order: delay, then gain, then lag (see plant_sim/inner_loop.py).
+    cmd_delay_s: float = 0.0  # transport delay of every setpoint (radio link, the autopilot's scheduling), s
+    cmd_gain_xy: float = 1.0  # horizontal velocity flown per velocity commanded, m/s per m/s
+    cmd_gain_z: float = 1.0  # vertical velocity flown per velocity commanded, m/s per m/s
+    cmd_gain_yaw: float = 1.0  # yaw rate flown per yaw rate commanded, rad/s per rad/s
+    cmd_tau_xy_s: float = 0.0  # first-order lag (input shaping) of the horizontal setpoint, s (0: none)
+    cmd_tau_z_s: float = 0.0  # first-order lag of the vertical setpoint, s (0: none)
+    cmd_tau_yaw_s: float = 0.0  # first-order lag of the yaw-rate setpoint, s (0: none)
+    # True: the yaw setpoint integrates the commanded rate and the attitude loop holds it (PX4 offboard,
+    # ArduPilot guided); False: a pure yaw-rate loop (the rate setpoint is the command; nothing holds
+    # the heading, so a push on the yaw stays until the station corrects it).
+    yaw_hold: bool = True
 
     def __post_init__(self) -> None:
         for name in ("vel_xy_p", "vel_z_p"):
@@ -109,6 +126,56 @@ class InnerLoopParams:
         _check("outer_rate_hz", self.outer_rate_hz, 10.0, 10000.0)
         for name in ("tau_vel_xy_s", "tau_vel_z_s", "tau_yaw_rate_s"):
             _check(name, getattr(self, name), 0.001, 10.0)
+        _check("cmd_delay_s", self.cmd_delay_s, 0.0, 1.0)
+        for name in ("cmd_gain_xy", "cmd_gain_z", "cmd_gain_yaw"):
+            _check(name, getattr(self, name), 0.05, 20.0)
+        for name in ("cmd_tau_xy_s", "cmd_tau_z_s", "cmd_tau_yaw_s"):
+            _check(name, getattr(self, name), 0.0, 10.0)
+        if not isinstance(self.yaw_hold, bool):
+            raise ValueError(f"yaw_hold={self.yaw_hold!r} must be True or False")
+
+    @property
+    def ideal_command_path(self) -> bool:
+        """True when the command path is the default one: no delay, unit gains, no lags, the yaw held."""
+        return (
+            self.cmd_delay_s == 0.0
+            and self.cmd_gain_xy == 1.0
+            and self.cmd_gain_z == 1.0
+            and self.cmd_gain_yaw == 1.0
+            and self.cmd_tau_xy_s == 0.0
+            and self.cmd_tau_z_s == 0.0
+            and self.cmd_tau_yaw_s == 0.0
+            and self.yaw_hold
+        )
+
+
+@dataclass(frozen=True)
+class HoverWobble:
+    """A low-frequency disturbance acting on the vehicle while it flies: its hover is never quite still.
+
+    Rotor speed jitter, battery sag and the room's recirculating downwash move a real vehicle by
+    millimetres at fractions of a hertz even in still air. The plant models that as an external
+    acceleration on each world axis (ENU x, y, z) and an angular acceleration about world +z, each an
+    independent first-order Gauss-Markov process (Ornstein-Uhlenbeck: coloured noise with the
+    standard deviations below and correlation time ``tau_s``, flat spectrum below ``1 / (2 pi tau_s)``
+    Hz). It acts as a force ``m a`` (N) and a torque ``I_z alpha`` (N m) while the vehicle is armed and
+    off the floor, never on the ground. Zero standard deviations (the default) switch it off.
+    """
+
+    accel_xy_mps2: float = 0.0  # standard deviation of the horizontal acceleration, per world axis, m/s^2
+    accel_z_mps2: float = 0.0  # standard deviation of the vertical acceleration, m/s^2
+    yaw_accel_radps2: float = 0.0  # standard deviation of the angular acceleration about world +z, rad/s^2
+    tau_s: float = 1.0  # correlation time of every component, s
+
+    def __post_init__(self) -> None:
+        _check("wobble.accel_xy_mps2", self.accel_xy_mps2, 0.0, 10.0)
+        _check("wobble.accel_z_mps2", self.accel_z_mps2, 0.0, 10.0)
+        _check("wobble.yaw_accel_radps2", self.yaw_accel_radps2, 0.0, 100.0)
+        _check("wobble.tau_s", self.tau_s, 0.01, 100.0)
+
+    @property
+    def active(self) -> bool:
+        return self.accel_xy_mps2 > 0.0 or self.accel_z_mps2 > 0.0 or self.yaw_accel_radps2 > 0.0
 
 
 @dataclass(frozen=True)
@@ -138,6 +205,8 @@ class Airframe:
     ]  # (k1, k2, k3): translational drag on air-relative velocity, world ENU, N/(m/s)
     drag_rot: tuple[float, float, float]  # (k4, k5, k6): rotational drag on body rates FLU, N*m/(rad/s)
     inner_loop: InnerLoopParams = field(repr=False)
+    # In-flight disturbance of the airframe in its room (default: none).
+    wobble: HoverWobble = field(default_factory=HoverWobble, repr=False)
 
     def __post_init__(self) -> None:
         _check("mass_kg", self.mass_kg, 0.01, 100.0)

@@ -7,6 +7,11 @@ controller reads the true state (the plant has a perfect estimator).
 
 Cascade, outer loops at ``outer_rate_hz`` (240 Hz by default), the rate loop at every call:
 
+0. the command path (``InnerLoopParams.cmd_*``; the defaults are the ideal path and skip it): the
+   setpoint is delayed by ``cmd_delay_s`` (a delay line on the sum of the steps, exact to one physics
+   step; zero until the first setpoint is due), scaled per channel by ``cmd_gain_*`` and passed through
+   a first-order lag ``cmd_tau_*_s`` at the outer-loop rate. The land detector sees the delayed,
+   unscaled setpoint: the climb that was commanded;
 1. velocity PID in the world frame: ``a_sp = Kp e_v + int(Ki e_v) - Kd dv/dt`` (PX4
    ``PositionControl::_velocityControl``), integrator clamped and frozen while its output
    saturates in the same direction (anti-windup);
@@ -18,7 +23,10 @@ Cascade, outer loops at ``outer_rate_hz`` (240 Hz by default), the rate loop at 
 4. attitude P control on the quaternion error with PX4's reduced-attitude split (tilt first,
    yaw weighted by ``K_yaw / K_roll``), rate setpoints clamped to ``rate_max_radps``. There is
    no yaw-rate feed-forward: the yaw rate then follows its setpoint like a first-order lag of
-   time constant about ``1 / K_yaw``, which is what the ground station's yaw channel expects;
+   time constant about ``1 / K_yaw``, which is what the ground station's yaw channel expects.
+   Without ``yaw_hold`` the yaw setpoint is the current yaw (the attitude loop corrects only the
+   tilt) and the commanded yaw rate, about world z, is added to the rate setpoint: a pure rate
+   loop, which nothing but its integrator turns back after a push;
 5. rate PID on body rates (FLU), D on the measured rate, integrator frozen on an axis the
    mixer had to scale; torque = inertia x angular acceleration;
 6. mixer: the inverse of eq. (2) in thrust per rotor, with PX4-style desaturation — roll and
@@ -36,6 +44,7 @@ following the yaw — and stays so (a bump does not lift it off) until a climb s
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 
 from plant_sim.airframes import GRAVITY_MPS2, Airframe
@@ -114,6 +123,12 @@ class InnerLoop:
         self._rate_i = p.rate_i
         self._rate_int_lim = p.rate_int_max_radps2
         self._inertia = af.inertia_kgm2
+        # The command path (delay, gain, lag, yaw hold); skipped entirely when it is the ideal one.
+        self._delay_s = p.cmd_delay_s
+        self._gains = (p.cmd_gain_xy, p.cmd_gain_xy, p.cmd_gain_z, p.cmd_gain_yaw)
+        self._taus_s = (p.cmd_tau_xy_s, p.cmd_tau_xy_s, p.cmd_tau_z_s, p.cmd_tau_yaw_s)
+        self._shaped = self._gains != (1.0, 1.0, 1.0, 1.0) or self._taus_s != (0.0, 0.0, 0.0, 0.0)
+        self._yaw_hold = p.yaw_hold
         self.reset(0.0)
 
     @property
@@ -139,6 +154,11 @@ class InnerLoop:
         self.body_z_sp: tuple[float, float, float] = (0.0, 0.0, 1.0)
         self.q_sp_xyzw: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
         self.rate_sp_radps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        # Delay line: (time received, (vx, vy, vz, yaw rate)); before anything is due the vehicle holds zero.
+        self._clock_s = 0.0
+        self._received: deque[tuple[float, tuple[float, float, float, float]]] = deque(
+            [(-math.inf, (0.0, 0.0, 0.0, 0.0))]
+        )
         self._reset_integrators()
 
     def _reset_integrators(self) -> None:
@@ -150,6 +170,8 @@ class InnerLoop:
         self._outer_elapsed_s = math.inf  # run the outer loops on the next flight call
         self.saturated_rp = False
         self.saturated_yaw = False
+        #: The setpoint the velocity and yaw loops follow after the command path (ENU m/s, rad/s).
+        self.shaped_sp = [0.0, 0.0, 0.0, 0.0]
 
     def update(
         self,
@@ -160,7 +182,13 @@ class InnerLoop:
         on_ground: bool,
         dt_s: float,
     ) -> tuple[float, float, float, float]:
-        """One controller step of ``dt_s`` s: state ``s`` (17 floats) -> rotor speed commands, rad/s."""
+        """One controller step of ``dt_s`` s: state ``s`` (17 floats) -> rotor speed commands, rad/s.
+
+        ``vel_sp_enu_mps`` and ``yaw_rate_sp_radps`` are the setpoint as sent; with a command delay
+        the loops act on the one received ``cmd_delay_s`` earlier.
+        """
+        if self._delay_s > 0.0:
+            vel_sp_enu_mps, yaw_rate_sp_radps = self._delayed(vel_sp_enu_mps, yaw_rate_sp_radps, dt_s)
         if not armed:
             if self.mode != "disarmed":
                 self.reset(self._yaw(s))
@@ -189,6 +217,36 @@ class InnerLoop:
             self._velocity_and_attitude(s, vel_sp_enu_mps, yaw_rate_sp_radps, dt_outer)
         return self._rates_and_mixer(s, dt_s)
 
+    def _delayed(
+        self, v: Sequence[float], r: float, dt: float
+    ) -> tuple[tuple[float, float, float], float]:
+        """The setpoint received ``cmd_delay_s`` ago (zero before the first one is due).
+
+        The clock is the sum of the steps, so a setpoint held from time ``t`` drives the loops from
+        the first step at or after ``t + cmd_delay_s``: the delay is exact to one physics step.
+        """
+        now = self._clock_s
+        self._clock_s = now + dt
+        q = self._received
+        sp = (float(v[0]), float(v[1]), float(v[2]), float(r))
+        if q[-1][1] != sp:
+            q.append((now, sp))
+        due = now - self._delay_s + 1e-9
+        while len(q) > 1 and q[1][0] <= due:
+            q.popleft()
+        vx, vy, vz, rr = q[0][1]
+        return (vx, vy, vz), rr
+
+    def _shape(self, v: Sequence[float], r: float, dt: float) -> tuple[tuple[float, float, float], float]:
+        """Gain then first-order lag per channel, exact for a setpoint held over ``dt`` (zero-order hold)."""
+        f = self.shaped_sp
+        target = (v[0], v[1], v[2], r)
+        for i in range(4):
+            goal = self._gains[i] * target[i]
+            tau = self._taus_s[i]
+            f[i] = goal if tau == 0.0 else f[i] - math.expm1(-dt / tau) * (goal - f[i])
+        return (f[0], f[1], f[2]), f[3]
+
     @staticmethod
     def _yaw(s: Sequence[float]) -> float:
         qx, qy, qz, qw = s[6], s[7], s[8], s[9]
@@ -201,6 +259,8 @@ class InnerLoop:
     ) -> None:
         p = self.params
         g = self._g
+        if self._shaped:
+            v_sp, yaw_rate_sp = self._shape(v_sp, yaw_rate_sp, dt)
         vx, vy, vz = s[3], s[4], s[5]
         ex, ey, ez = v_sp[0] - vx, v_sp[1] - vy, v_sp[2] - vz
         if self._prev_vel is None or p.vel_xy_d == 0.0:
@@ -246,12 +306,16 @@ class InnerLoop:
                 iy *= lim / mag
             vi[0], vi[1] = ix, iy
 
-        # Yaw setpoint integrates the yaw-rate setpoint and stays near the actual yaw.
+        # Yaw setpoint integrates the yaw-rate setpoint and stays near the actual yaw; without yaw hold
+        # it is the actual yaw (the attitude loop then corrects only the tilt).
         qx, qy, qz, qw = s[6], s[7], s[8], s[9]
         yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        err = _wrap_pi(self.yaw_sp_rad + yaw_rate_sp * dt - yaw)
-        err = min(max(err, -p.yaw_err_max_rad), p.yaw_err_max_rad)
-        yaw_sp = _wrap_pi(yaw + err)
+        if self._yaw_hold:
+            err = _wrap_pi(self.yaw_sp_rad + yaw_rate_sp * dt - yaw)
+            err = min(max(err, -p.yaw_err_max_rad), p.yaw_err_max_rad)
+            yaw_sp = _wrap_pi(yaw + err)
+        else:
+            yaw_sp = yaw
         self.yaw_sp_rad = yaw_sp
 
         # Desired attitude: body z = thrust direction, body x in the heading's vertical plane (PX4 bodyzToAttitude).
@@ -295,10 +359,16 @@ class InnerLoop:
             ex_, ey_, ez_ = -ex_, -ey_, -ez_
         kr, kp_, ky = self._att_gain
         mr, mp, my_ = p.rate_max_radps
+        r0, r1, r2 = 2.0 * kr * ex_, 2.0 * kp_ * ey_, 2.0 * ky * ez_
+        if not self._yaw_hold:
+            # The commanded yaw rate is a rate about world +z: world z seen in the body (R's third row).
+            r0 += yaw_rate_sp * 2.0 * (qx * qz - qw * qy)
+            r1 += yaw_rate_sp * 2.0 * (qy * qz + qw * qx)
+            r2 += yaw_rate_sp * (1.0 - 2.0 * (qx * qx + qy * qy))
         self.rate_sp_radps = (
-            min(max(2.0 * kr * ex_, -mr), mr),
-            min(max(2.0 * kp_ * ey_, -mp), mp),
-            min(max(2.0 * ky * ez_, -my_), my_),
+            min(max(r0, -mr), mr),
+            min(max(r1, -mp), mp),
+            min(max(r2, -my_), my_),
         )
 
     # --- inner loop: rates -> torque -> mixer -> rotor speeds -------------------------------

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gcs.frames import quat_to_euler
-from plant_sim.airframes import Airframe, get_airframe
+from plant_sim.airframes import Airframe, HoverWobble, get_airframe
 from plant_sim.dynamics import STATE_SIZE, ground_contact, make_stepper
 from plant_sim.inner_loop import InnerLoop
 from plant_sim.wind import TURBULENCE_LEVELS, Wind
@@ -31,7 +31,9 @@ LANDED_HEIGHT_M = 0.005
 """At or below this height and not climbing, the vehicle counts as landed."""
 LANDED_CLIMB_MPS = 0.01
 WIND_RATE_HZ = 240.0
-"""Rate at which the turbulence is advanced (the steady part is exact at every substep)."""
+"""Rate at which the turbulence and the hover wobble are advanced (the steady wind is exact at every substep)."""
+_WOBBLE_STREAM = 0x776F62626C65  # "wobble": its own random stream, independent of the turbulence's
+_WOBBLE_BLOCK = 256
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,46 @@ class _WindEntry:
     wind: Wind
     start_s: float
     end_s: float | None
+
+
+class _Wobble:
+    """The airframe's hover wobble (:class:`~plant_sim.airframes.HoverWobble`): four independent unit
+    Ornstein-Uhlenbeck processes, started from their stationary distribution, scaled to the force
+    (N, world ENU x, y, z) and torque (N m about world +z) they exert. :meth:`advance` is exact for
+    any step: ``p <- a p + sqrt(1 - a^2) n`` with ``a = exp(-dt / tau)``."""
+
+    def __init__(self, wobble: HoverWobble, mass_kg: float, inertia_z_kgm2: float, rng: np.random.Generator) -> None:
+        self._tau_s = wobble.tau_s
+        self._scale = (
+            mass_kg * wobble.accel_xy_mps2,
+            mass_kg * wobble.accel_xy_mps2,
+            mass_kg * wobble.accel_z_mps2,
+            inertia_z_kgm2 * wobble.yaw_accel_radps2,
+        )
+        self._rng = rng
+        self._p = rng.standard_normal(4).tolist()
+        self._noise: list[float] = []
+        self._k = 0
+        self.force = self._force()
+
+    def _force(self) -> tuple[float, float, float, float]:
+        p, c = self._p, self._scale
+        return (c[0] * p[0], c[1] * p[1], c[2] * p[2], c[3] * p[3])
+
+    def advance(self, dt_s: float) -> tuple[float, float, float, float]:
+        """Advance ``dt_s`` s; the force and torque now ``(fx, fy, fz, tz)``, N and N m."""
+        a = math.exp(-dt_s / self._tau_s)
+        b = math.sqrt(1.0 - a * a)
+        k = self._k
+        if k + 4 > len(self._noise):
+            self._noise = self._rng.standard_normal(4 * _WOBBLE_BLOCK).tolist()
+            k = 0
+        n, p = self._noise, self._p
+        for i in range(4):
+            p[i] = a * p[i] + b * n[k + i]
+        self._k = k + 4
+        self.force = self._force()
+        return self.force
 
 
 def _finite(name: str, v: Any) -> float:
@@ -160,6 +202,12 @@ class SimVehicle:
         self._wind_elapsed_s = 0.0
         self._wind_period_s = 1.0 / WIND_RATE_HZ
         self._rng = np.random.default_rng(self.seed)
+        wob = self.airframe.wobble
+        self._wobble: _Wobble | None = None
+        if wob.active:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, _WOBBLE_STREAM]))
+            self._wobble = _Wobble(wob, self.airframe.mass_kg, self.airframe.inertia_kgm2[2], rng)
+        self._wobble_elapsed_s = 0.0
         self.inner_loop.reset(yaw)
 
     def arm(self) -> None:
@@ -215,9 +263,18 @@ class SimVehicle:
         sp_r = self._sp.yaw_rate_radps
         s = self._s
         t0 = self._t_s
+        wobble = self._wobble
         for i in range(n):
             t = t0 + i * h
             fx, fy, fz, tz = self._external(t)
+            if wobble is not None:
+                self._wobble_elapsed_s += h
+                if self._wobble_elapsed_s >= self._wind_period_s - 1e-9:
+                    wobble.advance(self._wobble_elapsed_s)
+                    self._wobble_elapsed_s = 0.0
+                if self._armed and not self._on_ground:
+                    bx, by, bz, bt = wobble.force
+                    fx, fy, fz, tz = fx + bx, fy + by, fz + bz, tz + bt
             wx, wy, wz = self._sample_wind(t, h, s)
             c1, c2, c3, c4 = loop.update(s, sp_v, sp_r, self._armed, self._on_ground, h)
             u = (c1, c2, c3, c4, fx, fy, fz, tz, wx, wy, wz)
@@ -372,6 +429,12 @@ class SimVehicle:
     def euler_rad(self) -> tuple[float, float, float]:
         """(roll, pitch, yaw) rad, Z-Y-X convention, ENU/FLU."""
         return quat_to_euler(self._s[6:10])
+
+    @property
+    def wobble_force(self) -> tuple[float, float, float, float]:
+        """The hover wobble's force (N, ENU x, y, z) and torque (N m about +z) now; zeros without one.
+        It acts only while the vehicle is armed and off the floor."""
+        return self._wobble.force if self._wobble is not None else (0.0, 0.0, 0.0, 0.0)
 
     @property
     def wind_enu_mps(self) -> tuple[float, float, float]:

@@ -10,7 +10,9 @@ limits and geofence, and the ENU command goes straight to the autopilot
 
 What it leaves out: take-off, approach and landing (the vehicle starts hovering at the
 trajectory's start pose, as a flight reaches it after its approach), the sequencer's
-failsafes, recording and telemetry. The plant's parameters (airframe, physics rate, seed,
+failsafes, recording and telemetry. The flight's scheduled plant disturbances (``[[disturbances]]``
+with ``target = "plant"``) are applied to the vehicle at the first tracking step at or after their
+time, as the plant applies what a lockstep flight sends it. The plant's parameters (airframe, physics rate, seed,
 mocap sources, autopilot) are those ``gcs fly --sim`` would give its plant
 (``gcs.sim_child.plant_config_for_flight``), so a configuration tuned here flies the same there.
 
@@ -32,8 +34,10 @@ from typing import Any
 import numpy as np
 
 from gcs.config import FlightConfig
+from plant_sim.airframes import Airframe
 from plant_sim.autopilot import MavCmd, Setpoint, make_autopilot
 from plant_sim.config import make_config
+from plant_sim.disturb_server import apply_disturbance
 from plant_sim.mocap import MocapEmulator
 from plant_sim.vehicle import SimVehicle
 
@@ -69,12 +73,15 @@ class InProcessResult:
 
 
 def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_samples: bool = False,
-                  sim: dict[str, Any] | None = None) -> InProcessResult:
+                  sim: dict[str, Any] | None = None, airframe: Airframe | None = None) -> InProcessResult:
     """Fly ``cfg``'s trajectory for ``duration_s`` (default: the configuration's) in process.
 
     ``sim``: plant settings on top of what ``gcs fly --sim`` would use (the ``[sim]`` table's keys,
-    e.g. ``{"seed": 3, "airframe": "heavy"}``).
+    e.g. ``{"seed": 3, "airframe": "heavy"}``). ``airframe``: fly this parameter set instead of the
+    named one (a candidate in a sweep or a calibration; the mocap sources are still the plant
+    configuration's).
     """
+    from gcs.disturbances import to_scheduled
     from gcs.flight import ControlCore, check_plan
     from gcs.fusion import Fusion
     from gcs.sim_child import plant_config_for_flight
@@ -87,7 +94,8 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
     rate = cfg.loop.rate_hz
     dt = 1.0 / rate
     start_pos, start_yaw = traj.start_pose()
-    veh = SimVehicle(_airframe(plant.airframe), physics_rate_hz=plant.physics_rate_hz, seed=plant.seed)
+    af = airframe if airframe is not None else _airframe(plant.airframe)
+    veh = SimVehicle(af, physics_rate_hz=plant.physics_rate_hz, seed=plant.seed)
     veh.reset((float(start_pos[0]), float(start_pos[1]), float(start_pos[2])), float(start_yaw), hovering=True)
     ap = make_autopilot(plant.autopilot, veh, plant.px4, plant.ardupilot)
     mocap = MocapEmulator(list(plant.sources), plant.vehicle, plant.seed, dt)
@@ -96,12 +104,14 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
     flight_idx = {key: next((j for j, s in enumerate(cfg.sources) if s.key == key), 0) for key in source_of}
     fusion = Fusion(cfg.sources, cfg.fusion)
     core = ControlCore.build(cfg.controller, cfg.gains, cfg.limits, cfg.geofence)
+    schedule = sorted((sd for sd in (to_scheduled(d, i) for i, d in enumerate(cfg.disturbances))
+                       if sd.target == "plant"), key=lambda sd: sd.t_s)
 
     preroll = max(1, round(PREROLL_S * rate))
     steps = preroll + round(track_s * rate) + 1
     cols = ("t", "x", "y", "z", "yaw", "x_ref", "y_ref", "z_ref", "yaw_ref", "u_x", "u_y", "u_z", "u_yaw")
     rec = np.full((steps - preroll, len(cols)), np.nan)
-    counters = {"no_pose_ticks": 0, "law_errors": 0}
+    counters = {"no_pose_ticks": 0, "law_errors": 0, "disturbances_applied": 0}
     zero = Setpoint("local", vel_mps=(0.0, 0.0, 0.0), yaw_rate_radps=0.0)
     last_law_t: float | None = None
     wall0 = time.perf_counter()
@@ -120,6 +130,9 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
                     raise InProcessError(f"the {plant.autopilot} autopilot refused external control: {reply.text}")
         else:
             tt = t - preroll * dt
+            while schedule and schedule[0].t_s <= tt + 1e-9:
+                apply_disturbance(veh, schedule.pop(0).dist)
+                counters["disturbances_applied"] += 1
             ref = traj.sample(tt)
             rp = ref.pos_enu_m
             row = rec[k - preroll]

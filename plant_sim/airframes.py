@@ -3,8 +3,8 @@
 Every number has its unit beside it and its source in the comment; ``plant_sim/README.md``
 has the same tables in prose. Frames: body FLU (x forward, y left, z up), world ENU.
 
-The paper's ZY-B/P quadrotor parameters are unknown (its section 4 says so), so the two sets
-here are published models of the same class of vehicle:
+The paper's ZY-B/P quadrotor parameters are unknown (its section 4 says so), so the first two
+sets here are published models of the same class of vehicle, and the third is fitted to the paper:
 
 * ``indoor`` (default): a 0.55 kg, 0.17 m-arm indoor quadrotor built on the AscTec Hummingbird
   parameter set shipped with RotorPy (``rotorpy/vehicles/hummingbird_params.py``: inertia, c_T,
@@ -12,9 +12,14 @@ here are published models of the same class of vehicle:
 * ``heavy``: a 1.8 kg, 0.25 m-arm quadrotor built on PX4's Gazebo ``x500`` model (inertia, c_T,
   momentConstant, maxRotVelocity), with deliberately slow motors (80 ms) and more drag, so that
   the ground station's model independence can be shown on a plant that differs in every term.
-Every airframe can use the command path (``InnerLoopParams.cmd_*``, ``yaw_hold``) and the hover wobble
-(:class:`HoverWobble`); their defaults are the ideal path and no wobble, which is what ``indoor`` and
-``heavy`` have.
+* ``paper``: the paper's platform as its PID numbers describe it: ``indoor``'s physics (with a
+  fitted yaw inertia) behind a delayed, scaled, slower semi-autopilot with a pure yaw-rate loop,
+  a hover wobble and the paper's mocap, calibrated so that PID with Table 2's gains reproduces the
+  paper's PID column (``plant_sim/calibrate_paper.py``; plant_sim/README.md, "The paper platform").
+
+Every airframe can use the command path (``InnerLoopParams.cmd_*``, ``yaw_hold``), the hover wobble
+(:class:`HoverWobble`) and mocap defaults (:class:`MocapDefaults`); their defaults are the ideal path,
+no wobble and the mocap source's own defaults, which is what ``indoor`` and ``heavy`` have.
 
 ``get_airframe(name)`` returns one of them; an unknown name is a ``ValueError`` listing the names.
 """
@@ -27,7 +32,7 @@ from dataclasses import dataclass, field, replace
 GRAVITY_MPS2 = 9.80665
 """Standard gravity, m/s^2 (acts along -z in ENU)."""
 
-AIRFRAME_NAMES: tuple[str, ...] = ("indoor", "heavy")
+AIRFRAME_NAMES: tuple[str, ...] = ("indoor", "heavy", "paper")
 DEFAULT_AIRFRAME = "indoor"
 
 
@@ -179,6 +184,24 @@ class HoverWobble:
 
 
 @dataclass(frozen=True)
+class MocapDefaults:
+    """The camera system an airframe is flown with by default: what a mocap source of the plant gets for
+    the keys its configuration leaves out (``plant_sim.config.SourceConfig`` names and units)."""
+
+    noise_pos_m: float  # position white noise, standard deviation per axis, m
+    noise_att_rad: float  # attitude white noise, standard deviation per axis, rad
+    latency_s: float  # delay from exposure to delivery, s
+
+    def __post_init__(self) -> None:
+        _check("mocap.noise_pos_m", self.noise_pos_m, 0.0, 1.0)
+        _check("mocap.noise_att_rad", self.noise_att_rad, 0.0, 0.5)
+        _check("mocap.latency_s", self.latency_s, 0.0, 1.0)
+
+    def as_source_keys(self) -> dict[str, float]:
+        return {"noise_pos_m": self.noise_pos_m, "noise_att_rad": self.noise_att_rad, "latency_s": self.latency_s}
+
+
+@dataclass(frozen=True)
 class Airframe:
     """One quadrotor: the constants of the paper's eq. (1) and (2) plus rotor and contact data.
 
@@ -207,6 +230,8 @@ class Airframe:
     inner_loop: InnerLoopParams = field(repr=False)
     # In-flight disturbance of the airframe in its room (default: none).
     wobble: HoverWobble = field(default_factory=HoverWobble, repr=False)
+    # The mocap a source gets by default with this airframe (None: SourceConfig's own defaults).
+    mocap: MocapDefaults | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         _check("mass_kg", self.mass_kg, 0.01, 100.0)
@@ -361,7 +386,51 @@ _HEAVY = Airframe(
     ),
 )
 
-_AIRFRAMES: dict[str, Airframe] = {a.name: a for a in (_INDOOR, _HEAVY)}
+# The paper's platform, fitted by plant_sim/calibrate_paper.py (python -m plant_sim.calibrate_paper --fit
+# --seeds 2 --jobs 2) so that PID with Table 2's gains gives the paper's PID column (Tables 3-5); the
+# values are the fit's, to 3 significant figures. Everything not set here is indoor's. plant_sim/README.md,
+# "The paper platform", has what each is fitted to and the residuals.
+_PAPER = replace(
+    _INDOOR,
+    name="paper",
+    description="the paper's platform: indoor's physics behind a delayed, scaled, slower semi-autopilot "
+    "with a pure yaw-rate loop, a hover wobble and the paper's mocap",
+    source=(
+        "indoor (RotorPy Hummingbird) physics with a fitted yaw inertia; semi-autopilot, wobble and mocap "
+        "attitude noise fitted to the paper's PID column, Tables 3-5 (plant_sim/calibrate_paper.py)"
+    ),
+    # Fitted to the four yaw scenarios: the fan's torque against the pokes' rate kicks (2.2 x indoor's).
+    inertia_kgm2=(3.65e-3, 3.68e-3, 0.0154),
+    inner_loop=replace(
+        _INDOOR.inner_loop,
+        # Fitted to the three height scenarios (the pen's kick is given back over ~1/P s); I = P k3 / m.
+        vel_z_p=1.17,
+        vel_z_i=1.17 * 0.46 / 0.55,
+        # The yaw rate loop's I, fitted to the yaw scenarios (with no heading hold it is what turns a
+        # pushed vehicle back, over rate_p / rate_i = 6.5 s).
+        rate_i=(20.0, 20.0, 4.65),
+        # Chosen from a grid (0.03 to 0.15 s): the PID column barely sees it (plant_sim/README.md).
+        cmd_delay_s=0.03,
+        # Fitted: the circle (read per axis), the three height and the four yaw scenarios.
+        cmd_gain_xy=0.835,
+        cmd_gain_z=0.469,
+        cmd_gain_yaw=0.869,
+        # No heading hold: with one, the autopilot turns a pen's yaw poke back before the station sees
+        # it (indoor: PID poke-yaw MAE 0.0025 rad against the paper's 0.0291).
+        yaw_hold=False,
+        # Measured (63 % rise of the gain-scaled step from hover, delay included).
+        tau_vel_xy_s=0.29,
+        tau_vel_z_s=0.89,
+        tau_yaw_rate_s=0.048,
+    ),
+    # Fitted to the height scenarios (the floor of a hover); correlation time fixed at 2 s.
+    wobble=HoverWobble(accel_z_mps2=0.0185, tau_s=2.0),
+    # Attitude noise fitted to the yaw scenarios; latency fixed at 10 ms (an 8-camera optical system over a
+    # switch); position noise indoor's default 0.3 mm (no PID number resolves it).
+    mocap=MocapDefaults(noise_pos_m=0.0003, noise_att_rad=0.0011, latency_s=0.01),
+)
+
+_AIRFRAMES: dict[str, Airframe] = {a.name: a for a in (_INDOOR, _HEAVY, _PAPER)}
 
 
 def get_airframe(name: str = DEFAULT_AIRFRAME) -> Airframe:

@@ -108,7 +108,8 @@ def sim(
         Flavour | None, typer.Option("--autopilot", help="Autopilot flavour: px4 or ardupilot. Default: px4.")
     ] = None,
     airframe: Annotated[
-        str | None, typer.Option("--airframe", help="Airframe name: indoor (default) or heavy.")
+        str | None, typer.Option("--airframe", help="Airframe name: indoor (default), heavy or paper (the paper's "
+                                            "platform: plant_sim/README.md).")
     ] = None,
     vehicle: Annotated[
         str | None, typer.Option("--vehicle", help="Vehicle name, the key prefix sim/NAME/... Default: drone1.")

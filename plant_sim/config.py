@@ -167,7 +167,11 @@ class PlantConfig(_Model):
 
     vehicle: str = Field(DEFAULT_VEHICLE, description="Vehicle name: key prefix sim/<vehicle>/...")
     autopilot: Literal["px4", "ardupilot"] = Field("px4", description="Autopilot flavour to emulate.")
-    airframe: str = Field("indoor", description="Airframe parameter set (plant_sim.airframes.AIRFRAME_NAMES).")
+    airframe: str = Field(
+        "indoor",
+        description="Airframe parameter set (plant_sim.airframes.AIRFRAME_NAMES); an airframe with mocap "
+        "defaults (paper) also sets the noise and latency of every source that leaves them out.",
+    )
     seed: int = Field(0, ge=0, le=2**63 - 1, description="Seed of every random process (noise, occlusion, wind).")
     rate_hz: float = Field(120.0, gt=0.0, le=1000.0, description="I/O (lockstep) rate, Hz.")
     physics_rate_hz: float = Field(960.0, ge=500.0, le=20000.0, description="Physics integration rate, Hz.")
@@ -208,6 +212,25 @@ class PlantConfig(_Model):
         if not _VEHICLE_RE.match(v):
             raise ValueError("must be 1-64 characters of letters, digits, '_' or '-'")
         return v
+
+    @model_validator(mode="before")
+    @classmethod
+    def _airframe_mocap(cls, data: Any) -> Any:
+        """Sources take the airframe's mocap defaults (``Airframe.mocap``: noise, latency) for the keys
+        they leave out; keys a source sets win. Without ``sources`` that is the one default source."""
+        from plant_sim.airframes import get_airframe
+
+        if not isinstance(data, dict) or not isinstance(data.get("airframe"), str):
+            return data
+        try:
+            mocap = get_airframe(data["airframe"]).mocap
+        except ValueError:
+            return data  # the airframe field's validator names the problem
+        sources = data.get("sources", [{}])
+        if mocap is None or not isinstance(sources, list):
+            return data
+        keys = mocap.as_source_keys()
+        return {**data, "sources": [{**keys, **src} if isinstance(src, dict) else src for src in sources]}
 
     @field_validator("airframe")
     @classmethod

@@ -11,7 +11,7 @@ Cascade, outer loops at ``outer_rate_hz`` (240 Hz by default), the rate loop at 
    setpoint is delayed by ``cmd_delay_s`` (a delay line on the sum of the steps, exact to one physics
    step; zero until the first setpoint is due), scaled per channel by ``cmd_gain_*`` and passed through
    a first-order lag ``cmd_tau_*_s`` at the outer-loop rate. The land detector sees the delayed,
-   unscaled setpoint: the climb that was commanded;
+   unscaled setpoint: the climb commanded;
 1. velocity PID in the world frame: ``a_sp = Kp e_v + int(Ki e_v) - Kd dv/dt`` (PX4
    ``PositionControl::_velocityControl``), integrator clamped and frozen while its output
    saturates in the same direction (anti-windup);

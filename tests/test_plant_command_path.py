@@ -1,7 +1,7 @@
 """The semi-autopilot's command path and the hover wobble (plant_sim.inner_loop, plant_sim.vehicle), against
 ground truth: a command delay of D s delays the response by D, a gain scales it, a lag is the documented
 first-order step, a yaw without heading hold stays where it is pushed, and the wobble is the coloured noise
-it says it is, acting only in flight."""
+it says it is, acting only in flight. Also the airframe's mocap defaults (plant_sim.config)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from gcs.frames import quat_to_matrix
-from plant_sim.airframes import Airframe, HoverWobble, get_airframe
+from plant_sim.airframes import AIRFRAME_NAMES, Airframe, HoverWobble, get_airframe
+from plant_sim.config import PlantConfigError, make_config
 from plant_sim.vehicle import SimVehicle, _Wobble
 
 IO_S = 1.0 / 120.0
@@ -46,8 +47,9 @@ def response(veh: SimVehicle, vel: tuple[float, float, float], rate: float, t_s:
 def test_indoor_and_heavy_have_the_ideal_command_path_and_no_wobble() -> None:
     for name in ("indoor", "heavy"):
         af = get_airframe(name)
-        assert af.inner_loop.ideal_command_path and not af.wobble.active
-    assert not get_airframe("indoor").with_inner_loop(cmd_gain_z=0.9).inner_loop.ideal_command_path
+        assert af.inner_loop.ideal_command_path and not af.wobble.active and af.mocap is None
+    paper = get_airframe("paper").inner_loop
+    assert not paper.ideal_command_path and "paper" in AIRFRAME_NAMES
 
 
 @pytest.mark.parametrize("delay_s", [0.05, 0.125])
@@ -117,6 +119,23 @@ def test_without_yaw_hold_the_commanded_rate_is_flown() -> None:
     assert np.abs(r[-1, 1:4]).max() < 0.01
 
 
+def test_the_paper_platform_documents_its_step_response() -> None:
+    """The documented tau_* of ``paper`` are its 63 % rise times (delay, lag and loop together) of the
+    gain-scaled step, as for the other airframes (tests/test_plant_inner_loop.py measures those)."""
+    af = still(get_airframe("paper"))
+    p = af.inner_loop
+    cases = [((1.0, 0.0, 0.0), 0.0, 1, p.cmd_gain_xy, p.tau_vel_xy_s),
+             ((0.0, 0.0, 0.5), 0.0, 3, p.cmd_gain_z, p.tau_vel_z_s),
+             ((0.0, 0.0, 0.0), 0.5, 4, p.cmd_gain_yaw, p.tau_yaw_rate_s)]
+    for vel, rate, col, gain, tau in cases:
+        r = response(hovering(af), vel, rate, 6.0)
+        y = r[:, col] / (gain * (rate if col == 4 else max(vel, key=abs)))
+        i = int(np.argmax(y >= 1.0 - math.exp(-1.0)))
+        t63 = float(r[i - 1, 0] + (1.0 - math.exp(-1.0) - y[i - 1]) / (y[i] - y[i - 1]) * IO_S)
+        assert t63 == pytest.approx(tau, rel=0.15), (col, t63, tau)
+        assert y[-1] == pytest.approx(1.0, abs=0.03)
+
+
 # --- the hover wobble -------------------------------------------------------------------------------
 
 
@@ -182,3 +201,24 @@ def test_wobble_validation_names_the_field() -> None:
         get_airframe("indoor").with_inner_loop(cmd_delay_s=-0.1)
     with pytest.raises(ValueError, match="cmd_gain_z"):
         get_airframe("indoor").with_inner_loop(cmd_gain_z=0.0)
+
+
+# --- the airframe's mocap defaults -------------------------------------------------------------------
+
+
+def test_an_airframe_with_mocap_defaults_sets_what_sources_leave_out() -> None:
+    mocap = get_airframe("paper").mocap
+    assert mocap is not None
+    default = make_config({"airframe": "paper"})
+    (src,) = default.sources
+    assert (src.noise_pos_m, src.noise_att_rad, src.latency_s) == (mocap.noise_pos_m, mocap.noise_att_rad,
+                                                                   mocap.latency_s)
+    given = make_config({"airframe": "paper", "sources": [{"key": "a/pose", "latency_s": 0.02}, {"key": "b/pose"}]})
+    assert given.sources[0].latency_s == 0.02 and given.sources[0].noise_att_rad == mocap.noise_att_rad
+    assert given.sources[1].latency_s == mocap.latency_s
+    assert make_config({"airframe": "paper", "sources": []}).sources == []
+    # The other airframes keep SourceConfig's own defaults.
+    (plain,) = make_config({"airframe": "indoor"}).sources
+    assert (plain.noise_att_rad, plain.latency_s) == (0.002, 0.004)
+    with pytest.raises(PlantConfigError, match="airframe"):
+        make_config({"airframe": "nope"})

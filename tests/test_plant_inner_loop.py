@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from gcs.frames import quat_to_matrix
-from plant_sim.airframes import AIRFRAME_NAMES, Airframe, get_airframe
+from plant_sim.airframes import AIRFRAME_NAMES, Airframe, HoverWobble, get_airframe
 from plant_sim.inner_loop import InnerLoop
 from plant_sim.vehicle import SimVehicle
 
@@ -16,8 +17,14 @@ RISE_TOLERANCE = 0.15  # the measured 63 % rise time is within 15 % of the docum
 DT = 1.0 / 480.0
 
 
+def still(name: str) -> Airframe:
+    """The airframe without its hover wobble: these tests are about the loops (the wobble has its own,
+    tests/test_plant_command_path.py)."""
+    return dataclasses.replace(get_airframe(name), wobble=HoverWobble())
+
+
 def hovering(name: str) -> SimVehicle:
-    veh = SimVehicle(get_airframe(name))
+    veh = SimVehicle(still(name))
     veh.reset((0.0, 0.0, 2.0), 0.0, hovering=True)
     veh.step(0.25)
     return veh
@@ -74,8 +81,10 @@ def test_setpoint_step_is_tracked_with_the_documented_time_constant(
         "z": params.tau_vel_z_s,
         "yaw": params.tau_yaw_rate_s,
     }[channel]
+    gain = {"x": params.cmd_gain_xy, "y": params.cmd_gain_xy, "z": params.cmd_gain_z, "yaw": params.cmd_gain_yaw}[channel]
     assert veh.inner_loop.tau_vel_xy_s == params.tau_vel_xy_s
     ts, ys = step_response(veh, channel, amplitude)
+    ys = ys / gain  # the response to the step the command gain makes of it
     t63 = rise_time(ts, ys, 1.0 - math.exp(-1.0))
     assert t63 == pytest.approx(tau, rel=RISE_TOLERANCE)
     assert ys.max() < 1.1  # well damped
@@ -107,7 +116,7 @@ def test_tilt_limit_holds_for_a_large_velocity_step(name: str, vel: tuple[float,
 
 @pytest.mark.parametrize("name", AIRFRAME_NAMES)
 def test_hover_holds_position(name: str) -> None:
-    veh = SimVehicle(get_airframe(name))
+    veh = SimVehicle(still(name))
     veh.reset((0.5, -0.5, 1.0), 0.7, hovering=True)
     veh.step(2.0)
     st = veh.state
@@ -118,7 +127,9 @@ def test_hover_holds_position(name: str) -> None:
 
 @pytest.mark.parametrize("name", AIRFRAME_NAMES)
 def test_takeoff_hover_and_landing(name: str) -> None:
-    veh = SimVehicle(get_airframe(name))
+    veh = SimVehicle(still(name))
+    up = 1.0 / veh.airframe.inner_loop.cmd_gain_z  # commanded m/s per m/s flown
+    settle = 4.0 * veh.airframe.inner_loop.tau_vel_z_s  # s for the vertical velocity to settle
     veh.reset()
     veh.arm()
     veh.set_setpoint((0.5, 0.0, 0.0), 0.3)  # no climb: stays on the ground, idling
@@ -130,14 +141,14 @@ def test_takeoff_hover_and_landing(name: str) -> None:
     veh.apply_impulse("z", 0.5)  # a bump does not start a flight
     veh.step(1.0)
     assert veh.landed and veh.inner_loop.mode == "idle"
-    veh.set_setpoint((0.0, 0.0, 0.6), 0.0)
-    veh.step(1.5)
+    veh.set_setpoint((0.0, 0.0, 0.6 * up), 0.0)
+    veh.step(0.7 + settle)
     assert not veh.landed and veh.state.pos_enu_m[2] > 0.5
     veh.set_setpoint((0.0, 0.0, 0.0), 0.0)
-    veh.step(1.5)
+    veh.step(0.7 + settle)
     assert abs(veh.state.vel_enu_mps[2]) < 0.02
-    veh.set_setpoint((0.0, 0.0, -0.5), 0.0)
-    veh.step(4.0)
+    veh.set_setpoint((0.0, 0.0, -0.5 * up), 0.0)
+    veh.step(3.2 + settle)
     assert veh.landed and veh.inner_loop.mode == "idle" and veh.state.pos_enu_m[2] == 0.0
     veh.disarm()
     veh.step(1.0)

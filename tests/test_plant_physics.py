@@ -64,14 +64,14 @@ def hover_cmd(af: Airframe) -> tuple[float, float, float, float]:
 
 
 def test_airframe_lookup_and_unknown_name() -> None:
-    assert AIRFRAME_NAMES == ("indoor", "heavy")
+    assert AIRFRAME_NAMES == ("indoor", "heavy", "paper")
     assert get_airframe().name == "indoor"
     for name in AIRFRAME_NAMES:
         af = get_airframe(name)
         assert af.name == name
         assert 1.2 < af.max_thrust_n / (af.mass_kg * GRAVITY_MPS2) < 6.0
         assert af.rotor_idle_radps < af.hover_rotor_radps < af.rotor_max_radps
-    with pytest.raises(ValueError, match="indoor, heavy"):
+    with pytest.raises(ValueError, match="indoor, heavy, paper"):
         get_airframe("racer")
 
 

@@ -3,8 +3,8 @@
 Every number has its unit beside it and its source in the comment; ``plant_sim/README.md``
 has the same tables in prose. Frames: body FLU (x forward, y left, z up), world ENU.
 
-The paper's ZY-B/P quadrotor parameters are unknown (its section 4 says so), so the two sets
-here are published models of the same class of vehicle:
+The paper's ZY-B/P quadrotor parameters are unknown (its section 4 says so), so the first two
+sets here are published models of the same class of vehicle, and the third is fitted to the paper:
 
 * ``indoor`` (default): a 0.55 kg, 0.17 m-arm indoor quadrotor built on the AscTec Hummingbird
   parameter set shipped with RotorPy (``rotorpy/vehicles/hummingbird_params.py``: inertia, c_T,
@@ -12,6 +12,14 @@ here are published models of the same class of vehicle:
 * ``heavy``: a 1.8 kg, 0.25 m-arm quadrotor built on PX4's Gazebo ``x500`` model (inertia, c_T,
   momentConstant, maxRotVelocity), with deliberately slow motors (80 ms) and more drag, so that
   the ground station's model independence can be shown on a plant that differs in every term.
+* ``paper``: the paper's platform as its PID numbers describe it: ``indoor``'s physics (with a
+  fitted yaw inertia) behind a delayed, scaled, slower semi-autopilot with a pure yaw-rate loop,
+  a hover wobble and the paper's mocap, calibrated so that PID with Table 2's gains reproduces the
+  paper's PID column (``plant_sim/calibrate_paper.py``; plant_sim/README.md, "The paper platform").
+
+Every airframe can use the command path (``InnerLoopParams.cmd_*``, ``yaw_hold``), the hover wobble
+(:class:`HoverWobble`) and mocap defaults (:class:`MocapDefaults`); their defaults are the ideal path,
+no wobble and the mocap source's own defaults, which is what ``indoor`` and ``heavy`` have.
 
 ``get_airframe(name)`` returns one of them; an unknown name is a ``ValueError`` listing the names.
 """
@@ -24,7 +32,7 @@ from dataclasses import dataclass, field, replace
 GRAVITY_MPS2 = 9.80665
 """Standard gravity, m/s^2 (acts along -z in ENU)."""
 
-AIRFRAME_NAMES: tuple[str, ...] = ("indoor", "heavy")
+AIRFRAME_NAMES: tuple[str, ...] = ("indoor", "heavy", "paper")
 DEFAULT_AIRFRAME = "indoor"
 
 
@@ -84,6 +92,20 @@ class InnerLoopParams:
     tau_vel_xy_s: float
     tau_vel_z_s: float
     tau_yaw_rate_s: float
+    # --- the command path: how the semi-autopilot receives and follows the station's setpoint ------
+    # The defaults are an ideal path: the setpoint drives the velocity loop at once, unscaled, and the
+    # yaw is held. Order: delay, then gain, then lag (see plant_sim/inner_loop.py).
+    cmd_delay_s: float = 0.0  # transport delay of every setpoint (radio link, the autopilot's scheduling), s
+    cmd_gain_xy: float = 1.0  # horizontal velocity flown per velocity commanded, m/s per m/s
+    cmd_gain_z: float = 1.0  # vertical velocity flown per velocity commanded, m/s per m/s
+    cmd_gain_yaw: float = 1.0  # yaw rate flown per yaw rate commanded, rad/s per rad/s
+    cmd_tau_xy_s: float = 0.0  # first-order lag (input shaping) of the horizontal setpoint, s (0: none)
+    cmd_tau_z_s: float = 0.0  # first-order lag of the vertical setpoint, s (0: none)
+    cmd_tau_yaw_s: float = 0.0  # first-order lag of the yaw-rate setpoint, s (0: none)
+    # True: the yaw setpoint integrates the commanded rate and the attitude loop holds it (PX4 offboard,
+    # ArduPilot guided); False: a pure yaw-rate loop (the rate setpoint is the command; nothing holds
+    # the heading, so a push on the yaw stays until the station corrects it).
+    yaw_hold: bool = True
 
     def __post_init__(self) -> None:
         for name in ("vel_xy_p", "vel_z_p"):
@@ -109,6 +131,74 @@ class InnerLoopParams:
         _check("outer_rate_hz", self.outer_rate_hz, 10.0, 10000.0)
         for name in ("tau_vel_xy_s", "tau_vel_z_s", "tau_yaw_rate_s"):
             _check(name, getattr(self, name), 0.001, 10.0)
+        _check("cmd_delay_s", self.cmd_delay_s, 0.0, 1.0)
+        for name in ("cmd_gain_xy", "cmd_gain_z", "cmd_gain_yaw"):
+            _check(name, getattr(self, name), 0.05, 20.0)
+        for name in ("cmd_tau_xy_s", "cmd_tau_z_s", "cmd_tau_yaw_s"):
+            _check(name, getattr(self, name), 0.0, 10.0)
+        if not isinstance(self.yaw_hold, bool):
+            raise ValueError(f"yaw_hold={self.yaw_hold!r} must be True or False")
+
+    @property
+    def ideal_command_path(self) -> bool:
+        """True when the command path is the default one: no delay, unit gains, no lags, the yaw held."""
+        return (
+            self.cmd_delay_s == 0.0
+            and self.cmd_gain_xy == 1.0
+            and self.cmd_gain_z == 1.0
+            and self.cmd_gain_yaw == 1.0
+            and self.cmd_tau_xy_s == 0.0
+            and self.cmd_tau_z_s == 0.0
+            and self.cmd_tau_yaw_s == 0.0
+            and self.yaw_hold
+        )
+
+
+@dataclass(frozen=True)
+class HoverWobble:
+    """A low-frequency disturbance acting on the vehicle while it flies: its hover is never quite still.
+
+    Rotor speed jitter, battery sag and the room's recirculating downwash move a real vehicle by
+    millimetres at fractions of a hertz even in still air. The plant models that as an external
+    acceleration on each world axis (ENU x, y, z) and an angular acceleration about world +z, each an
+    independent first-order Gauss-Markov process (Ornstein-Uhlenbeck: coloured noise with the
+    standard deviations below and correlation time ``tau_s``, flat spectrum below ``1 / (2 pi tau_s)``
+    Hz). It acts as a force ``m a`` (N) and a torque ``I_z alpha`` (N m) while the vehicle is armed and
+    off the floor, never on the ground. Zero standard deviations (the default) switch it off.
+    """
+
+    accel_xy_mps2: float = 0.0  # standard deviation of the horizontal acceleration, per world axis, m/s^2
+    accel_z_mps2: float = 0.0  # standard deviation of the vertical acceleration, m/s^2
+    yaw_accel_radps2: float = 0.0  # standard deviation of the angular acceleration about world +z, rad/s^2
+    tau_s: float = 1.0  # correlation time of every component, s
+
+    def __post_init__(self) -> None:
+        _check("wobble.accel_xy_mps2", self.accel_xy_mps2, 0.0, 10.0)
+        _check("wobble.accel_z_mps2", self.accel_z_mps2, 0.0, 10.0)
+        _check("wobble.yaw_accel_radps2", self.yaw_accel_radps2, 0.0, 100.0)
+        _check("wobble.tau_s", self.tau_s, 0.01, 100.0)
+
+    @property
+    def active(self) -> bool:
+        return self.accel_xy_mps2 > 0.0 or self.accel_z_mps2 > 0.0 or self.yaw_accel_radps2 > 0.0
+
+
+@dataclass(frozen=True)
+class MocapDefaults:
+    """The camera system an airframe is flown with by default: what a mocap source of the plant gets for
+    the keys its configuration leaves out (``plant_sim.config.SourceConfig`` names and units)."""
+
+    noise_pos_m: float  # position white noise, standard deviation per axis, m
+    noise_att_rad: float  # attitude white noise, standard deviation per axis, rad
+    latency_s: float  # delay from exposure to delivery, s
+
+    def __post_init__(self) -> None:
+        _check("mocap.noise_pos_m", self.noise_pos_m, 0.0, 1.0)
+        _check("mocap.noise_att_rad", self.noise_att_rad, 0.0, 0.5)
+        _check("mocap.latency_s", self.latency_s, 0.0, 1.0)
+
+    def as_source_keys(self) -> dict[str, float]:
+        return {"noise_pos_m": self.noise_pos_m, "noise_att_rad": self.noise_att_rad, "latency_s": self.latency_s}
 
 
 @dataclass(frozen=True)
@@ -138,6 +228,10 @@ class Airframe:
     ]  # (k1, k2, k3): translational drag on air-relative velocity, world ENU, N/(m/s)
     drag_rot: tuple[float, float, float]  # (k4, k5, k6): rotational drag on body rates FLU, N*m/(rad/s)
     inner_loop: InnerLoopParams = field(repr=False)
+    # In-flight disturbance of the airframe in its room (default: none).
+    wobble: HoverWobble = field(default_factory=HoverWobble, repr=False)
+    # The mocap a source gets by default with this airframe (None: SourceConfig's own defaults).
+    mocap: MocapDefaults | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         _check("mass_kg", self.mass_kg, 0.01, 100.0)
@@ -292,7 +386,51 @@ _HEAVY = Airframe(
     ),
 )
 
-_AIRFRAMES: dict[str, Airframe] = {a.name: a for a in (_INDOOR, _HEAVY)}
+# The paper's platform, fitted by plant_sim/calibrate_paper.py (python -m plant_sim.calibrate_paper --fit
+# --seeds 2 --jobs 2) so that PID with Table 2's gains gives the paper's PID column (Tables 3-5); the
+# values are the fit's, to 3 significant figures. Everything not set here is indoor's. plant_sim/README.md,
+# "The paper platform", has what each is fitted to and the residuals.
+_PAPER = replace(
+    _INDOOR,
+    name="paper",
+    description="the paper's platform: indoor's physics behind a delayed, scaled, slower semi-autopilot "
+    "with a pure yaw-rate loop, a hover wobble and the paper's mocap",
+    source=(
+        "indoor (RotorPy Hummingbird) physics with a fitted yaw inertia; semi-autopilot, wobble and mocap "
+        "attitude noise fitted to the paper's PID column, Tables 3-5 (plant_sim/calibrate_paper.py)"
+    ),
+    # Fitted to the four yaw scenarios: the fan's torque against the pokes' rate kicks (2.2 x indoor's).
+    inertia_kgm2=(3.65e-3, 3.68e-3, 0.0154),
+    inner_loop=replace(
+        _INDOOR.inner_loop,
+        # Fitted to the three height scenarios (the pen's kick is given back over ~1/P s); I = P k3 / m.
+        vel_z_p=1.17,
+        vel_z_i=1.17 * 0.46 / 0.55,
+        # The yaw rate loop's I, fitted to the yaw scenarios (with no heading hold it is what turns a
+        # pushed vehicle back, over rate_p / rate_i = 6.5 s).
+        rate_i=(20.0, 20.0, 4.65),
+        # Chosen from a grid (0.03 to 0.15 s): the PID column barely sees it (plant_sim/README.md).
+        cmd_delay_s=0.03,
+        # Fitted: the circle (read per axis), the three height and the four yaw scenarios.
+        cmd_gain_xy=0.835,
+        cmd_gain_z=0.469,
+        cmd_gain_yaw=0.869,
+        # No heading hold: with one, the autopilot turns a pen's yaw poke back before the station sees
+        # it (indoor: PID poke-yaw MAE 0.0025 rad against the paper's 0.0291).
+        yaw_hold=False,
+        # Measured (63 % rise of the gain-scaled step from hover, delay included).
+        tau_vel_xy_s=0.29,
+        tau_vel_z_s=0.89,
+        tau_yaw_rate_s=0.048,
+    ),
+    # Fitted to the height scenarios (the floor of a hover); correlation time fixed at 2 s.
+    wobble=HoverWobble(accel_z_mps2=0.0185, tau_s=2.0),
+    # Attitude noise fitted to the yaw scenarios; latency fixed at 10 ms (an 8-camera optical system over a
+    # switch); position noise indoor's default 0.3 mm (no PID number resolves it).
+    mocap=MocapDefaults(noise_pos_m=0.0003, noise_att_rad=0.0011, latency_s=0.01),
+)
+
+_AIRFRAMES: dict[str, Airframe] = {a.name: a for a in (_INDOOR, _HEAVY, _PAPER)}
 
 
 def get_airframe(name: str = DEFAULT_AIRFRAME) -> Airframe:

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import math
 
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+_fmod = math.fmod  # a module global: wrap_pi runs on every yaw sample of every vehicle
+
 
 def wrap_pi(angle_rad: float) -> float:
     """Wrap an angle to (-pi, pi], rad."""
-    a = math.fmod(angle_rad + math.pi, 2.0 * math.pi)
+    a = _fmod(angle_rad + _PI, _TWO_PI)
     if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
+        a += _TWO_PI
+    return a - _PI
 
 
 class Unwrapper:

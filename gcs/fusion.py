@@ -77,13 +77,13 @@ import enum
 import math
 import threading
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from controllers.angles import wrap_pi
 from gcs import cdr, frames
 from gcs.config import FusionConfig, SourceConfig
 
@@ -210,23 +210,18 @@ class SourceHealth:
 # only for the FusedPose handed out.
 _ZERO3: Pos3 = (0.0, 0.0, 0.0)
 
-# One accepted sample, a plain tuple because one is built per pose (a tuple costs a seventh of a
-# dataclass instance): (arrival_s: our clock, s; stamp_ns: mocap clock, ns; stamp_s: the same, s;
-# pos: ENU m; quat: x y z w, unit, body FLU -> world ENU; yaw: rad in (-pi, pi]).
+# One accepted sample, a plain tuple because one is built per pose (far cheaper than a dataclass
+# instance): (arrival_s: our clock, s; stamp_ns: mocap clock, ns; stamp_s: the same, s; pos: ENU m;
+# quat: x y z w, unit, body FLU -> world ENU; yaw: rad in (-pi, pi]).
 _Sample = tuple[float, int, float, Pos3, Quat4, float]
 
 _BURST = float(RATE_BURST)
 _EWMA_KEEP = 1.0 - RATE_EWMA_ALPHA
 _VELOCITY_BASELINE_NS = int(VELOCITY_BASELINE_S * 1e9)
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi
-# sqrt(s) > MAX_SPEED_MPS needs s > this (sqrt is monotonic and exact here), which saves the sqrt.
+# A speed above MAX_SPEED_MPS is a squared speed above this: sqrt is monotonic and exact here, so
+# the bound needs no square root for speeds within it.
 _MAX_SPEED2 = MAX_SPEED_MPS * MAX_SPEED_MPS
 assert math.sqrt(_MAX_SPEED2) == MAX_SPEED_MPS
-
-
-def _no_unpack(payload: bytes) -> tuple[Any, ...]:
-    raise AssertionError("no payload has the size -1")
 
 
 @dataclass(slots=True)
@@ -240,10 +235,6 @@ class _Source:
     plain: bool  # frame "enu" and aligned: the pose is used as it arrives (after normalising)
     frame_id: str | None = None  # header.frame_id of the first accepted sample
     frame_raw: bytes | None = None  # the same as in the payload (NUL included): compared, not decoded
-    # The little-endian payload of frame_raw (gcs.cdr.whole_le_layout): its size, unpack, length field.
-    whole_size: int = -1
-    whole_unpack: Callable[[bytes], tuple[Any, ...]] = _no_unpack
-    whole_slen: int = 0
     min_delay_s: float = math.inf  # smallest arrival - stamp of an accepted sample (clock offset + latency)
     vel: Pos3 = _ZERO3  # ENU m/s, from the last sample and before
     yaw_rate: float = 0.0  # rad/s
@@ -304,8 +295,8 @@ def _yaw(q: Quat4) -> float:
 
 
 # FusedPose without its generated __init__: a frozen dataclass sets each field through
-# object.__setattr__ (2.3 us for the eight); the slots' own setters take half of that. Same object,
-# same values: the generated __init__ does nothing else (no defaults, no __post_init__).
+# object.__setattr__, and the slots' own setters cost half of that. Same object, same values: the
+# generated __init__ does nothing else (no defaults, no __post_init__).
 _new_object = object.__new__
 (_set_t, _set_stamp, _set_pos, _set_quat, _set_yaw, _set_age, _set_used, _set_seq) = (
     FusedPose.__dict__[name].__set__ for name in (
@@ -416,15 +407,65 @@ class Fusion:
         return reason
 
     def _add(self, src: _Source, arrival_s: float, payload: bytes) -> RejectReason | None:
-        # The checks of the module docstring, in its order, written out flat: each min()/max()
-        # call, helper call or tuple built here costs a visible share of the pose.
-        # 1. rate: token bucket (before decoding, so that a flood costs little).
+        """The checks of the module docstring, in its order; a sample that passes them is accepted."""
+        if not self._take_token(src, arrival_s):  # 1. before decoding, so that a flood costs little
+            return RejectReason.RATE
+        try:  # 2.
+            sec, nsec, raw, px, py, pz, qx, qy, qz, qw = cdr.decode_pose_fields(payload)
+        except cdr.PoseDecodeError as exc:
+            return _FROM_DECODE[exc.reason]
+        if raw != src.frame_raw:  # 3. (bytes equal to the first accepted sample's are its valid frame_id)
+            reason = _frame_verdict(src, raw)
+            if reason is not None:
+                return reason
+        # 4. finite and in range; 5. unit quaternion. NaN fails every comparison, so the range test
+        # also finds non-finite coordinates, and a non-finite quaternion component fails the norm
+        # test: only then is it told apart. A zero quaternion and any with a component beyond 2
+        # fail the norm test too (see _quat_tol).
+        if not (-MAX_ABS_POS_M <= px <= MAX_ABS_POS_M and -MAX_ABS_POS_M <= py <= MAX_ABS_POS_M
+                and -MAX_ABS_POS_M <= pz <= MAX_ABS_POS_M):
+            return RejectReason.NONFINITE
+        norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if not abs(norm - 1.0) <= self._quat_tol:
+            if not (math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz) and math.isfinite(qw)):
+                return RejectReason.NONFINITE
+            return RejectReason.BAD_QUATERNION
+        pos: Pos3 = (px, py, pz)
+        quat: Quat4 = (qx / norm, qy / norm, qz / norm, qw / norm)
+        if not src.plain:
+            world = self._to_world(src, pos, quat)
+            if world is None:
+                return RejectReason.NONFINITE
+            pos, quat = world
+        stamp_ns = sec * 1_000_000_000 + nsec
+        sample: _Sample = (arrival_s, stamp_ns, stamp_ns * 1e-9, pos, quat, _yaw(quat))
+
+        last = src.last
+        if last is None:
+            src.frame_raw, src.frame_id = raw, cdr.decode_frame_id(raw)
+            _accept(src, sample)
+            return None
+        # 6. duplicate / out of order; 7. late; 8. jump.
+        if stamp_ns == last[1]:
+            return RejectReason.DUPLICATE
+        if stamp_ns < last[1]:
+            reason = RejectReason.OUT_OF_ORDER
+        elif arrival_s - sample[2] - src.min_delay_s > MAX_LATENCY_GROWTH_S:
+            return RejectReason.LATE  # not a re-anchor candidate: a clock reset shows as out of order
+        else:
+            reason = self._jump(last, src.vel, src.yaw_rate, sample)
+        if reason is None:
+            _accept(src, sample)
+            return None
+        return None if self._candidate(src, sample) else reason
+
+    def _take_token(self, src: _Source, arrival_s: float) -> bool:
+        """Check 1, the token bucket: True (and one token taken) if the sample may pass."""
         tokens = src.tokens
-        token_t = src.token_t
-        if token_t is None:
+        if src.token_t is None:
             src.token_t = arrival_s
         else:
-            elapsed = arrival_s - token_t
+            elapsed = arrival_s - src.token_t
             if elapsed > 0.0:  # a clock going backwards (or NaN) refills nothing and stays behind
                 tokens += elapsed * self._rate_hz
                 if not tokens < _BURST:
@@ -432,135 +473,9 @@ class Fusion:
                 src.token_t = arrival_s
         if tokens < 1.0:
             src.tokens = tokens
-            return RejectReason.RATE
+            return False
         src.tokens = tokens - 1.0
-
-        # 2. the CDR decoder; a payload shaped as the source's first accepted one in one unpack.
-        try:
-            if type(payload) is bytes and len(payload) == src.whole_size:
-                encap, sec, nsec, slen, raw, px, py, pz, qx, qy, qz, qw = src.whole_unpack(payload)
-                if encap != _ENCAP_LE or slen != src.whole_slen or nsec >= 1_000_000_000:
-                    sec, nsec, raw, px, py, pz, qx, qy, qz, qw = _decode_fields(payload)  # its verdict
-            else:
-                sec, nsec, raw, px, py, pz, qx, qy, qz, qw = _decode_fields(payload)
-        except cdr.PoseDecodeError as exc:
-            return _FROM_DECODE[exc.reason]
-        # 3. frame_id: bytes equal to the first accepted sample's are that (valid) string; any
-        # others are checked as the decoder would (bad_string first), then are another frame.
-        if raw != src.frame_raw:
-            try:
-                _decode_frame_id(raw)
-            except cdr.PoseDecodeError:
-                return RejectReason.BAD_STRING
-            if src.frame_raw is not None:
-                return RejectReason.FRAME_CHANGED
-        # 4. finite and in range; 5. unit quaternion (see _quat_tol for the zero and huge ones).
-        # NaN fails every comparison, so the range test also finds non-finite coordinates, and a
-        # non-finite quaternion component makes the norm test fail: only then is it told apart.
-        if not (-MAX_ABS_POS_M <= px <= MAX_ABS_POS_M and -MAX_ABS_POS_M <= py <= MAX_ABS_POS_M
-                and -MAX_ABS_POS_M <= pz <= MAX_ABS_POS_M):
-            return RejectReason.NONFINITE
-        norm = _sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-        if not abs(norm - 1.0) <= self._quat_tol:
-            if not (_isfinite(qx) and _isfinite(qy) and _isfinite(qz) and _isfinite(qw)):
-                return RejectReason.NONFINITE
-            return RejectReason.BAD_QUATERNION
-        ux, uy, uz, uw = qx / norm, qy / norm, qz / norm, qw / norm
-        if src.plain:
-            pos: Pos3 = (px, py, pz)
-            quat: Quat4 = (ux, uy, uz, uw)
-            yaw = _atan2(2.0 * (uw * uz + ux * uy), 1.0 - 2.0 * (uy * uy + uz * uz))  # as _yaw
-        else:
-            aligned = self._to_world(src, (px, py, pz), (ux, uy, uz, uw))
-            if aligned is None:
-                return RejectReason.NONFINITE
-            pos, quat = aligned
-            yaw = _yaw(quat)
-        stamp_ns = sec * 1_000_000_000 + nsec
-        stamp_s = stamp_ns * 1e-9
-        sample: _Sample = (arrival_s, stamp_ns, stamp_s, pos, quat, yaw)
-
-        last = src.last
-        if last is None:
-            src.frame_raw, src.frame_id = raw, _decode_frame_id(raw)
-            whole = cdr.whole_le_layout(len(raw))
-            src.whole_size, src.whole_unpack, src.whole_slen = whole.size, whole.unpack, len(raw)
-            self._accept(src, sample)
-            return None
-        last_ns = last[1]
-        # 6. duplicate / out of order; 7. late; 8. jump.
-        if stamp_ns == last_ns:
-            return RejectReason.DUPLICATE
-        reason: RejectReason | None = None
-        if stamp_ns < last_ns:
-            reason = RejectReason.OUT_OF_ORDER
-        elif arrival_s - stamp_s - src.min_delay_s > MAX_LATENCY_GROWTH_S:
-            return RejectReason.LATE  # not a re-anchor candidate: a clock reset shows as out of order
-        else:
-            # As _jump(last, (src.vel, src.yaw_rate), sample), inlined.
-            dt = (stamp_ns - last_ns) * 1e-9
-            horizon = MAX_VELOCITY_BASELINE_S if dt > MAX_VELOCITY_BASELINE_S else dt
-            scale = dt / JUMP_WINDOW_S
-            if not scale > 1.0:
-                scale = 1.0
-            (sx, sy, sz), (rx, ry, rz), (vx, vy, vz) = pos, last[3], src.vel
-            dx, dy, dz = sx - (rx + vx * horizon), sy - (ry + vy * horizon), sz - (rz + vz * horizon)
-            if _sqrt(dx * dx + dy * dy + dz * dz) > self._max_jump_m * scale:
-                reason = RejectReason.JUMP
-            else:
-                lim_yaw = self._max_yaw_jump_rad * scale
-                if lim_yaw < _PI:
-                    a = _fmod(yaw - (last[5] + src.yaw_rate * horizon) + _PI, _TWO_PI)  # frames.wrap_pi
-                    if a <= 0.0:
-                        a += _TWO_PI
-                    if abs(a - _PI) > lim_yaw:
-                        reason = RejectReason.JUMP
-        if reason is not None:
-            return None if self._candidate(src, sample) else reason
-        # _accept(src, sample) and _update_velocity(src), written out for the common case (same
-        # steps in the same order).
-        interval = arrival_s - last[0]
-        if not interval > 0.0:
-            interval = 0.0
-        ewma = src.ewma_dt
-        src.ewma_dt = interval if ewma is None else _EWMA_KEEP * ewma + RATE_EWMA_ALPHA * interval
-        src.last = sample
-        delay = arrival_s - stamp_s
-        if delay < src.min_delay_s:
-            src.min_delay_s = delay
-        recent = src.recent
-        recent.append(sample)
-        limit = stamp_ns - _VELOCITY_BASELINE_NS
-        before = src.before
-        while recent[0][1] <= limit:  # never the sample just added: its stamp is above the limit
-            before = recent.popleft()
-        src.before = before
-        if before is None or len(recent) == _HISTORY:
-            before = recent[0]  # none old enough among the last _HISTORY: the oldest of them
-        dt = (stamp_ns - before[1]) * 1e-9
-        if 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
-            (bx, by, bz) = before[3]
-            vx, vy, vz = (sx - bx) / dt, (sy - by) / dt, (sz - bz) / dt
-            speed2 = vx * vx + vy * vy + vz * vz
-            if speed2 > _MAX_SPEED2 and (speed := _sqrt(speed2)) > MAX_SPEED_MPS:
-                f = MAX_SPEED_MPS / speed
-                vx, vy, vz = vx * f, vy * f, vz * f
-            a = _fmod(yaw - before[5] + _PI, _TWO_PI)  # frames.wrap_pi
-            if a <= 0.0:
-                a += _TWO_PI
-            yaw_rate = (a - _PI) / dt
-            if not yaw_rate < MAX_YAW_RATE_RADPS:
-                yaw_rate = MAX_YAW_RATE_RADPS
-            elif not yaw_rate > -MAX_YAW_RATE_RADPS:
-                yaw_rate = -MAX_YAW_RATE_RADPS
-            src.vel, src.yaw_rate = (vx, vy, vz), yaw_rate
-        else:
-            src.vel, src.yaw_rate = _ZERO3, 0.0
-        if src.candidates:
-            src.candidates.clear()
-        src.accepted += 1
-        src.version += 1
-        return None
+        return True
 
     def _to_world(self, src: _Source, p_src: Pos3, q_src: Quat4) -> tuple[Pos3, Quat4] | None:
         """The source's frame to ENU, then its alignment; None if the result is out of range."""
@@ -580,24 +495,26 @@ class Fusion:
         n = math.sqrt(rx * rx + ry * ry + rz * rz + rw * rw)
         return pos, (rx / n, ry / n, rz / n, rw / n)
 
-    def _jump(self, ref: _Sample, s: _Sample) -> RejectReason | None:
-        """The jump check of a re-anchor candidate against the previous one (no velocity)."""
+    def _jump(self, ref: _Sample, vel: Pos3, yaw_rate: float, s: _Sample) -> RejectReason | None:
+        """Check 8: ``s`` against ``ref`` moved on by ``vel`` (ENU m/s) and ``yaw_rate`` (rad/s) over
+        their stamp spacing (at most MAX_VELOCITY_BASELINE_S of it), within the limits per
+        JUMP_WINDOW_S of that spacing."""
         dt = (s[1] - ref[1]) * 1e-9
-        horizon = min(dt, MAX_VELOCITY_BASELINE_S)
-        scale = max(1.0, dt / JUMP_WINDOW_S)
-        lim_p, lim_yaw = self._max_jump_m * scale, self._max_yaw_jump_rad * scale
-        (sx, sy, sz), (rx, ry, rz), (vx, vy, vz) = s[3], ref[3], _ZERO3
+        horizon = dt if dt < MAX_VELOCITY_BASELINE_S else MAX_VELOCITY_BASELINE_S
+        scale = dt / JUMP_WINDOW_S if dt > JUMP_WINDOW_S else 1.0
+        (sx, sy, sz), (rx, ry, rz), (vx, vy, vz) = s[3], ref[3], vel
         dx, dy, dz = sx - (rx + vx * horizon), sy - (ry + vy * horizon), sz - (rz + vz * horizon)
-        if math.sqrt(dx * dx + dy * dy + dz * dz) > lim_p:
+        if math.sqrt(dx * dx + dy * dy + dz * dz) > self._max_jump_m * scale:
             return RejectReason.JUMP
-        if lim_yaw < math.pi and abs(frames.wrap_pi(s[5] - (ref[5] + 0.0 * horizon))) > lim_yaw:
+        lim_yaw = self._max_yaw_jump_rad * scale
+        if lim_yaw < math.pi and abs(wrap_pi(s[5] - (ref[5] + yaw_rate * horizon))) > lim_yaw:
             return RejectReason.JUMP
         return None
 
     def _candidate(self, src: _Source, s: _Sample) -> bool:
         """Track consecutive, self-consistent rejections; True if ``s`` re-anchored the source."""
         cands = src.candidates
-        if cands and (s[1] <= cands[-1][1] or self._jump(cands[-1], s) is not None):
+        if cands and (s[1] <= cands[-1][1] or self._jump(cands[-1], _ZERO3, 0.0, s) is not None):
             cands.clear()
         cands.append(s)
         if len(cands) < self.cfg.reanchor_after:
@@ -609,29 +526,9 @@ class Fusion:
         src.recent.clear()
         src.recent.extend(consistent[:-1])
         src.last = consistent[-2] if len(consistent) >= 2 else None
-        self._accept(src, s)
+        _accept(src, s)
         src.reanchors += 1
         return True
-
-    def _accept(self, src: _Source, s: _Sample) -> None:
-        arrival_s = s[0]
-        last = src.last
-        if last is not None:
-            interval = arrival_s - last[0]
-            if not interval > 0.0:
-                interval = 0.0
-            ewma = src.ewma_dt
-            src.ewma_dt = interval if ewma is None else _EWMA_KEEP * ewma + RATE_EWMA_ALPHA * interval
-        src.last = s
-        delay = arrival_s - s[2]
-        if delay < src.min_delay_s:
-            src.min_delay_s = delay
-        src.recent.append(s)
-        _update_velocity(src)
-        if src.candidates:
-            src.candidates.clear()
-        src.accepted += 1
-        src.version += 1
 
     # --- output ------------------------------------------------------------------
 
@@ -677,24 +574,13 @@ class Fusion:
 
             prev = self._yaw_unwrapped
             if prev is not None:
-                a = _fmod(yaw - prev + _PI, _TWO_PI)  # frames.wrap_pi
-                if a <= 0.0:
-                    a += _TWO_PI
-                yaw = prev + (a - _PI)
+                yaw = prev + wrap_pi(yaw - prev)
             self._yaw_unwrapped = yaw
             self._seq += 1
             age_s = now_s - t_s
             if not age_s > 0.0:
                 age_s = 0.0
-            pose: FusedPose = _new_object(FusedPose)  # as _new_pose, written out
-            _set_t(pose, t_s)
-            _set_stamp(pose, primary[2])
-            _set_pos(pose, _array(pos))
-            _set_quat(pose, _array(quat))
-            _set_yaw(pose, yaw)
-            _set_age(pose, age_s)
-            _set_used(pose, used)
-            _set_seq(pose, self._seq)
+            pose = _new_pose(t_s, primary[2], np.array(pos), np.array(quat), yaw, age_s, used, self._seq)
             self._last_key, self._last_pose = key, pose
             return pose
         finally:
@@ -724,7 +610,7 @@ class Fusion:
             (lx, ly, lz), (vx, vy, vz) = last[3], src.vel
             ex, ey, ez = lx + vx * h, ly + vy * h, lz + vz * h
             if used:
-                if _sqrt((ex - rx) ** 2 + (ey - ry) ** 2 + (ez - rz) ** 2) > max_jump_m:
+                if math.sqrt((ex - rx) ** 2 + (ey - ry) ** 2 + (ez - rz) ** 2) > max_jump_m:
                     src.excluded += 1
                     continue
                 if arrival_s > t_s:  # as max() over the used ones, in their order
@@ -738,7 +624,7 @@ class Fusion:
             if q[0] * q_ref[0] + q[1] * q_ref[1] + q[2] * q_ref[2] + q[3] * q_ref[3] < 0.0:
                 w = -w  # q and -q are one attitude: average on q_ref's side
             ax, ay, az, aw = ax + w * q[0], ay + w * q[1], az + w * q[2], aw + w * q[3]
-        n = _sqrt(ax * ax + ay * ay + az * az + aw * aw)
+        n = math.sqrt(ax * ax + ay * ay + az * az + aw * aw)
         quat = (ax / n, ay / n, az / n, aw / n)
         return tuple(used), t_s, (px / wsum, py / wsum, pz / wsum), quat, _yaw(quat)
 
@@ -767,46 +653,60 @@ class Fusion:
         return out
 
 
-def _update_velocity(src: _Source) -> None:
-    """``src.vel`` (ENU m/s), ``src.yaw_rate`` (rad/s) after a sample was added to ``src.recent``:
-    from the last sample and the newest one at least VELOCITY_BASELINE_S older (or the oldest of
-    the last _HISTORY), by stamp spacing; bounded; zero if unknown."""
+def _frame_verdict(src: _Source, raw: bytes) -> RejectReason | None:
+    """Check 3 for frame_id bytes other than the source's: a string the decoder would refuse is
+    ``bad_string``; a valid one is another frame unless the source has none yet."""
+    try:
+        cdr.decode_frame_id(raw)
+    except cdr.PoseDecodeError:
+        return RejectReason.BAD_STRING
+    return None if src.frame_raw is None else RejectReason.FRAME_CHANGED
+
+
+def _accept(src: _Source, s: _Sample) -> None:
+    """Store ``s`` as the source's last sample: its arrival rhythm (``ewma_dt``), its smallest delay,
+    and its velocity: ``vel`` (ENU m/s) and ``yaw_rate`` (rad/s) from ``s`` and the newest sample at
+    least VELOCITY_BASELINE_S older (or the oldest of the last _HISTORY), by stamp spacing; bounded;
+    zero if unknown."""
+    arrival_s, stamp_ns = s[0], s[1]
+    last = src.last
+    if last is not None:
+        interval = arrival_s - last[0]
+        if not interval > 0.0:
+            interval = 0.0
+        ewma = src.ewma_dt
+        src.ewma_dt = interval if ewma is None else _EWMA_KEEP * ewma + RATE_EWMA_ALPHA * interval
+    src.last = s
+    delay = arrival_s - s[2]
+    if delay < src.min_delay_s:
+        src.min_delay_s = delay
+    if src.candidates:
+        src.candidates.clear()
+    src.accepted += 1
+    src.version += 1
+
     recent = src.recent
-    last = recent[-1]
-    last_ns = last[1]
-    limit = last_ns - _VELOCITY_BASELINE_NS
+    recent.append(s)
+    limit = stamp_ns - _VELOCITY_BASELINE_NS
     before = src.before
-    while recent[0][1] <= limit:
+    while recent[0][1] <= limit:  # never ``s`` itself: its stamp is above the limit
         before = recent.popleft()
     src.before = before
     if before is None or len(recent) == _HISTORY:
-        before = recent[0]
-    dt = (last_ns - before[1]) * 1e-9
+        before = recent[0]  # none old enough among the last _HISTORY: the oldest of them
+    dt = (stamp_ns - before[1]) * 1e-9
     if not 0.0 < dt <= MAX_VELOCITY_BASELINE_S:
         src.vel, src.yaw_rate = _ZERO3, 0.0
         return
-    (lx, ly, lz), (bx, by, bz) = last[3], before[3]
+    (lx, ly, lz), (bx, by, bz) = s[3], before[3]
     vx, vy, vz = (lx - bx) / dt, (ly - by) / dt, (lz - bz) / dt
-    speed = _sqrt(vx * vx + vy * vy + vz * vz)
-    if speed > MAX_SPEED_MPS:
-        f = MAX_SPEED_MPS / speed
+    speed2 = vx * vx + vy * vy + vz * vz
+    if speed2 > _MAX_SPEED2:
+        f = MAX_SPEED_MPS / math.sqrt(speed2)
         vx, vy, vz = vx * f, vy * f, vz * f
-    a = _fmod(last[5] - before[5] + _PI, _TWO_PI)  # frames.wrap_pi
-    if a <= 0.0:
-        a += _TWO_PI
-    yaw_rate = (a - _PI) / dt
+    yaw_rate = wrap_pi(s[5] - before[5]) / dt
     if not yaw_rate < MAX_YAW_RATE_RADPS:
         yaw_rate = MAX_YAW_RATE_RADPS
     elif not yaw_rate > -MAX_YAW_RATE_RADPS:
         yaw_rate = -MAX_YAW_RATE_RADPS
     src.vel, src.yaw_rate = (vx, vy, vz), yaw_rate
-
-
-_decode_fields = cdr.decode_pose_fields
-_ENCAP_LE = cdr.ENCAP_CDR_LE
-_decode_frame_id = cdr.decode_frame_id
-_isfinite = math.isfinite
-_sqrt = math.sqrt
-_atan2 = math.atan2
-_fmod = math.fmod
-_array = np.array

@@ -10,17 +10,9 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-
-try:  # the gufunc behind np.linalg.solve (numpy >= 1.8, 2.x); the public call is the fallback
-    from numpy.linalg import _umath_linalg
-
-    _GESV: Any = _umath_linalg.solve
-except (ImportError, AttributeError):  # pragma: no cover - other numpy builds
-    _GESV = None
 
 # Padé [13/13] coefficients b_0..b_13 (Higham 2005, Table 2.3 and eq. 2.9).
 _B13 = (
@@ -50,19 +42,12 @@ def _identity(n: int) -> NDArray[np.float64]:
     return ident
 
 
-def _solve(p: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """p^-1 q: LAPACK's gesv, as np.linalg.solve calls it, without its wrapper's per-call cost
-    (the discretisation runs this once per new step length, which a jittery clock makes often).
-    p = V - U of the Padé approximant is well conditioned by construction (Higham 2005)."""
-    if _GESV is not None:
-        out: NDArray[np.float64] = _GESV(p, q, signature="dd->d")
-        if bool(np.isfinite(out).all()):
-            return out
-    return np.asarray(np.linalg.solve(p, q), dtype=np.float64)  # raises LinAlgError if singular
-
-
 def expm(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    """exp(a) of a real square matrix."""
+    """exp(a) of a real square matrix.
+
+    Raises ``ValueError`` for a matrix that is not square or not finite, and
+    ``numpy.linalg.LinAlgError`` if the Padé denominator is singular (it is not for a finite matrix).
+    """
     a = np.asarray(a, dtype=np.float64)
     if a.ndim != 2 or a.shape[0] != a.shape[1]:
         raise ValueError(f"expm needs a square matrix, got shape {a.shape}")
@@ -81,7 +66,8 @@ def expm(a: NDArray[np.float64]) -> NDArray[np.float64]:
     x6 = x4 @ x2
     u = x @ (x6 @ (b[13] * x6 + b[11] * x4 + b[9] * x2) + b[7] * x6 + b[5] * x4 + b[3] * x2 + b[1] * ident)
     v = x6 @ (b[12] * x6 + b[10] * x4 + b[8] * x2) + b[6] * x6 + b[4] * x4 + b[2] * x2 + b[0] * ident
-    r = _solve(v - u, v + u)
+    # (V - U)^-1 (V + U); V - U is well conditioned by construction (Higham 2005).
+    r = np.asarray(np.linalg.solve(v - u, v + u), dtype=np.float64)
     for _ in range(squarings):
         r = np.asarray(r @ r, dtype=np.float64)
     return r

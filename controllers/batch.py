@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import abc
 import math
+from collections import OrderedDict
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from typing import Any, ClassVar
 
@@ -105,16 +106,23 @@ def _group_ids(keys: Sequence[Hashable]) -> list[int]:
 
 
 class _LruCache:
+    """Values per step length (key :func:`_key`), at most ``_CACHE_SIZE`` of them: a jittery clock's
+    memory stays bounded, as in the scalar caches, and the least recently used is dropped first."""
+
     def __init__(self) -> None:
-        self._d: dict[float, Any] = {}
+        self._d: OrderedDict[float, Any] = OrderedDict()
 
     def get(self, key: float) -> Any:
-        return self._d.get(key)
+        """The value for ``key``, now the most recently used; None if there is none."""
+        value = self._d.get(key)
+        if value is not None:
+            self._d.move_to_end(key)
+        return value
 
     def put(self, key: float, value: Any) -> None:
-        if len(self._d) >= _CACHE_SIZE:  # a jittery clock: bound the memory as the scalar caches do
-            self._d.pop(next(iter(self._d)))
         self._d[key] = value
+        if len(self._d) > _CACHE_SIZE:
+            self._d.popitem(last=False)
 
 
 class _HodBank:

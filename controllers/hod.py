@@ -67,7 +67,8 @@ _FloatStep = tuple[tuple[tuple[float, ...], ...], tuple[float, ...], tuple[float
 
 
 class _FloatSteps:
-    """The discretiser's step matrices as Python floats, per step length (LRU like the discretiser).
+    """The discretiser's step matrices as Python floats, per step length, at most ``cache_size`` of
+    them, the least recently used dropped first (as in the discretiser).
 
     One HOD step is five dot products of five numbers: in plain floats that costs a fraction of
     numpy's per-call overhead on arrays this small. Shared by twin HODs like the discretiser.
@@ -83,6 +84,7 @@ class _FloatSteps:
         key = round(dt_s, 12)
         hit = self._cache.get(key)
         if hit is not None:
+            self._cache.move_to_end(key)
             return hit
         ad, bd0, bd1 = self.disc.matrices(dt_s)
         rows = tuple(tuple(r) for r in ad.tolist())

@@ -97,3 +97,25 @@ def test_cache_is_keyed_per_step_and_bounded() -> None:
     assert disc.matrices(0.01) is not first  # evicted (least recently used)
     with pytest.raises(ValueError):
         first[0][0, 0] = 1.0  # shared arrays are read-only
+
+
+def test_step_caches_drop_the_least_recently_used() -> None:
+    """The discretiser, the HOD's float steps and the batched laws' caches keep a step length that is
+    used again, and drop the one used longest ago."""
+    from controllers.batch import _CACHE_SIZE, _LruCache
+    from controllers.hod import _FloatSteps
+
+    disc = FohDiscretiser(np.array([[-1.0]]), np.array([[1.0]]), cache_size=3)
+    steps = _FloatSteps(FohDiscretiser(np.array([[-1.0]]), np.array([[1.0]])), "foh", cache_size=3)
+    for get in (disc.matrices, steps.get):
+        a, b = get(0.01), get(0.02)
+        get(0.03)
+        assert get(0.01) is a  # a hit: 0.01 is now the most recently used
+        get(0.04)  # full: drops 0.02, the least recently used
+        assert get(0.01) is a and get(0.02) is not b
+    cache = _LruCache()
+    for k in range(_CACHE_SIZE):
+        cache.put(float(k), str(k))
+    assert cache.get(0.0) == "0"
+    cache.put(-1.0, "new")
+    assert cache.get(0.0) == "0" and cache.get(1.0) is None and cache.get(-1.0) == "new"

@@ -49,6 +49,7 @@ from pymavlink import mavutil as mavutil  # re-exported: pymavlink with MAVLink 
 from gcs import frames
 from gcs.errors import EnvironmentProblem, UserFacingError
 from gcs.sequencer import CommandAck, LandedState, StatusText, VehicleEvent, VehicleHeartbeat
+from gcs.wire.signing import guard_signing_timestamps
 
 _mav = mavutil.mavlink
 
@@ -243,7 +244,7 @@ class MavlinkLink:
         if self.signing_key is not None:
             allow = (lambda _mav_obj, _msg_id: True) if self.accept_unsigned else None
             conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=allow)
-            _guard_signing_timestamps(conn.mav)
+            guard_signing_timestamps(conn.mav)
         self._conn = conn
         self._udp = isinstance(conn, mavutil.mavudp)
         self._datagram_open = False
@@ -524,30 +525,6 @@ class MavlinkLink:
 
     def _count(self, name: str) -> None:
         self.counters[name] = self.counters.get(name, 0) + 1
-
-
-def _guard_signing_timestamps(mav_obj: Any) -> None:
-    """Make a forged signature unable to lock a sender out.
-
-    pymavlink's ``check_signature`` stores a stream's timestamp *before* it checks the signature,
-    so one message with a wrong signature and a far-future timestamp, claiming to be the other end
-    (any of the 256 link ids), made every later genuine message of that end fail as a replay.
-    Wrapped: a failed check leaves the stored timestamp as it was."""
-    check = mav_obj.check_signature
-
-    def guarded(msgbuf: Any, src_system: int, src_component: int) -> bool:
-        stamps = mav_obj.signing.stream_timestamps
-        key = (msgbuf[-13], src_system, src_component)
-        before = stamps.get(key)
-        ok = bool(check(msgbuf, src_system, src_component))
-        if not ok:
-            if before is None:
-                stamps.pop(key, None)
-            else:
-                stamps[key] = before
-        return ok
-
-    mav_obj.check_signature = guarded
 
 
 def _upper_triangle_diag(diag: Sequence[float]) -> list[float]:

@@ -35,6 +35,7 @@ from gcs.frames import (
     quat_to_euler,
     yaw_ned_to_enu,
 )
+from gcs.wire.signing import guard_signing_timestamps
 from plant_sim.autopilot import Autopilot, MavCmd, MavResult, Setpoint, StateLike
 
 mavlink = mavutil.mavlink
@@ -171,30 +172,6 @@ def parse_setpoint(
     )
 
 
-def _guard_signing_timestamps(mav_obj: Any) -> None:
-    """Make a forged signature unable to lock a sender out.
-
-    pymavlink's ``check_signature`` stores a stream's timestamp *before* it checks the signature,
-    so one message with a wrong signature and a far-future timestamp, claiming to be the other end
-    (any of the 256 link ids), made every later genuine message of that end fail as a replay.
-    Wrapped: a failed check leaves the stored timestamp as it was."""
-    check = mav_obj.check_signature
-
-    def guarded(msgbuf: Any, src_system: int, src_component: int) -> bool:
-        stamps = mav_obj.signing.stream_timestamps
-        key = (msgbuf[-13], src_system, src_component)
-        before = stamps.get(key)
-        ok = bool(check(msgbuf, src_system, src_component))
-        if not ok:
-            if before is None:
-                stamps.pop(key, None)
-            else:
-                stamps[key] = before
-        return ok
-
-    mav_obj.check_signature = guarded
-
-
 def _bind_loopback_udpout(conn: Any) -> None:
     """Bind a ``udpout:`` socket whose destination is on loopback to 127.0.0.1 (ephemeral port).
 
@@ -263,7 +240,7 @@ class MavlinkEndpoint:
         if self.signing_key is not None:
             # No allow_unsigned_callback: every unsigned or badly signed message is rejected.
             conn.setup_signing(self.signing_key, sign_outgoing=True)
-            _guard_signing_timestamps(conn.mav)
+            guard_signing_timestamps(conn.mav)
         self._conn = conn
 
     def close(self) -> None:

@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import statistics
 import subprocess
 import time
 
 from benchmarks import transport
-from benchmarks.common import BenchContext, BenchError, BenchResult, Target, free_port
+from benchmarks.common import BenchContext, BenchError, BenchResult, Target
+from gcs.wire.ports import free_port
 
 NAME = "lockstep"
 TITLE = "lockstep SITL speed (sim s per wall s), circle, HODFC"
@@ -31,8 +31,8 @@ def lockstep_flight(ctx: BenchContext, duration_s: float, tag: str) -> dict[str,
     """One ``gcs fly --sim --lockstep`` circle; metrics.json's loop figures plus the process wall time."""
     record = ctx.work_dir / f"fly-{tag}"
     cmd = [ctx.python, "-m", "gcs", "fly", "--sim", "--lockstep", "--controller", "hodfc", "--traj", "circle",
-           "--duration", f"{duration_s:g}", "--mavlink", f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
-           "--zenoh-connect", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}", "--viewer", "none",
+           "--duration", f"{duration_s:g}", "--mavlink", f"udpin:127.0.0.1:{free_port('udp')}",
+           "--zenoh-connect", f"tcp/127.0.0.1:{free_port('tcp')}", "--viewer", "none",
            "--record", str(record), "--quiet"]
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ctx.env(), stdin=subprocess.DEVNULL)

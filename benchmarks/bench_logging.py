@@ -18,7 +18,6 @@ for 1 and 50 vehicles.
 from __future__ import annotations
 
 import math
-import socket
 import subprocess
 import threading
 import time
@@ -36,7 +35,8 @@ from benchmarks.bench_pipeline import (
     measurable_sizes,
     vehicles_text,
 )
-from benchmarks.common import BenchContext, BenchError, BenchResult, free_port, percentile, proc_cpu_s
+from benchmarks.common import BenchContext, BenchError, BenchResult, percentile, proc_cpu_s
+from gcs.wire.ports import free_port
 
 NAME = "logging"
 TITLE = "Rerun logging per tick and the station's CPU share at 120 Hz (1 and 50 vehicles)"
@@ -94,8 +94,8 @@ def cpu_share(ctx: BenchContext, track_s: float, tag: str) -> dict[str, float]:
     """CPU share of one core of ``gcs fly`` (its own process) over the tracking phase of a real-time hover."""
     record = ctx.work_dir / f"fly-{tag}"
     cmd = [ctx.python, "-m", "gcs", "fly", "--sim", "--controller", "hodfc", "--traj", "hover",
-           "--duration", f"{track_s:g}", "--mavlink", f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
-           "--zenoh-connect", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}", "--viewer", "none",
+           "--duration", f"{track_s:g}", "--mavlink", f"udpin:127.0.0.1:{free_port('udp')}",
+           "--zenoh-connect", f"tcp/127.0.0.1:{free_port('tcp')}", "--viewer", "none",
            "--record", str(record), "--disturb-endpoint", "none"]
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, env=ctx.env())

@@ -55,7 +55,6 @@ from benchmarks.common import (
     BenchResult,
     Helper,
     Target,
-    free_port,
     percentile,
     proc_cpu_s,
 )
@@ -65,6 +64,7 @@ from benchmarks.peers import (
     mavlink2_msgid,
     setpoint_time_boot_ms,
 )
+from gcs.wire.ports import free_port
 
 NAME = "pipeline"
 TITLE = "pose on Zenoh -> setpoint on the wire, 120 Hz real time, 1, 10 and 50 vehicles"
@@ -98,8 +98,8 @@ def station_run(ctx: BenchContext, track_s: float, tag: str) -> dict[str, Any]:
     from gcs.zenoh_conf import as_options, open_session
     from plant_sim.config import make_config, to_toml
 
-    zport = free_port(socket.SOCK_STREAM)
-    gcs_port, plant_side = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    zport = free_port("tcp")
+    gcs_port, plant_side = free_port("udp"), free_port("udp")
     endpoint = f"tcp/127.0.0.1:{zport}"
     pose_times: list[float] = []
     sp_times: list[float] = []
@@ -596,7 +596,7 @@ def _summarise(fleet: StandInFleet, window_ns: tuple[int, int], n: int,
 def fleet_floor_run(ctx: BenchContext, n: int, floor_s: float, tag: str) -> FleetRun:
     """The transport floor for ``n`` vehicles: the same stand-in streams answered by the echo peer
     (one Zenoh session, one subscriber per vehicle, one setpoint datagram per pose)."""
-    zport = free_port(socket.SOCK_STREAM)
+    zport = free_port("tcp")
     endpoint = f"tcp/127.0.0.1:{zport}"
     vehicles = [StandInVehicle(f"drone{i + 1}", 0, (x, y, 1.0)) for i, (x, y) in enumerate(grid_offsets(n))]
     with StandInFleet(vehicles, endpoint, telemetry=False) as fleet:
@@ -632,9 +632,9 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
     station's CPU share (``/proc/PID/stat``, all its threads) over the same window."""
     from gcs.config import ConfigError, load_fleet
 
-    zport = free_port(socket.SOCK_STREAM)
+    zport = free_port("tcp")
     endpoint = f"tcp/127.0.0.1:{zport}"
-    ports = [free_port(socket.SOCK_DGRAM) for _ in range(n)]
+    ports = [free_port("udp") for _ in range(n)]
     cfg_path = ctx.work_dir / f"fleet-{tag}.toml"
     cfg_path.write_text(fleet_toml(ports, endpoint, track_s), encoding="utf-8")
     try:

@@ -16,7 +16,6 @@ import math
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -415,13 +414,6 @@ class Helper:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-
-def free_port(kind: int) -> int:
-    """A free loopback port (``socket.SOCK_STREAM`` or ``socket.SOCK_DGRAM``)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def proc_cpu_s(pid: int) -> float:

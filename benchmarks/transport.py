@@ -21,8 +21,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
-from benchmarks.common import BenchContext, BenchError, Helper, free_port
+from benchmarks.common import BenchContext, BenchError, Helper
 from benchmarks.peers import setpoint_time_boot_ms
+from gcs.wire.ports import free_port
 
 KEY = "bench/transport/pose"
 
@@ -61,7 +62,7 @@ def echo_transport(ctx: BenchContext) -> Iterator[Transport]:
 
     from gcs.zenoh_conf import as_options, open_session
 
-    zport, uport = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_DGRAM)
+    zport, uport = free_port("tcp"), free_port("udp")
     endpoint = f"tcp/127.0.0.1:{zport}"
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", uport))

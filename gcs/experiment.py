@@ -44,7 +44,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -62,6 +61,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from gcs.errors import UserFacingError, did_you_mean
 from gcs.recordings import EXPERIMENT_FORMAT, format_fields
+from gcs.wire.ports import free_port
 
 CONTROLLERS: tuple[str, ...] = ("hodfc", "pid", "adrc")
 METRICS: tuple[str, ...] = ("mae", "iae", "itae")
@@ -521,24 +521,6 @@ class RunOutcome:
         return self.status == "ok"
 
 
-_ports_lock = threading.Lock()
-_ports_given: set[tuple[str, int]] = set()
-
-
-def _free_port(kind: str) -> int:
-    """A free 127.0.0.1 port (``"udp"`` or ``"tcp"``), never one this process already handed out."""
-    stype = socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM
-    with _ports_lock:
-        for _ in range(50):
-            with socket.socket(socket.AF_INET, stype) as s:
-                s.bind(("127.0.0.1", 0))
-                port = int(s.getsockname()[1])
-            if (kind, port) not in _ports_given:
-                _ports_given.add((kind, port))
-                return port
-    raise OSError("no free port on 127.0.0.1")
-
-
 def _error_sentence(stderr: str, exit_code: int | None) -> str:
     """The ``error: ...`` sentence ``gcs fly`` printed (its CLI's one-line failure), else the tail."""
     lines = [ln.rstrip() for ln in stderr.splitlines()]
@@ -626,8 +608,8 @@ class FlightRunner:
     def _fly_once(self, spec: RunSpec) -> tuple[int | None, str]:
         from gcs.config import toml_dumps
 
-        data = _merge(spec.config, {"mavlink": {"connection": f"udpin:127.0.0.1:{_free_port('udp')}"},
-                                    "zenoh": {"connect": [f"tcp/127.0.0.1:{_free_port('tcp')}"]}})
+        data = _merge(spec.config, {"mavlink": {"connection": f"udpin:127.0.0.1:{free_port('udp')}"},
+                                    "zenoh": {"connect": [f"tcp/127.0.0.1:{free_port('tcp')}"]}})
         cfg_path = spec.run_dir / FLIGHT_CONFIG_FILE
         cfg_path.write_text(f"# {spec.label}: written by gcs experiment\n" + toml_dumps(data), encoding="utf-8")
         # No command-disturbance endpoint: scheduled disturbances need none, and parallel flights

@@ -30,7 +30,6 @@ from __future__ import annotations
 import os
 import shlex
 import signal
-import socket
 import subprocess
 import tempfile
 from collections.abc import Sequence
@@ -44,6 +43,7 @@ from gcs import dashboard
 from gcs.cli import app, exit_codes_epilog
 from gcs.errors import UserFacingError
 from gcs.rerun_log import ViewerUnavailable, read_rrd, web_viewer_url
+from gcs.wire.ports import free_port
 
 RRD_FILE = "flight.rrd"
 BLUEPRINT_FILE = "dashboard.rbl"
@@ -340,8 +340,8 @@ def _viewer_plan(exe: str, files: list[Path], *, serve: bool, web_port: int | No
                  grpc_port: int | None) -> ReplayPlan:
     if not serve:
         return ReplayPlan([exe, *map(str, files)], files)
-    wp = web_port if web_port else _free_port()
-    gp = grpc_port if grpc_port else _free_port()
+    wp = web_port if web_port else free_port("tcp")
+    gp = grpc_port if grpc_port else free_port("tcp")
     cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(wp), "--port", str(gp),
            *map(str, files)]
     return ReplayPlan(cmd, files, web_viewer_url(wp, gp))
@@ -356,12 +356,6 @@ def _writable_dir(preferred: Path) -> Path:
         return preferred
     except OSError:
         return Path(tempfile.mkdtemp(prefix="gcs-replay-"))
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass(frozen=True)

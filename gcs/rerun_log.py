@@ -99,6 +99,7 @@ from numpy.typing import ArrayLike
 
 from gcs import dashboard
 from gcs.errors import EnvironmentProblem
+from gcs.wire.ports import free_port
 from gcs.writer_pool import WriterPool
 
 ViewerMode = Literal["none", "spawn", "serve", "connect"]
@@ -461,12 +462,6 @@ def web_viewer_url(web_port: int, grpc_port: int, *, renderer: str | None = None
     return f"http://127.0.0.1:{web_port}/?url={src}" + (f"&renderer={renderer}" if renderer else "")
 
 
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _finite3(v: Any) -> tuple[float, float, float]:
     a = np.asarray(v, dtype=np.float64).reshape(3)
     if not np.all(np.isfinite(a)):
@@ -678,7 +673,7 @@ class RerunLog:
         if exe is None:
             self._viewer_problem("no rerun binary to host the web viewer; connect a viewer to " + str(self.viewer_url))
             return
-        port = self.web_port or _free_tcp_port()
+        port = self.web_port or free_port("tcp")
         try:
             self._web_viewer = subprocess.Popen(
                 [exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(port),

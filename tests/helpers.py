@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import random
-import socket
 import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+from gcs.wire.ports import free_port
 
 #: Ports handed to tests come from below the kernel's ephemeral range (32768-60999 here; see
 #: /proc/sys/net/ipv4/ip_local_port_range). A port taken with bind(0) is an ephemeral one: until
@@ -15,33 +15,16 @@ from pathlib import Path
 #: connection) may get the same number, and then a plant's heartbeats to "the station" arrive at
 #: its own socket (pymavlink binds with SO_REUSEADDR): a flaky "no MAVLink at all".
 _PORT_RANGE = (20000, 32000)
-_handed_out: set[tuple[int, int]] = set()
-_rng = random.Random()
-
-
-def _free_port(kind: int) -> int:
-    for _ in range(1000):
-        port = _rng.randrange(*_PORT_RANGE)
-        if (kind, port) in _handed_out:  # given to a test that may not have bound it yet
-            continue
-        with socket.socket(socket.AF_INET, kind) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        _handed_out.add((kind, port))
-        return port
-    raise AssertionError(f"no free port in {_PORT_RANGE}")
 
 
 def free_tcp_port() -> int:
     """A free TCP port on 127.0.0.1, outside the ephemeral range, not handed out before."""
-    return _free_port(socket.SOCK_STREAM)
+    return free_port("tcp", port_range=_PORT_RANGE)
 
 
 def free_udp_port() -> int:
     """A free UDP port on 127.0.0.1, outside the ephemeral range, not handed out before."""
-    return _free_port(socket.SOCK_DGRAM)
+    return free_port("udp", port_range=_PORT_RANGE)
 
 
 def reap(proc: subprocess.Popen[str]) -> None:

@@ -15,7 +15,7 @@ Entity layout (logged by :class:`gcs.rerun_log.RerunLog`; ENU world frame, SI un
   along body +x) show the heading; ``world/vehicle/body`` a box the size of the airframe
 * ``world/geofence``           static wireframe box: the configured geofence (m)
 * ``channels/<ch>/ref|actual|error|cmd``  for ch in z, yaw, x, y: Scalars per tick. ref, actual and
-  error = ref - actual in m (rad for yaw, error wrapped to [-pi, pi)); cmd the applied ENU velocity
+  error = ref - actual in m (rad for yaw, error wrapped to (-pi, pi]); cmd the applied ENU velocity
   command in m/s (yaw rate in rad/s)
 * ``health/<source>/rate_hz|age_ms|rejected``  per mocap source, ~10 Hz: accepted-sample rate (Hz),
   age of the newest accepted sample (ms), rejections so far (count, all reasons)

@@ -59,6 +59,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from controllers.batch import wrap_pi
 from gcs.errors import UserFacingError, did_you_mean
 from gcs.recordings import EXPERIMENT_FORMAT, format_fields
 from gcs.wire.ports import free_port
@@ -1002,7 +1003,7 @@ def plot_scenario(scenario_id: str, title: str, channels: Sequence[str], outcome
         for ctl, c in runs:
             err = c[ref] - c[act]
             if ch == "yaw":
-                err = (err + np.pi) % (2 * np.pi) - np.pi
+                err = wrap_pi(err)
             col = COLOURS.get(ctl)
             axes[0].plot(c["t"], c[act], color=col, lw=1.0, label=ctl.upper())
             axes[1].plot(c["t"], err, color=col, lw=1.0, label=ctl.upper())

@@ -7,7 +7,6 @@ agree exactly.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -16,6 +15,7 @@ import pyarrow as pa
 from numpy.typing import NDArray
 
 from controllers import metrics
+from controllers.batch import wrap_pi
 
 CHANNELS: tuple[str, ...] = ("x", "y", "z", "yaw")
 METRIC_KEYS: tuple[str, ...] = ("mae", "iae", "itae")
@@ -41,12 +41,6 @@ def _floats(data: pa.Table | Mapping[str, Any], name: str) -> NDArray[np.float64
         return np.array([np.nan if v is None else float(v) for v in col], dtype=np.float64)
 
 
-def wrap_error(err_rad: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Angle errors wrapped to [-pi, pi) (the absolute value is what the metrics use)."""
-    out: NDArray[np.float64] = np.mod(err_rad + math.pi, 2.0 * math.pi) - math.pi
-    return out
-
-
 def _summary(t: NDArray[np.float64], err: NDArray[np.float64], dt_s: float) -> dict[str, float | None]:
     ok = np.isfinite(err) & np.isfinite(t)
     if not np.any(ok):
@@ -61,7 +55,7 @@ def compute_metrics(table: pa.Table | Mapping[str, Any], rate_hz: float) -> dict
     ``x_ref y_ref z_ref yaw_ref``, ``phase``; ENU m, rad). Only rows with
     ``phase == "track"`` count; ``t`` (s since the trajectory started) weights
     ITAE; every sample stands for ``1 / rate_hz`` s (the paper's fixed-rate sums).
-    The yaw error is wrapped to [-pi, pi); ``xy`` is the planar distance
+    The yaw error is wrapped to (-pi, pi]; ``xy`` is the planar distance
     sqrt(e_x^2 + e_y^2). Rows whose error is not finite (no pose that tick) are
     left out of that channel. A channel without any row gives ``None`` values.
 
@@ -77,7 +71,7 @@ def compute_metrics(table: pa.Table | Mapping[str, Any], rate_hz: float) -> dict
     errors: dict[str, NDArray[np.float64]] = {}
     for ch in CHANNELS:
         err = _floats(table, f"{ch}_ref")[track] - _floats(table, ch)[track]
-        errors[ch] = wrap_error(err) if ch == "yaw" else err
+        errors[ch] = wrap_pi(err) if ch == "yaw" else err
     out = {ch: _summary(t, errors[ch], dt_s) for ch in CHANNELS}
     ex, ey = errors["x"], errors["y"]
     both = np.isfinite(ex) & np.isfinite(ey)

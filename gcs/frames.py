@@ -25,6 +25,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from controllers.angles import wrap_pi as wrap_pi  # an angle wrapped to (-pi, pi], rad; re-exported
+
 Vec = NDArray[np.float64]
 SourceFrame = Literal["enu", "ned", "yup"]
 SOURCE_FRAMES: tuple[str, ...] = ("enu", "ned", "yup")
@@ -35,14 +37,6 @@ SOURCE_FRAMES: tuple[str, ...] = ("enu", "ned", "yup")
 _R_ENU_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _R_ENU_FROM_YUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 _R_FLU_FROM_FRD = np.diag([1.0, -1.0, -1.0])
-
-
-def wrap_pi(angle_rad: float) -> float:
-    """Wrap an angle to (-pi, pi]."""
-    a = math.fmod(angle_rad + math.pi, 2.0 * math.pi)
-    if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
 
 
 # --- positions, velocities, yaw: ENU <-> NED ---------------------------------

@@ -32,6 +32,7 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
+from controllers.batch import wrap_pi
 from gcs.cli import app, exit_codes_epilog
 from gcs.errors import UserFacingError
 from gcs.recordings import (
@@ -383,7 +384,7 @@ def plot_runs(runs: Sequence[Run], out_dir: Path) -> list[Path]:
                 axes[0].plot(t, c[ref], "k--", lw=1.2, label="reference")
             err = c[ref] - c[act]
             if ch == "yaw":
-                err = (err + np.pi) % (2 * np.pi) - np.pi
+                err = wrap_pi(err)
             line = axes[0].plot(t, c[act], lw=1.0, label=run.label)[0]
             axes[1].plot(t, err, lw=1.0, label=run.label)
             axes[2].plot(t, c[cmd], lw=1.0, label=run.label)

@@ -97,6 +97,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
+from controllers.batch import wrap_pi
 from gcs import dashboard
 from gcs.errors import EnvironmentProblem
 from gcs.wire.ports import free_port
@@ -222,11 +223,6 @@ def _vec_type(pa: Any, size: int) -> Any:
 def _drain(queue: collections.deque[Any]) -> list[Any]:
     """What ``queue`` holds now, popped (a thread appending meanwhile leaves its item for the next drain)."""
     return [queue.popleft() for _ in range(len(queue))]
-
-
-def _wrap_rad(a: Any) -> Any:
-    """Angles wrapped to [-pi, pi) (NaN stays NaN); numpy arrays."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _rgba(rgb: tuple[int, int, int]) -> int:
@@ -1125,7 +1121,7 @@ class RerunLog:
         latency_ok = np.isfinite(lm[:, 2])  # NaN (no new pose this tick) is not plotted
         entities = list(self._channel_entities)
         parts = [m, m[:, _ROW_REF:_ROW_REF + 4] - m[:, _ROW_POSE:_ROW_POSE + 4]]  # the rows and their errors
-        parts[1][:, 3] = _wrap_rad(parts[1][:, 3])
+        parts[1][:, 3] = wrap_pi(parts[1][:, 3])
         order = list(_SERIES_COL)
         if aligned:
             entities.append(f"{root}/loop/overruns")

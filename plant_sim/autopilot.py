@@ -29,7 +29,8 @@ from typing import Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-from gcs.frames import wrap_pi, yaw_from_quat
+from controllers.angles import wrap_pi
+from gcs.frames import yaw_from_quat
 from plant_sim.config import ArduPilotParams, Px4Params
 
 # --- MAVLink numbers (common.xml) ----------------------------------------------------

@@ -38,14 +38,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from controllers.angles import wrap_pi
 from plant_sim.airframes import GRAVITY_MPS2, Airframe
-
-
-def _wrap_pi(a: float) -> float:
-    a = math.fmod(a + math.pi, 2.0 * math.pi)
-    if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
 
 
 def _qmul(
@@ -249,9 +243,9 @@ class InnerLoop:
         # Yaw setpoint integrates the yaw-rate setpoint and stays near the actual yaw.
         qx, qy, qz, qw = s[6], s[7], s[8], s[9]
         yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        err = _wrap_pi(self.yaw_sp_rad + yaw_rate_sp * dt - yaw)
+        err = wrap_pi(self.yaw_sp_rad + yaw_rate_sp * dt - yaw)
         err = min(max(err, -p.yaw_err_max_rad), p.yaw_err_max_rad)
-        yaw_sp = _wrap_pi(yaw + err)
+        yaw_sp = wrap_pi(yaw + err)
         self.yaw_sp_rad = yaw_sp
 
         # Desired attitude: body z = thrust direction, body x in the heading's vertical plane (PX4 bodyzToAttitude).

@@ -21,13 +21,13 @@ from collections.abc import Callable
 import numpy as np
 
 from benchmarks.common import BenchContext, BenchResult, Target
+from controllers import CHANNELS
 
 NAME = "controllers"
 TITLE = "controller step, µs per 120 Hz tick (4 channels per vehicle)"
 LAWS = ("hodfc", "pid", "adrc")
 VEHICLES = (1, 10, 50)
 PERIOD_S = 1.0 / 120.0
-CHANNELS = ("z", "yaw", "x", "y")
 
 
 def _signals(ticks: int, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

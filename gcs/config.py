@@ -28,7 +28,7 @@ import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -40,8 +40,10 @@ if TYPE_CHECKING:
     from gcs.trajectories import Trajectory
 
 ControllerName = Literal["hodfc", "pid", "adrc"]
+#: The control channels in controllers.CHANNELS's order (spelled here, not imported: the
+#: configuration loads without numpy, which every command's start would otherwise pay for).
 Channel = Literal["z", "yaw", "x", "y"]
-CHANNELS: tuple[str, ...] = ("z", "yaw", "x", "y")
+CHANNELS: tuple[str, ...] = get_args(Channel)
 
 _MODEL_CONFIG = ConfigDict(extra="forbid", frozen=True)
 _NO_OVERRIDES: Mapping[str, Any] = MappingProxyType({})

@@ -43,8 +43,9 @@ from typing import Any
 
 import numpy as np
 
+from gcs.config import CHANNELS
 from gcs.errors import FlightAborted
-from gcs.flight import _CHANNELS, MOCAP_FALLBACK_PERIODS, CommandEnu, Flight, LawStep, PendingTick
+from gcs.flight import MOCAP_FALLBACK_PERIODS, CommandEnu, Flight, LawStep, PendingTick
 
 #: The queue is polled at least this often (s of wall time), so Ctrl-C and the watchdogs are prompt.
 POLL_S = 0.05
@@ -163,7 +164,7 @@ class BatchControl:
         #: flight index -> (controller, row in its batch)
         self.row: dict[int, tuple[str, int]] = {}
         for name, idx in groups.items():
-            batch = batch_from_laws([[self.flights[i].core.laws[ch] for ch in _CHANNELS] for i in idx])
+            batch = batch_from_laws([[self.flights[i].core.laws[ch] for ch in CHANNELS] for i in idx])
             self.groups[name] = (batch, idx)
             for r, i in enumerate(idx):
                 self.row[i] = (name, r)
@@ -195,7 +196,7 @@ class BatchControl:
             assert s is not None
             ref, p = s.ref, s.pos_enu_m
             rp, rv, ra = ref.pos_enu_m, ref.vel_enu_mps, ref.acc_enu_mps2
-            # Columns in _CHANNELS order: z, yaw, x, y.
+            # Columns in CHANNELS order: z, yaw, x, y.
             r_arr[r] = (rp[2], ref.yaw_rad, rp[0], rp[1])
             rate[r] = (rv[2], ref.yaw_rate_radps, rv[0], rv[1])
             acc[r] = (ra[2], ref.yaw_acc_radps2, ra[0], ra[1])

@@ -63,7 +63,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from gcs import frames, simproto
-from gcs.config import FlightConfig, GeofenceConfig, LimitsConfig
+from gcs.config import CHANNELS, FlightConfig, GeofenceConfig, LimitsConfig
 from gcs.errors import FlightAborted
 from gcs.fusion import REJECTION_TEXT, FusedPose, Fusion, RejectReason
 from gcs.sequencer import (
@@ -89,7 +89,6 @@ MOCAP_FALLBACK_PERIODS = 1.5
 # The queue is polled at least this often (s of wall time) so Ctrl-C and watchdogs are prompt.
 _POLL_S = 0.05
 _PROGRESS_PERIOD_S = 0.2
-_CHANNELS = ("z", "yaw", "x", "y")
 #: Fusion health goes to the dashboard this often (s of flight clock).
 HEALTH_PERIOD_S = 0.1
 #: Real-time modes: the laws' step length is rounded to this grid, s (2^-17 s, about 7.6 us; a
@@ -191,7 +190,7 @@ class ControlCore:
               geofence: GeofenceConfig) -> ControlCore:
         from controllers import make_law
 
-        laws = {ch: make_law(controller, ch, dict(gains.get(ch, {}))) for ch in _CHANNELS}
+        laws = {ch: make_law(controller, ch, dict(gains.get(ch, {}))) for ch in CHANNELS}
         return cls(laws, limits, geofence)
 
     def reset(self, ref: RefPose, pos_enu_m: Any, yaw_rad: float) -> None:
@@ -220,7 +219,7 @@ class ControlCore:
         refs, meas = _channels(ref.pos_enu_m, ref.yaw_rad), _channels(pos_enu_m, yaw_rad)
         rates, accs = ref.rates(), ref.accelerations()
         u = {ch: float(self.laws[ch].update(refs[ch], meas[ch], dt_s, ref_rate=rates[ch], ref_acc=accs[ch]))
-             for ch in _CHANNELS}
+             for ch in CHANNELS}
         cmd, applied = self.finish(u, pos_enu_m, offset)
         for ch, value in applied.items():
             self.laws[ch].applied(value)
@@ -232,10 +231,10 @@ class ControlCore:
         applied). The second half of :meth:`step`, for a caller that stepped the laws itself (a
         fleet steps every vehicle's laws in one batch: :mod:`gcs.fleet_loop`)."""
         self.raw = dict(u)
-        off = {ch: float(offset.get(ch, 0.0)) for ch in _CHANNELS} if offset else None
-        cmd = self.limit({ch: u[ch] + off[ch] for ch in _CHANNELS} if off else u, pos_enu_m)
+        off = {ch: float(offset.get(ch, 0.0)) for ch in CHANNELS} if offset else None
+        cmd = self.limit({ch: u[ch] + off[ch] for ch in CHANNELS} if off else u, pos_enu_m)
         by = cmd.by_channel()
-        applied = {ch: by[ch] - off[ch] for ch in _CHANNELS} if off else by
+        applied = {ch: by[ch] - off[ch] for ch in CHANNELS} if off else by
         return cmd, applied
 
     def limit(self, u: Mapping[str, float], pos_enu_m: Any) -> CommandEnu:
@@ -1213,7 +1212,7 @@ class Flight:
         if self.excitation is not None and self.seq is not None and self.seq.phase is Phase.TRACK:
             push = self.excitation.offset(self._t_traj(now))
             if push:
-                offset = {ch: (offset or {}).get(ch, 0.0) + push.get(ch, 0.0) for ch in _CHANNELS}
+                offset = {ch: (offset or {}).get(ch, 0.0) + push.get(ch, 0.0) for ch in CHANNELS}
         # Each reference segment (take-off ramp, approach, hold, the trajectory) starts the laws'
         # reference differentiators anew on its own value and derivatives (ChannelLaw.restart_reference).
         segment = self.seq.reference if self.seq is not None else None
@@ -1404,7 +1403,7 @@ class Flight:
             x, y, z, yaw, stamp = float(p[0]), float(p[1]), float(p[2]), float(fused.yaw_rad), fused.stamp_s
         else:
             x = y = z = yaw = stamp = nan
-        u = cmd.by_channel() if cmd is not None else dict.fromkeys(_CHANNELS, nan)
+        u = cmd.by_channel() if cmd is not None else dict.fromkeys(CHANNELS, nan)
         row = {
             "t": t, "stamp": stamp, "x": x, "y": y, "z": z, "yaw": yaw,
             "x_ref": ref.pos_enu_m[0], "y_ref": ref.pos_enu_m[1], "z_ref": ref.pos_enu_m[2], "yaw_ref": ref.yaw_rad,
@@ -1415,12 +1414,12 @@ class Flight:
             "sources_used": float(len(fused.sources_used)) if fused is not None else 0.0,
         }
         if seq.output is Output.CONTROL and self.core.raw:
-            for ch in _CHANNELS:
+            for ch in CHANNELS:
                 row[f"u_raw_{ch}"] = self.core.raw[ch]
         if self._command_disturbed:
             # Columns appear with the first command-side disturbance (earlier rows read NaN).
-            off = self.disturber.offset(now) if seq.output is Output.CONTROL else dict.fromkeys(_CHANNELS, 0.0)
-            for ch in _CHANNELS:
+            off = self.disturber.offset(now) if seq.output is Output.CONTROL else dict.fromkeys(CHANNELS, 0.0)
+            for ch in CHANNELS:
                 row[f"u_dist_{ch}"] = off[ch]
         if self._marks:
             row["disturbance"] = "; ".join(self._marks)

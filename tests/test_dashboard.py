@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
+from controllers import CHANNELS
 from gcs import dashboard
 from gcs.fusion import FusedPose
 from gcs.rerun_log import MAX_QUEUED, RerunLog
@@ -26,7 +27,6 @@ from gcs.trajectories import make_trajectory
 
 RATE_HZ = 120.0
 DT = 1.0 / RATE_HZ
-CHANNELS = ("z", "yaw", "x", "y")
 SERIES = ("ref", "actual", "error", "cmd")
 
 

@@ -39,6 +39,14 @@ def test_defaults() -> None:
     assert cfg.viewer == "none"
 
 
+def test_channels_are_the_laws_channels_in_their_order() -> None:
+    """The configuration spells the channel names itself (it loads without numpy): they are
+    controllers.CHANNELS, in that order, the order of every recording's columns."""
+    import controllers
+
+    assert C.CHANNELS == controllers.CHANNELS == ("z", "yaw", "x", "y")
+
+
 def test_default_source_follows_the_vehicle() -> None:
     assert load_config(None, {"vehicle": "cf2"}).sources[0].key == "vrpn_mocap/cf2/pose"
 

@@ -21,7 +21,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-CHANNEL_ORDER: tuple[str, ...] = ("z", "yaw", "x", "y")
+from gcs.config import CHANNELS
+
+CHANNEL_ORDER: tuple[str, ...] = CHANNELS
 #: Doublet amplitude per channel at scale 1: m/s, rad/s on yaw.
 AMPLITUDE: Mapping[str, float] = {"z": 0.2, "yaw": 0.5, "x": 0.3, "y": 0.3}
 LEAD_S = 2.0

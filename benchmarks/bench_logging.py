@@ -4,7 +4,11 @@ for 1 and 50 vehicles.
 * :class:`gcs.rerun_log.RerunLog` writing a file (viewer "none"), called as the flight loop calls it,
   paced at 120 Hz: ``log_tick`` every tick (the cost in the caller, per call), plus ``log_loop``
   every tick and ``log_health`` every 12th (the dashboard's loop and health series), and the
-  background writer's time per tick (``RerunLog.write_s``: Arrow batches handed to Rerun);
+  background writer's time per tick (``RerunLog.write_s`` wall, ``write_cpu_s`` CPU: Arrow
+  batches handed to Rerun), at ``batch_s`` 0.1 (the default) and 1.0 (a large fleet's); the
+  caller's CPU also back to back (unpaced, as a fleet's vehicles are logged); and the whole
+  process's CPU per tick (Rerun's own threads included) less that of the same feed into a log
+  that keeps nothing;
 * CPU share: ``gcs fly --sim --traj hover`` in real time (1 vehicle, mocap mode, 120 Hz); the user +
   system CPU time of the ground station process alone (all its threads; the plant is a separate
   child process) over its tracking phase (from the ``-> track`` event to ``track ->``), divided
@@ -49,45 +53,91 @@ class _Ref:
     yaw_rad: float
 
 
-def rerun_costs(ctx: BenchContext, ticks: int, tag: str) -> dict[str, Any]:
-    """Per-call costs of the RerunLog calls of a tick (s) and the writer's time per tick (s)."""
+def _tick_inputs(k: int) -> tuple[float, Any, _Ref, dict[str, float]]:
+    """Tick ``k``'s flight time, fused pose, reference and commands: a circle at 1 m, turning."""
+    from gcs.fusion import FusedPose
+
+    t = k / RATE_HZ
+    pose = FusedPose(t, t, np.array([math.sin(0.4 * t), math.cos(0.4 * t), 1.0]),
+                     np.array([0.0, 0.0, math.sin(0.1 * t), math.cos(0.1 * t)]), 0.2 * t, 0.004, (0,), k)
+    return t, pose, _Ref((math.sin(0.4 * t), math.cos(0.4 * t), 1.0), 0.2 * t), {"x": 0.1, "y": -0.1, "z": 0.0,
+                                                                                  "yaw": 0.01}
+
+
+def rerun_costs(ctx: BenchContext, ticks: int, tag: str, *, batch_s: float = 0.1, paced: bool = True,
+                log: Any = None) -> dict[str, Any]:
+    """Per-call costs of the RerunLog calls of a tick, fed as the flight loop feeds them (s), the
+    writer's wall and CPU time per tick (s) and the process's CPU time per tick over the feed and
+    the close (s; Rerun's own threads included). ``paced``: real time at 120 Hz (a lone vehicle's
+    loop sleeps between ticks); else back to back (a fleet's vehicles are logged one after the
+    other). ``log``: a stand-in with RerunLog's calls, for the feed's own cost."""
     from gcs.config import load_config
-    from gcs.fusion import FusedPose, Fusion
+    from gcs.fusion import Fusion
     from gcs.rerun_log import RerunLog
 
     cfg = load_config(None, {})
     health = Fusion(cfg.sources, cfg.fusion).health(0.0)
-    log = RerunLog(ctx.work_dir / f"bench-{tag}.rrd", mode="none", recording_id=f"bench-{tag}", controller="hodfc",
-                   sources=[s.label for s in cfg.sources], compact_on_close=False)
+    if log is None:
+        log = RerunLog(ctx.work_dir / f"bench-{tag}.rrd", mode="none", recording_id=f"bench-{tag}",
+                       controller="hodfc", sources=[s.label for s in cfg.sources], compact_on_close=False,
+                       batch_s=batch_s)
     log.open()
-    period = 1.0 / RATE_HZ
-    tick_s, other_s = [], []
+    tick_s, tick_cpu_s, other_s = [], [], []
     nxt = time.monotonic()
+    p0 = time.process_time()
     try:
         for k in range(ticks):
-            t = k * period
-            pose = FusedPose(t, t, np.array([math.sin(0.4 * t), math.cos(0.4 * t), 1.0]),
-                             np.array([0.0, 0.0, math.sin(0.1 * t), math.cos(0.1 * t)]), 0.2 * t, 0.004, (0,), k)
-            ref = _Ref((math.sin(0.4 * t), math.cos(0.4 * t), 1.0), 0.2 * t)
-            u = {"x": 0.1, "y": -0.1, "z": 0.0, "yaw": 0.01}
-            t0 = time.perf_counter()
+            t, pose, ref, u = _tick_inputs(k)
+            t0, c0 = time.perf_counter(), time.thread_time()
             log.log_tick(t, pose, ref, u, scalars={"latency_ms": 1.0})
             t1 = time.perf_counter()
             log.log_loop(t, 1.0, 0)
+            c1 = time.thread_time()
             if k % 12 == 0:
                 log.log_health(t, health)
             t2 = time.perf_counter()
             tick_s.append(t1 - t0)
+            tick_cpu_s.append(c1 - c0)
             other_s.append(t2 - t1)
-            nxt += period
-            delay = nxt - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            if paced:
+                nxt += 1.0 / RATE_HZ
+                delay = nxt - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
     finally:
         log.close()
+    process_s = (time.process_time() - p0) / ticks
     if log.dropped or log.failures:
         raise BenchError(f"RerunLog dropped {log.dropped} items, {log.failures} write failures: {log.errors[-1:]}")
-    return {"log_tick": tick_s, "others": other_s, "writer_per_tick": log.write_s / max(1, log.ticks_logged)}
+    n = max(1, log.ticks_logged)
+    return {"log_tick": tick_s, "log_tick_loop_cpu": tick_cpu_s, "others": other_s, "process_per_tick": process_s,
+            "writer_per_tick": log.write_s / n, "writer_cpu_per_tick": log.write_cpu_s / n}
+
+
+class _NullLog:
+    """RerunLog's calls, keeping nothing: what feeding a log costs by itself."""
+
+    dropped = failures = 0
+    errors: list[str] = []
+    write_s = write_cpu_s = 0.0
+
+    def __init__(self) -> None:
+        self.ticks_logged = 0
+
+    def open(self) -> None:
+        pass
+
+    def log_tick(self, *_args: Any, **_kwargs: Any) -> None:
+        self.ticks_logged += 1
+
+    def log_loop(self, *_args: Any) -> None:
+        pass
+
+    def log_health(self, *_args: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def cpu_share(ctx: BenchContext, track_s: float, tag: str) -> dict[str, float]:
@@ -138,23 +188,37 @@ def run(ctx: BenchContext) -> BenchResult:
     ticks = 240 if ctx.quick else 1200
     track_s = 2.0 if ctx.quick else 20.0
     costs = [rerun_costs(ctx, ticks, str(rep)) for rep in range(ctx.repeats)]
+    slow = [rerun_costs(ctx, ticks, f"{rep}-1s", batch_s=1.0) for rep in range(ctx.repeats)]
+    burst = [rerun_costs(ctx, ticks, f"{rep}-burst", paced=False) for rep in range(ctx.repeats)]
+    feed = [rerun_costs(ctx, ticks, f"{rep}-null", log=_NullLog()) for rep in range(ctx.repeats)]
     shares = [cpu_share(ctx, track_s, str(rep)) for rep in range(ctx.repeats)]
     for label, q in (("p50", 50.0), ("p99", 99.0)):
         res.add("RerunLog.log_tick (caller)", label, "µs", [percentile(c["log_tick"], q) * 1e6 for c in costs])
     res.add("RerunLog.log_tick (caller)", "mean", "µs", [float(np.mean(c["log_tick"])) * 1e6 for c in costs])
     res.add("RerunLog.log_loop + log_health/12 (caller)", "mean", "µs",
             [float(np.mean(c["others"])) * 1e6 for c in costs])
+    res.add("RerunLog.log_tick + log_loop (caller)", "CPU per tick, real time", "µs",
+            [float(np.mean(c["log_tick_loop_cpu"])) * 1e6 for c in costs])
+    res.add("RerunLog.log_tick + log_loop (caller)", "CPU per tick, back to back", "µs",
+            [float(np.mean(c["log_tick_loop_cpu"])) * 1e6 for c in burst])
     res.add("RerunLog writer thread", "per tick", "µs", [c["writer_per_tick"] * 1e6 for c in costs])
+    for batch, runs in (("0.1", costs), ("1.0", slow)):
+        res.add(f"RerunLog writer thread, batch_s {batch}", "CPU per tick", "µs",
+                [c["writer_cpu_per_tick"] * 1e6 for c in runs])
+        res.add(f"RerunLog, batch_s {batch}, the whole process less the feed", "CPU per tick", "µs",
+                [(c["process_per_tick"] - f["process_per_tick"]) * 1e6 for c, f in zip(runs, feed, strict=True)])
     total = [float(np.mean(c["log_tick"]) + np.mean(c["others"]) + c["writer_per_tick"]) for c in costs]
     res.add("Rerun logging, all of it", "share of one core at 120 Hz", "%", [100 * v * RATE_HZ for v in total])
     cpu = res.add("gcs fly --sim, hover, tracking phase", "CPU share of one core", "%",
                   [100 * s["share"] for s in shares])
     res.add("gcs fly --sim, hover, tracking phase", "CPU per tick", "µs",
             [1e6 * s["share"] / RATE_HZ for s in shares])
-    res.notes.append(f"{ticks} ticks paced at 120 Hz per RerunLog run; the CPU share over {track_s:g} s of "
-                     f"tracking (the ground station process only; the plant is its child, not counted); "
-                     f"{ctx.repeats} repeats")
-    res.notes.append(f"gcs fly --sim's CPU share, best run: {cpu.best:.1f} % of one core (issue 8 sets no target "
+    res.notes.append(f"{ticks} ticks paced at 120 Hz per RerunLog run (batch_s 0.1 unless said; back to back: "
+                     f"unpaced); 'the whole process less the feed': process CPU over the feed and the close, "
+                     f"Rerun's own threads included, less the same feed into a log that keeps nothing; the CPU "
+                     f"share over {track_s:g} s of tracking (the ground station process only; the plant is its "
+                     f"child, not counted); {ctx.repeats} repeats")
+    res.notes.append(f"gcs fly --sim's CPU share, best run: {cpu.best:.1f} % of one core (no target is set "
                      "for it)")
     fleet_cpu(ctx, res)
     return res

@@ -1,32 +1,25 @@
-"""The cheap Rerun logging path (gcs.rerun_log): every tick's values read back from flight.rrd when the
-writer flushes a dozen ticks at a time (120 Hz, batch_s 0.1 s), malformed rows rejected and counted,
-and the cost per tick printed (caller and writer, wall and CPU).
-
-Also a measurement script for the report (a real-time 120 Hz feed; the module under test can be an
-older copy of gcs/rerun_log.py, to compare)::
-
-    .venv/bin/python tests/test_rerun_fast.py --seconds 20 --batch-s 0.1 [--module OLD_rerun_log.py]
+"""The Rerun logging path (gcs.rerun_log): every tick's values read back from flight.rrd when the
+writer flushes a dozen ticks at a time (120 Hz, batch_s 0.1 s), and malformed rows rejected and
+counted. What logging costs per tick is measured by ``gcs bench logging`` (benchmarks/bench_logging.py).
 """
 
 from __future__ import annotations
 
-import argparse
-import importlib.util
 import math
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType, SimpleNamespace
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import pytest
 
+from controllers import CHANNELS
+
 RATE_HZ = 120.0
 DT_S = 1.0 / RATE_HZ
-CHANNELS = ("z", "yaw", "x", "y")
 SERIES = ("ref", "actual", "error", "cmd")
 
 
@@ -85,82 +78,32 @@ def synthetic_ticks(n: int, *, missing: Callable[[int], bool] = lambda k: False,
     return out
 
 
-def feed(log: Any, ticks: list[Tick], *, per_flush: int | None = 12, paced: bool = False,
-         health: list[Health] | None = None, wait: Callable[..., None] | None = None,
-         combined: bool = False) -> dict[str, float]:
+def feed(log: Any, ticks: list[Tick], *, per_flush: int | None = 12, health: list[Health] | None = None,
+         wait: Callable[..., None] | None = None, combined: bool = False) -> None:
     """Feed ``log`` as the flight loop does (log_tick + log_loop every tick, log_health every 12th;
     ``combined``: the loop series passed to log_tick as ``loop=``).
 
     ``per_flush``: after every so many ticks wait (condition, deadline) until the writer has taken
-    them, so that each flush holds that many ticks, as at 120 Hz with batch_s = per_flush / 120 s;
-    ``paced``: real time at 120 Hz instead. Returns the caller's cost per tick, us (wall and CPU)."""
+    them, so that each flush holds that many ticks, as at 120 Hz with batch_s = per_flush / 120 s."""
     from gcs.fusion import FusedPose
 
     health = health or [Health("vicon", 120.0, 0.004, {"jump": 1}), Health("vrpn", 119.0, 0.005)]
-    wall = cpu = 0.0
-    nxt = time.monotonic()
     for k, tk in enumerate(ticks):
         pose = None if tk.pos_enu_m is None else FusedPose(
             t_s=tk.t_s, stamp_s=tk.t_s, pos_enu_m=np.array(tk.pos_enu_m), quat_enu_xyzw=np.array(tk.quat_enu_xyzw),
             yaw_rad=tk.yaw_rad, age_s=0.0, sources_used=(0,), seq=k)
         ref = SimpleNamespace(pos_enu_m=np.array(tk.ref_enu_m), yaw_rad=tk.ref_yaw_rad)
-        w0, c0 = time.perf_counter(), time.thread_time()
         if combined:
             log.log_tick(tk.t_s, pose, ref, tk.u, loop=(tk.latency_ms, tk.overruns))
         else:
             log.log_tick(tk.t_s, pose, ref, tk.u)
             log.log_loop(tk.t_s, tk.latency_ms, tk.overruns)
-        cpu += time.thread_time() - c0
-        wall += time.perf_counter() - w0
         if k % 12 == 0:
             log.log_health(tk.t_s, health)
-        if paced:
-            nxt += DT_S
-            delay = nxt - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)  # pacing the feed, not sequencing: nothing waits on it
-        elif per_flush and (k + 1) % per_flush == 0 and wait is not None:
+        if per_flush and (k + 1) % per_flush == 0 and wait is not None:
             done = k + 1
             wait(lambda done=done: log.ticks_logged >= done or bool(getattr(log, "rejected", None)), 30.0,
                  f"the writer to take {done} ticks", poll_s=0.0005)
-    n = max(1, len(ticks))
-    return {"caller_wall_us": wall / n * 1e6, "caller_cpu_us": cpu / n * 1e6}
-
-
-def _writer_cpu(module: ModuleType) -> list[float]:
-    """Count the writer thread's CPU time per flush (works on older copies without write_cpu_s)."""
-    acc = [0.0]
-    cls = module.RerunLog
-    original = cls._write
-
-    def timed(self: Any, *args: Any, **kwargs: Any) -> None:
-        c0 = time.thread_time()
-        try:
-            original(self, *args, **kwargs)
-        finally:
-            acc[0] += time.thread_time() - c0
-
-    cls._write = timed
-    return acc
-
-
-def measure(module: ModuleType, path: Path, ticks: list[Tick], *, batch_s: float, per_flush: int | None,
-            paced: bool, wait: Callable[..., None] | None = None, combined: bool = False) -> dict[str, float]:
-    """Caller and writer cost per tick of one RerunLog of ``module`` fed ``ticks``, us; and the whole
-    process's CPU per tick over the feed and close (Rerun's own threads included)."""
-    acc = _writer_cpu(module)
-    log = module.RerunLog(path, recording_id="fast", controller="hodfc", sources=["vicon", "vrpn"],
-                          batch_s=batch_s, compact_on_close=False)
-    log.open()
-    p0 = time.process_time()
-    try:
-        costs = feed(log, ticks, per_flush=per_flush, paced=paced, wait=wait, combined=combined)
-    finally:
-        log.close()
-    n = len(ticks)
-    assert not log.errors and not log.dropped, (log.errors[:3], log.dropped)
-    return {**costs, "writer_wall_us": log.write_s / n * 1e6, "writer_cpu_us": acc[0] / n * 1e6,
-            "process_cpu_us": (time.process_time() - p0) / n * 1e6}
 
 
 # --- reading the recording back -----------------------------------------------------------------
@@ -213,7 +156,7 @@ def test_every_tick_reads_back_at_twelve_ticks_per_flush(tmp_path: Path, prefix:
     try:
         log.open()
         try:
-            costs = feed(log, ticks, per_flush=12, wait=wait_for, combined=bool(prefix))
+            feed(log, ticks, per_flush=12, wait=wait_for, combined=bool(prefix))
         finally:
             log.close()
     finally:
@@ -224,9 +167,6 @@ def test_every_tick_reads_back_at_twelve_ticks_per_flush(tmp_path: Path, prefix:
     wall_closed = time.time_ns()
     assert log.errors == [] and log.failures == 0 and log.dropped == 0 and log.rejected == {}
     assert log.ticks_logged == n
-    print(f"\n{n} ticks, 12 per flush: caller {costs['caller_cpu_us']:.1f} us CPU per tick "
-          f"({costs['caller_wall_us']:.1f} us wall) for log_tick + log_loop; writer {log.write_cpu_s / n * 1e6:.1f} "
-          f"us CPU per tick ({log.write_s / n * 1e6:.1f} us wall)")
 
     root = f"/{prefix}" if prefix else ""
     rows = entity_rows(path)
@@ -318,77 +258,3 @@ def test_malformed_rows_are_rejected_by_name_and_the_rest_kept(tmp_path: Path) -
         for name, values in cols.items():
             if name.endswith("Scalars:scalars"):
                 assert all(v is None or not math.isinf(v[0]) for v in values), name
-
-
-class _NullLog:
-    """The feed's own cost: a log that keeps nothing (``--baseline``)."""
-
-    ticks_logged = 0
-    rejected: dict[str, int] = {}
-
-    def log_tick(self, *_args: Any, **_kwargs: Any) -> None:
-        self.ticks_logged += 1
-
-    def log_loop(self, *_args: Any) -> None:
-        pass
-
-    def log_health(self, *_args: Any) -> None:
-        pass
-
-
-def _load(path: str | None) -> ModuleType:
-    if path is None:
-        from gcs import rerun_log
-
-        return rerun_log
-    spec = importlib.util.spec_from_file_location("rerun_log_under_test", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
-def main(argv: list[str] | None = None) -> None:
-    """Print the cost per tick of a real-time 120 Hz feed (best of ``--repeats``; the machine is shared)."""
-    ap = argparse.ArgumentParser(description=main.__doc__)
-    ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--batch-s", type=float, default=0.1)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--module", help="a copy of gcs/rerun_log.py to measure instead (e.g. the previous version)")
-    ap.add_argument("--unpaced", action="store_true", help="a flush per 120*batch_s ticks, without real time")
-    ap.add_argument("--out", default="/tmp", help="where the recordings go")
-    ap.add_argument("--baseline", action="store_true", help="the feed alone (no logging): its process CPU")
-    ap.add_argument("--combined", action="store_true", help="log_tick(..., loop=...) instead of log_tick + log_loop")
-    args = ap.parse_args(argv)
-    from tests.helpers import wait_for
-
-    if args.baseline:
-        ticks = synthetic_ticks(round(args.seconds * RATE_HZ))
-        cpu = []
-        for _ in range(args.repeats):
-            p0 = time.process_time()
-            feed(_NullLog(), ticks, per_flush=None, paced=True)
-            cpu.append((time.process_time() - p0) / len(ticks) * 1e6)
-        print(f"the feed alone, real time: {min(cpu):.1f} us of process CPU per tick (all: "
-              f"{', '.join(f'{c:.1f}' for c in cpu)})")
-        return
-
-    module = _load(args.module)
-    n = round(args.seconds * RATE_HZ)
-    ticks = synthetic_ticks(n)
-    runs = [measure(module, Path(args.out) / f"rerun_fast_{i}.rrd", ticks, batch_s=args.batch_s,
-                    per_flush=round(RATE_HZ * args.batch_s) if args.unpaced else None, paced=not args.unpaced,
-                    wait=wait_for, combined=args.combined)
-            for i in range(args.repeats)]
-    best = {k: min(r[k] for r in runs) for k in runs[0]}
-    print(f"{module.__file__}: {n} ticks at {RATE_HZ:g} Hz, batch_s {args.batch_s:g}, "
-          f"{'unpaced' if args.unpaced else 'real time'}{', loop= in log_tick' if args.combined else ''}; "
-          f"best of {args.repeats}, us per tick:")
-    for k, v in best.items():
-        print(f"  {k:16s} {v:8.1f}   (all: {', '.join(f'{r[k]:.1f}' for r in runs)})")
-
-
-if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    main()

@@ -269,7 +269,8 @@ def write_record(record: dict[str, Any], out_dir: Path) -> Path:
     return path
 
 
-def _fmt(v: Any) -> str:
+def fmt(v: Any) -> str:
+    """A figure as the tables show it: about three significant digits; "-" for none."""
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
     if isinstance(v, float):
@@ -297,8 +298,8 @@ def print_record(record: dict[str, Any], console: Console) -> None:
         table.add_column(col, justify=justify)  # type: ignore[arg-type]
     for m in record["measurements"]:
         runs = [v for v in m["runs"] if v is not None and math.isfinite(v)]
-        spread = f"{_fmt(m['min'])}-{_fmt(m['max'])}" if len(runs) > 1 else ""
-        table.add_row(m["case"], m["metric"], _fmt(m["best"]), spread, m["unit"])
+        spread = f"{fmt(m['min'])}-{fmt(m['max'])}" if len(runs) > 1 else ""
+        table.add_row(m["case"], m["metric"], fmt(m["best"]), spread, m["unit"])
     console.print(table)
     if record["targets"]:
         tt = Table(title_justify="left", show_header=True)
@@ -308,7 +309,7 @@ def print_record(record: dict[str, Any], console: Console) -> None:
         tt.add_column("met")
         for t in record["targets"]:
             op = "<" if t["kind"] == "max" else ">="
-            tt.add_row(t["name"], f"{_fmt(t['value'])} {t['unit']}", f"{op} {_fmt(t['limit'])} {t['unit']}",
+            tt.add_row(t["name"], f"{fmt(t['value'])} {t['unit']}", f"{op} {fmt(t['limit'])} {t['unit']}",
                        "[green]yes[/]" if t["met"] else "[red]no[/]")
         console.print(tt)
     for note in record["notes"]:

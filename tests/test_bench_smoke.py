@@ -18,7 +18,7 @@ import pytest
 
 from benchmarks import NAMES
 from benchmarks.bench_pipeline import fleet_case, match_latencies
-from benchmarks.common import SCHEMA
+from benchmarks.common import REPO_ROOT, SCHEMA
 from benchmarks.peers import (
     SET_POSITION_TARGET_LOCAL_NED,
     mavlink2_msgid,
@@ -97,6 +97,45 @@ def test_each_benchmark_runs_quick_and_writes_json(name: str, tmp_path: Path) ->
         targets = {t["name"] for t in rec["targets"]}
         assert "station overhead p99, 3 vehicles (stand-in) (quick mode: the target is for 50)" in targets
         assert "holds 120 Hz with 3 vehicles (slowest vehicle's setpoint rate)" in targets
+
+
+@pytest.mark.e2e
+def test_write_readme_puts_each_record_between_the_markers_and_nothing_else(tmp_path: Path) -> None:
+    """gcs bench NAME --write-readme runs the benchmark, then writes its record (machine, date,
+    measurements, targets, notes) into the README's figures block; the rest of the file is kept.
+    Without results, or without the block, it refuses in one sentence and changes nothing."""
+    from benchmarks.readme import BEGIN, END
+
+    readme = tmp_path / "README.md"
+    original = (REPO_ROOT / "benchmarks" / "README.md").read_text(encoding="utf-8")
+    readme.write_text(original, encoding="utf-8")
+    out = tmp_path / "results"
+    proc = run_bench(out, "controllers", "--quick", "--write-readme", "--readme", str(readme))
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    rec = check_record(out / "controllers.json", "controllers")
+    text = readme.read_text(encoding="utf-8")
+    head, _, rest = text.partition(BEGIN)
+    block, _, tail = rest.partition(END)
+    assert head == original.partition(BEGIN)[0] and tail == original.partition(END)[2]
+    assert "### 1. controllers:" in block and "**A quick run**" in block
+    assert f"nproc {rec['machine']['nproc']}" in block and rec["machine"]["python"] in block
+    assert rec["started_utc"][:10] in block
+    for m in rec["measurements"]:
+        assert f"| {m['case']} | {m['metric']} |" in block
+    assert "controller + fusion, 50 vehicles (HODFC)" in block
+    assert "Not in these results: pipeline, jitter, lockstep, logging." in block
+
+    for args, why in ((("--write-readme", "--readme", str(readme)), "no benchmark results"),
+                      (("--write-readme", "--readme", str(tmp_path / "x.md")), "cannot read")):
+        before = readme.read_text(encoding="utf-8")
+        proc = run_bench(tmp_path / "empty" if why == "no benchmark results" else out, *args)
+        assert proc.returncode == 2 and why in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+        assert readme.read_text(encoding="utf-8") == before
+    unmarked = tmp_path / "plain.md"
+    unmarked.write_text("# no figures here\n", encoding="utf-8")
+    proc = run_bench(out, "--write-readme", "--readme", str(unmarked))
+    assert proc.returncode == 2 and "has no figures block" in proc.stderr
+    assert unmarked.read_text(encoding="utf-8") == "# no figures here\n"
 
 
 def test_unknown_benchmark_is_one_sentence_and_nonzero(tmp_path: Path) -> None:

@@ -1,7 +1,7 @@
 """What every benchmark shares: the result record, statistics, the machine, the runner and its table.
 
 A benchmark returns a :class:`BenchResult`: measurements (each with the value of every
-repeat, so the table shows the best and the spread), targets (issue 8's, with the measured
+repeat, so the table shows the best and the spread), targets (benchmarks/README.md's, with the measured
 value and whether it was met) and notes (what was measured how, and the bottlenecks).
 :func:`run_benchmarks` adds the machine and the load average before and after (other work
 on the machine skews the figures: compare runs taken at a low load), writes
@@ -73,7 +73,7 @@ class Measurement:
 
 @dataclass
 class Target:
-    """An issue-8 target: ``value`` compared with ``limit`` (``kind`` "max": value < limit is met,
+    """A target: ``value`` compared with ``limit`` (``kind`` "max": value < limit is met,
     "min": value >= limit is met)."""
 
     name: str

@@ -5,8 +5,8 @@ five times faster than a general CDR library and adds no dependency. The tests
 cross-check it byte for byte against ``rosbags`` and a hand-computed buffer.
 
 :func:`decode_pose_stamped` returns a :class:`PoseStamped`; the fusion's per-pose path uses
-:func:`decode_pose_fields` (the same checks, a flat tuple, about 1 us) and, for the frame_id it
-expects, :func:`whole_le_layout` (the whole message in one unpack).
+:func:`decode_pose_fields` (the same checks, a flat tuple, no objects), whose common case, a
+little-endian message without end padding, is one unpack of :func:`whole_le_layout`'s struct.
 
 Layout after the 4-byte encapsulation header (alignment is relative to the end
 of the header, as CDR specifies)::

@@ -436,9 +436,9 @@ class FleetFlight:
 def rerun_batch_s(n_vehicles: int) -> float:
     """How often each vehicle's Rerun log is flushed in a fleet of ``n_vehicles``, s: 0.1 s (the
     single-flight default) up to 5 vehicles, then longer, up to 1 s from 50 vehicles on. A flush
-    costs Rerun per chunk (about 26 per vehicle), not per tick: a vehicle costs about 256 µs per
-    tick in all at 0.1 s, 74 at 0.5 s, 53 at 1 s (gcs/rerun_log.py's figures), so 50 vehicles at
-    1 s take about a quarter of a core for the dashboard; the live plots then move once a second."""
+    costs Rerun per chunk (about 26 per vehicle), not per tick, so a vehicle's dashboard costs about
+    a fifth as much at 1 s as at 0.1 s (``gcs bench logging`` measures both), and 50 vehicles at 1 s
+    take about a quarter of a core; the live plots then move once a second."""
     return min(1.0, 0.1 * max(1, math.ceil(n_vehicles / 5)))
 
 

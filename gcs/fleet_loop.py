@@ -5,11 +5,11 @@ link, recording — exactly as when it flies alone; only the loop is shared. One
 vehicle's queued input (mocap samples, lockstep clock ticks) off one queue, decides which
 vehicles tick now, runs the first half of their ticks (:meth:`gcs.flight.Flight.tick_begin`),
 steps the control laws of all of them in one call per controller (:class:`BatchControl`,
-``controllers.batch``: the cost barely grows with the number of vehicles, where the scalar laws
-cost ~0.13 ms per vehicle), applies each vehicle's limits and geofence, and runs the second
-halves (:meth:`gcs.flight.Flight.tick_end`: setpoint out, recording). A station thread per
-vehicle (the previous design) spent most of its time handing the GIL around: one process held
-120 Hz for about 6 vehicles.
+``controllers.batch``: its cost barely grows with the number of vehicles, where the scalar laws'
+grows with each one), applies each vehicle's limits and geofence, and runs the second halves
+(:meth:`gcs.flight.Flight.tick_end`: setpoint out, recording). One thread rather than one per
+vehicle: threads flying vehicles side by side spend most of their time handing the GIL to each
+other.
 
 When each vehicle ticks is the vehicle's own loop mode (``loop.mode``, the same for the whole
 fleet):
@@ -81,9 +81,9 @@ class ChannelHub:
     :class:`zenoh.handlers.RingChannel` instead of a Python callback, and the loop drains all of
     them every :data:`CHANNEL_POLL_S` (:meth:`drain`, calling each subscriber's own handler). A
     callback needs the GIL for every sample on Zenoh's thread; with 50 vehicles (6000 samples a
-    second) and a busy loop, measured on this 2-core machine with a trivial subscriber: callbacks on
-    Zenoh's thread p99 103 ms of delivery delay, a Python thread per subscriber (zenoh-python's
-    default) p99 1.8 s, channels drained every 0.5 ms p99 16 ms (p50 1.05 ms). A ring drops its
+    second) and a busy loop, callbacks on Zenoh's thread delay delivery by a tenth of a second at
+    p99, a Python thread per subscriber (zenoh-python's default) by seconds, and channels drained
+    every 0.5 ms by milliseconds (benchmarks/README.md has the figures). A ring drops its
     oldest sample when full (:data:`CHANNEL_CAPACITY`, about half a second at 120 Hz): a loop that
     fell that far behind wants the newest poses, and a full FIFO would stall Zenoh for every vehicle.
     Lockstep keeps callbacks: there a step's poses must reach the loop before the step's clock tick.
@@ -306,7 +306,7 @@ class FleetLoop:
         self._q: queue.SimpleQueue[tuple[int, tuple[Any, ...]]] = queue.SimpleQueue()
         #: Real-time fleets: the mocap subscribers' channels. None in lockstep (callbacks keep the
         #: order) and for one vehicle (its callbacks never queue behind other vehicles' samples, and
-        #: the 0.5 ms polling would add to its latency: stand-in p50 0.70 -> 0.99 ms).
+        #: the 0.5 ms polling would add up to half a millisecond to its latency).
         self.hub: ChannelHub | None = None if self.mode == "lockstep" or len(self.flights) == 1 else ChannelHub()
         for i, f in enumerate(self.flights):
             f._q = _TaggedQueue(self._q, i)  # type: ignore[assignment]

@@ -306,8 +306,8 @@ class _InOrderSession:
     Zenoh's network thread (``Callback(..., indirect=False)``) instead of one Python thread per
     subscriber (zenoh-python's default). Only then do a step's poses reach the queue before the
     step's clock tick, as the plant publishes them (docs/PROTOCOL.md, Lockstep 1): with a thread per
-    subscriber about a quarter of the poses arrived after their step's tick, and lockstep
-    flights were not repeatable. (Belongs in gcs.mocap_zenoh; kept here until it moves there.)
+    subscriber a pose can reach the queue after its step's tick, and a lockstep flight would not
+    repeat.
     """
 
     def __init__(self, session: Any) -> None:
@@ -411,7 +411,7 @@ class Flight:
         # place; zero for one vehicle).
         self.traj = cfg.trajectory.build()
         #: Fleet dashboard: entity paths under ``/<entity_prefix>/...``, one shared recording id, the
-        #: fleet's blueprint (gcs.rerun_log.RerunLog; "" / None / None: one vehicle, as before).
+        #: fleet's blueprint (gcs.rerun_log.RerunLog; "" / None / None: one vehicle, at the root).
         self.entity_prefix = entity_prefix
         self.recording_id = recording_id
         self.blueprint = blueprint

@@ -159,7 +159,7 @@ _ODOMETRY = _mav.MAVLink_odometry_message
 @functools.lru_cache(maxsize=64)
 def _odometry_covariances(pos_sigma_m: float, att_sigma_rad: float, vel_var: float) -> tuple[float, ...]:
     """ODOMETRY's pose and velocity covariance upper triangles (21 + 21 values), cached: the same
-    few sigmas every time, and building them was most of a send's cost."""
+    few sigmas every time, and building them would be most of a send's cost."""
     pv, av = pos_sigma_m ** 2, att_sigma_rad ** 2
     return (*_upper_triangle_diag([pv, pv, pv, av, av, av]),
             *_upper_triangle_diag([vel_var, vel_var, vel_var, 1.0e4, 1.0e4, 1.0e4]))
@@ -361,8 +361,8 @@ class MavlinkLink:
         Every datagram holds whole MAVLink frames, so it is parsed to its end before the next is
         read, and bytes left that do not complete a frame (garbage, or a forged header such as
         ``fd ff`` claiming a 255-byte payload) are dropped (counted ``rx_partial_frames_dropped``).
-        pymavlink's stream parser kept them and let them swallow the datagrams that followed:
-        one 22-byte datagram hid every heartbeat of the vehicle for as long as it was repeated."""
+        pymavlink's stream parser keeps them and lets them swallow the datagrams that follow: one
+        22-byte datagram, repeated, would hide every heartbeat of the vehicle."""
         parser = conn.mav
         if self._datagram_open:
             msg = parser.parse_char(b"")  # another frame of the datagram read last
@@ -479,7 +479,8 @@ class MavlinkLink:
     def _send_odometry_still(self, time_usec: int, pos_enu_m: ArrayLike, quat_enu_xyzw: ArrayLike,
                              pos_sigma_m: float, att_sigma_rad: float, reset_counter: int) -> None:
         """:meth:`send_odometry` without a velocity (the flight's case, at 30-50 Hz per vehicle), in
-        plain floats and packed directly: 140 -> about 15 us a send, which matters for a fleet."""
+        plain floats and packed directly: about a tenth of the cost of pymavlink's message object,
+        which matters for a fleet."""
         px, py, pz = (float(v) for v in cast(Sequence[float], pos_enu_m))
         qx, qy, qz, qw = (float(v) for v in cast(Sequence[float], quat_enu_xyzw))
         n, e, d = frames.enu_to_ned_floats(px, py, pz)

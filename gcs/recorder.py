@@ -19,8 +19,8 @@ Long flights: rewriting the whole table costs time proportional to its length;
 the writer keeps that under ~20 % of one core by stretching its interval when a
 rewrite takes longer than 0.2 s (flights of tens of minutes at 120 Hz). Memory
 stays the rows themselves (~200 B per tick): the columns are stored in immutable
-chunks that each rewrite reads in place (see :class:`_Columns`; copying whole
-columns once a second was ~30 % of a long flight's memory growth), and Arrow's
+chunks that each rewrite reads in place (see :class:`_Columns`: copying whole
+columns once a second would grow a long flight's memory), and Arrow's
 allocator gives the encoder's buffers back after each rewrite.
 """
 
@@ -191,8 +191,8 @@ class _Columns:
     ``array('d')`` chunks, strings in lists.
 
     Why chunks: a snapshot of flat growing columns copies every row once a second, and those
-    transient copies of ever larger blocks (hundreds of KiB per column after a few minutes) were
-    what grew the process's memory during long flights. Full chunks are immutable and shared with
+    transient copies of ever larger blocks (hundreds of KiB per column after a few minutes) would
+    grow the process's memory during long flights. Full chunks are immutable and shared with
     the Arrow table (zero-copy), so a snapshot costs one open chunk per column whatever the flight's
     length. The appends happen under the recorder's lock; :meth:`arrow` runs without it.
     """

@@ -31,7 +31,7 @@ Timelines: ``flight_time`` (duration, s since the trajectory started: the
 event's line starts with the flight clock the console and events.jsonl stamp it
 with (``log_event(..., clock_s=...)``: ``12.58 s  phase: track -> land``).
 
-Fleets (issue 8): ``entity_prefix="vehicles/<name>"`` puts every entity this log writes under
+Fleets: ``entity_prefix="vehicles/<name>"`` puts every entity this log writes under
 ``/vehicles/<name>/...`` (the single-vehicle layout one level down; ``""`` is the layout at the root),
 names the series after the vehicle ("z drone1 hodfc") and colours them by
 :func:`gcs.dashboard.vehicle_color`. A fleet's logs share one ``recording_id`` (the fleet folder's
@@ -60,17 +60,13 @@ rewrites flight.rrd with its chunks merged (about 4x smaller; ``rerun rrd optimi
 process, so the recording's passage through memory does not stay in the station's heap; through a
 temporary file, so the streamed file survives if that fails), blueprint and footer included.
 
-Cost (``python tests/test_rerun_fast.py``: a synthetic feed in real time at 120 Hz for 20 s, best of
-3, on the shared 2-core machine; us per tick, before this design -> now). In the caller, log_tick +
-log_loop: ~11 us of CPU for a lone vehicle whose loop sleeps between ticks (its caches cold; was ~26),
-~5 us when vehicles are logged back to back (was ~16). The writer is set by Rerun's cost per chunk,
-one per entity and flush (~26: 16 channel series, 2 loop, 3 per mocap source, vehicle, reference
-marker, path): ~20-40 us each in this thread plus ~30-40 us in Rerun's own threads, and ~0.5 ms of
-Python per flush; so it shrinks with ``batch_s``, hardly with the rows. Writer CPU: 139 us at batch_s
-0.1 (was 322), 40 us at 0.5 (was 78), 23 us at 1.0 (was 53); the whole process, Rerun's threads and
-the caller included, less the feed itself: ~256 us at 0.1 (was ~488), ~74 us at 0.5 (was ~131),
-~53 us at 1.0 (was ~140). A fleet of many vehicles needs batch_s ~1 s (the live view then lags by up
-to a second). ``write_s`` is the writer's wall time (GIL waits included), ``write_cpu_s`` its CPU time.
+Cost: the caller's share is a few microseconds a tick (the rows are queued, not logged). The
+writer's is set by Rerun's cost per chunk, one per entity and flush (about 26: 16 channel series,
+2 loop, 3 per mocap source, vehicle, reference marker, path), in this thread and in Rerun's own,
+plus the Python of each flush; so it shrinks with ``batch_s``, hardly with the rows, and a fleet of
+many vehicles wants ``batch_s`` near 1 s (the live view then lags by up to a second). ``gcs bench
+logging`` measures both (benchmarks/README.md). ``write_s`` is the writer's wall time (GIL waits
+included), ``write_cpu_s`` its CPU time.
 """
 
 from __future__ import annotations
@@ -232,7 +228,7 @@ def _rgba(rgb: tuple[int, int, int]) -> int:
 def streaming_file_sink(path: Path) -> Any:
     """The flight's ``rerun.FileSink``: without an RRD footer. Rerun keeps the footer's manifest (about
     450 B of metadata per chunk, some 20 chunks per 0.1 s batch) in memory until the sink closes, which
-    grew a flight's memory by ~0.3 MiB per second without bound; :meth:`RerunLog.close` writes the
+    would grow a flight's memory by ~0.3 MiB per second without bound; :meth:`RerunLog.close` writes the
     compacted file with its footer. (Rerun logs one warning line that the stream has no manifest.)"""
     import rerun as rr
 
@@ -573,7 +569,7 @@ class RerunLog:
         self._thread: threading.Thread | None = None
         self._consecutive_failures = 0
         # The flown path's points (ENU m), decimated: a preallocated buffer, so that a snapshot is one copy
-        # (converting a list of up to max_path_points tuples took ~0.4 ms per snapshot).
+        # (converting a list of up to max_path_points tuples takes ~0.4 ms per snapshot).
         self._path_pts = np.empty((self.max_path_points + 1, 3), dtype=np.float32)
         self._path_n = 0
         self._path_next_t = -math.inf
@@ -801,8 +797,8 @@ class RerunLog:
         ``telemetry/<name>``; ``loop``: ``(latency_ms, overruns)``, the same as a
         :meth:`log_loop` call at ``t_s`` (one lock and one clock read fewer). Never raises.
 
-        About 2-3 us when the caches are warm (several vehicles logged back to back), ~8-12 us for a
-        lone vehicle whose loop sleeps between ticks: it only reads the numbers into one flat tuple and
+        A few microseconds (more for a lone vehicle whose loop sleeps between ticks, its caches cold,
+        than for vehicles logged back to back): it only reads the numbers into one flat tuple and
         queues it; the writer thread checks them (a row that is not numbers, or has a NaN time, is
         rejected and counted in ``rejected["log_tick"]``) and derives the errors.
         """
@@ -870,8 +866,8 @@ class RerunLog:
 
     def log_loop(self, t_s: float, latency_ms: float, overruns: int) -> None:
         """The loop at ``t_s``: ``loop/latency_ms`` (newest pose's arrival to setpoint sent, ms; NaN —
-        no new pose this tick — is not plotted) and ``loop/overruns`` (count so far). About 1-3 us (queued
-        as it comes; the writer rejects what is not a number, counted in ``rejected["log_loop"]``).
+        no new pose this tick — is not plotted) and ``loop/overruns`` (count so far). A microsecond or two
+        (queued as it comes; the writer rejects what is not a number, counted in ``rejected["log_loop"]``).
         Never raises."""
         if not self.enabled or len(self._loops) >= MAX_QUEUED:
             self._drop()

@@ -151,7 +151,7 @@ def test_stamp_from_seconds(t: float, expected: tuple[int, int]) -> None:
 
 @pytest.mark.parametrize("t", [math.nan, math.inf, -math.inf, 2.0**31, -(2.0**31) - 1.0])
 def test_unrepresentable_stamps_are_value_errors(t: float) -> None:
-    # These used to escape as struct.error / OverflowError instead of a ValueError.
+    # A ValueError naming the stamp, not struct.error or OverflowError from deep inside struct.
     with pytest.raises(ValueError, match="stamp"):
         encode_pose_stamped(t, (0, 0, 0), (0, 0, 0, 1))
 

@@ -1,9 +1,9 @@
-"""The paper's laws are exactly what they were: outputs pinned bit for bit to recorded ones.
+"""The paper's laws stay the paper's: their outputs are pinned bit for bit to recorded ones.
 
 ``tests/data/law_golden.npz`` holds inputs and the outputs of the laws with their default parameters
-(Tables 1 and 2, the ADRC defaults), written by ``tests/data/make_law_golden.py`` before the laws
-had a reference feed-forward. With ``kff = 0`` (the paper's HODFC and PID) a reference rate given
-to the laws must change nothing, scalar or batched.
+(Tables 1 and 2, the ADRC defaults), written by ``tests/data/make_law_golden.py`` from the paper's
+laws without a reference feed-forward. With ``kff = 0`` (the paper's HODFC and PID) a reference
+rate given to the laws must change nothing, scalar or batched.
 """
 
 from __future__ import annotations

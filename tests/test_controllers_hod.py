@@ -140,7 +140,7 @@ def test_accuracy_with_half_millimetre_noise(a: float) -> None:
 
 
 def test_foh_beats_zoh_by_three_orders_of_magnitude() -> None:
-    """The issue's case, z = 1 + 0.3 sin(0.4 t) at a = 5: ZOH lags half a sample."""
+    """z = 1 + 0.3 sin(0.4 t) at a = 5: ZOH lags half a sample."""
     foh = _errors(5.0, 1.0, 0.3, hold="foh")
     zoh = _errors(5.0, 1.0, 0.3, hold="zoh")
     # measured: RMS zdot error FOH 1.2e-5 m/s, ZOH 2.3e-2 m/s (ratio ~1900);

@@ -179,8 +179,8 @@ key = "b/drone1/pose"
 
 @pytest.mark.e2e
 def test_a_single_source_with_growing_latency_fails_safe(tmp_path: Path) -> None:
-    # Without the 'late' check this flight "completed" a circle 2.2 m (MAE) off its reference,
-    # flying on poses up to 0.6 s old. Now the source is dropped once 0.1 s late: hold, then land.
+    # Without the 'late' check this flight would "complete" a circle metres off its reference,
+    # flying on poses up to 0.6 s old. The source is dropped once 0.1 s late: hold, then land.
     cfg = _config(tmp_path, f'[[sim.sources]]\nkey = "{KEY}"\nlatency_growth_s_per_s = 0.01\n')
     rec = tmp_path / "rec"
     proc = run_fly(rec, "--sim", "--lockstep", "--config", str(cfg), "--traj", "hover", "--duration", "8")

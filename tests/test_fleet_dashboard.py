@@ -1,4 +1,4 @@
-"""The fleet dashboard (issue 8): every vehicle's RerunLog writes under ``/vehicles/<name>/...`` with one
+"""The fleet dashboard: every vehicle's RerunLog writes under ``/vehicles/<name>/...`` with one
 shared recording id, so the viewer merges the vehicles' flight.rrd files into ONE recording laid out by
 :func:`gcs.dashboard.fleet_blueprint`; read back from the files with rerun's chunk API."""
 

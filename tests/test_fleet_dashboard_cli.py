@@ -1,4 +1,4 @@
-"""``gcs report`` and ``gcs replay`` on a fleet recording (issue 8): fleet.json plus one ordinary
+"""``gcs report`` and ``gcs replay`` on a fleet recording: fleet.json plus one ordinary
 recording per vehicle in ``<fleet>/<vehicle>/``, written by the real recorder and Rerun log (and
 fleet.json by gcs.fleet's own writer); the commands run as the CLI does, in a subprocess."""
 

@@ -268,8 +268,8 @@ def test_two_sources_with_different_noise_fly_fine(two_source_flight: tuple[dict
 @pytest.mark.e2e
 def test_two_sources_fuse_no_worse_than_the_better(two_source_flight: tuple[dict[str, Any], float, float]) -> None:
     # In lockstep both samples of a step arrive at the step's time, so the fusion averages them
-    # without extrapolating (extrapolating a full period on a two-sample velocity, as an earlier
-    # arrival rule made it, was worse than the better source alone).
+    # without extrapolating (extrapolating a full period on a two-sample velocity would be worse
+    # than the better source alone).
     _, rms, _ = two_source_flight
     assert rms <= 0.97 * BETTER_RMS_M, f"fused RMS error {rms * 1000:.2f} mm, better source alone {BETTER_RMS_M * 1000:.2f} mm"
 

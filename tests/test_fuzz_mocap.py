@@ -1,4 +1,4 @@
-"""Bad mocap input at the fusion (pure, deterministic): every kind the reliability issue lists gets
+"""Bad mocap input at the fusion (pure, deterministic): every kind a mocap source can send gets
 its own named, counted rejection and never moves the fused pose; plus property tests that mix a
 clean stream with adversarial payloads and flip bits in valid ones.
 
@@ -64,7 +64,7 @@ def fused_position(f: Fusion, now_s: float) -> list[float]:
 
 
 GOOD = pose(10.0 + DT)
-# Each bad input of the issue, as it arrives one frame after a good sample.
+# Each kind of bad input, as it arrives one frame after a good sample.
 BAD_INPUTS: dict[str, tuple[bytes, RejectReason]] = {
     "truncated": (GOOD[:40], RejectReason.TRUNCATED),
     "empty": (b"", RejectReason.TRUNCATED),

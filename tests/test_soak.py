@@ -7,17 +7,14 @@
   :data:`RSS_GROWTH_BOUND_MIB` after the first minute — the recording keeps every row in memory
   (about 14 MiB for 72 000 rows), the rest must be flat;
 * a 2-minute real-time flight with the same faults: completes, overruns (ticks longer than a period)
-  stay under 5 % (1.6 % measured on 2 cores), same memory bound.
+  stay under 5 %, same memory bound.
 
-Measured RSS growth after the first minute (2 cores, shared with other test runs): lockstep 37.4 MiB
-(74 522 ticks at 3.6x real time, RSS 166 -> 214 MiB: ~19 MiB during the flight, the rows themselves,
-and a step at its end, while the recording closes); real time 8.9 MiB (16 918 ticks,
-0 overruns, RSS 168 -> 180 MiB). Before the fixes: 292 MiB and 155 MiB, ~0.5 MiB per flight second,
-from two causes found by measuring in-process: Rerun's file sink kept the RRD footer's manifest
-(~450 B per chunk, some 200 chunks a second) in memory for the whole flight — the stream is now
-written without a footer and compacted at the end, in a child process (``rerun rrd optimize``), with
-one — and the recorder copied every column once a second for its rewrite of samples.parquet — the
-rows are now immutable chunks read in place (gcs/rerun_log.py, gcs/recorder.py)."""
+What keeps the memory flat, and what these flights would catch: Rerun's file sink would keep the
+RRD footer's manifest (some 450 B per chunk, about 200 chunks a second) in memory for the whole
+flight, so the stream is written without a footer and compacted at the end, in a child process
+(``rerun rrd optimize``); and a recorder copying every column once a second for its rewrite of
+samples.parquet would grow with the flight, so the rows are immutable chunks read in place
+(gcs/rerun_log.py, gcs/recorder.py)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The station owns its ports: two ``gcs fly --sim`` on the default ports cannot both fly (the second
 is refused in one sentence and the first flies on, undisturbed), and no second program can bind the
-station's MAVLink ``udpin`` port, before or during a flight (pymavlink's own udpin, which sets
-SO_REUSEADDR, used to share it and take the vehicle's traffic).
+station's MAVLink ``udpin`` port, before or during a flight (pymavlink's own udpin sets
+SO_REUSEADDR, with which a second program could share the port and take the vehicle's traffic).
 
 Real processes, real sockets on 127.0.0.1; the lockstep flights are deterministic, so "undisturbed"
 is checked against the same flight flown alone."""

@@ -1,7 +1,7 @@
 """What every benchmark shares: the result record, statistics, the machine, the runner and its table.
 
 A benchmark returns a :class:`BenchResult`: measurements (each with the value of every
-repeat, so the table shows the best and the spread), targets (issue 8's, with the measured
+repeat, so the table shows the best and the spread), targets (benchmarks/README.md's, with the measured
 value and whether it was met) and notes (what was measured how, and the bottlenecks).
 :func:`run_benchmarks` adds the machine and the load average before and after (other work
 on the machine skews the figures: compare runs taken at a low load), writes
@@ -16,7 +16,6 @@ import math
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -74,7 +73,7 @@ class Measurement:
 
 @dataclass
 class Target:
-    """An issue-8 target: ``value`` compared with ``limit`` (``kind`` "max": value < limit is met,
+    """A target: ``value`` compared with ``limit`` (``kind`` "max": value < limit is met,
     "min": value >= limit is met)."""
 
     name: str
@@ -270,7 +269,8 @@ def write_record(record: dict[str, Any], out_dir: Path) -> Path:
     return path
 
 
-def _fmt(v: Any) -> str:
+def fmt(v: Any) -> str:
+    """A figure as the tables show it: about three significant digits; "-" for none."""
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
     if isinstance(v, float):
@@ -298,8 +298,8 @@ def print_record(record: dict[str, Any], console: Console) -> None:
         table.add_column(col, justify=justify)  # type: ignore[arg-type]
     for m in record["measurements"]:
         runs = [v for v in m["runs"] if v is not None and math.isfinite(v)]
-        spread = f"{_fmt(m['min'])}-{_fmt(m['max'])}" if len(runs) > 1 else ""
-        table.add_row(m["case"], m["metric"], _fmt(m["best"]), spread, m["unit"])
+        spread = f"{fmt(m['min'])}-{fmt(m['max'])}" if len(runs) > 1 else ""
+        table.add_row(m["case"], m["metric"], fmt(m["best"]), spread, m["unit"])
     console.print(table)
     if record["targets"]:
         tt = Table(title_justify="left", show_header=True)
@@ -309,7 +309,7 @@ def print_record(record: dict[str, Any], console: Console) -> None:
         tt.add_column("met")
         for t in record["targets"]:
             op = "<" if t["kind"] == "max" else ">="
-            tt.add_row(t["name"], f"{_fmt(t['value'])} {t['unit']}", f"{op} {_fmt(t['limit'])} {t['unit']}",
+            tt.add_row(t["name"], f"{fmt(t['value'])} {t['unit']}", f"{op} {fmt(t['limit'])} {t['unit']}",
                        "[green]yes[/]" if t["met"] else "[red]no[/]")
         console.print(tt)
     for note in record["notes"]:
@@ -415,13 +415,6 @@ class Helper:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-
-def free_port(kind: int) -> int:
-    """A free loopback port (``socket.SOCK_STREAM`` or ``socket.SOCK_DGRAM``)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def proc_cpu_s(pid: int) -> float:

@@ -49,6 +49,7 @@ from pymavlink import mavutil as mavutil  # re-exported: pymavlink with MAVLink 
 from gcs import frames
 from gcs.errors import EnvironmentProblem, UserFacingError
 from gcs.sequencer import CommandAck, LandedState, StatusText, VehicleEvent, VehicleHeartbeat
+from gcs.wire.signing import guard_signing_timestamps
 
 _mav = mavutil.mavlink
 
@@ -158,7 +159,7 @@ _ODOMETRY = _mav.MAVLink_odometry_message
 @functools.lru_cache(maxsize=64)
 def _odometry_covariances(pos_sigma_m: float, att_sigma_rad: float, vel_var: float) -> tuple[float, ...]:
     """ODOMETRY's pose and velocity covariance upper triangles (21 + 21 values), cached: the same
-    few sigmas every time, and building them was most of a send's cost."""
+    few sigmas every time, and building them would be most of a send's cost."""
     pv, av = pos_sigma_m ** 2, att_sigma_rad ** 2
     return (*_upper_triangle_diag([pv, pv, pv, av, av, av]),
             *_upper_triangle_diag([vel_var, vel_var, vel_var, 1.0e4, 1.0e4, 1.0e4]))
@@ -243,7 +244,7 @@ class MavlinkLink:
         if self.signing_key is not None:
             allow = (lambda _mav_obj, _msg_id: True) if self.accept_unsigned else None
             conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=allow)
-            _guard_signing_timestamps(conn.mav)
+            guard_signing_timestamps(conn.mav)
         self._conn = conn
         self._udp = isinstance(conn, mavutil.mavudp)
         self._datagram_open = False
@@ -360,8 +361,8 @@ class MavlinkLink:
         Every datagram holds whole MAVLink frames, so it is parsed to its end before the next is
         read, and bytes left that do not complete a frame (garbage, or a forged header such as
         ``fd ff`` claiming a 255-byte payload) are dropped (counted ``rx_partial_frames_dropped``).
-        pymavlink's stream parser kept them and let them swallow the datagrams that followed:
-        one 22-byte datagram hid every heartbeat of the vehicle for as long as it was repeated."""
+        pymavlink's stream parser keeps them and lets them swallow the datagrams that follow: one
+        22-byte datagram, repeated, would hide every heartbeat of the vehicle."""
         parser = conn.mav
         if self._datagram_open:
             msg = parser.parse_char(b"")  # another frame of the datagram read last
@@ -478,7 +479,8 @@ class MavlinkLink:
     def _send_odometry_still(self, time_usec: int, pos_enu_m: ArrayLike, quat_enu_xyzw: ArrayLike,
                              pos_sigma_m: float, att_sigma_rad: float, reset_counter: int) -> None:
         """:meth:`send_odometry` without a velocity (the flight's case, at 30-50 Hz per vehicle), in
-        plain floats and packed directly: 140 -> about 15 us a send, which matters for a fleet."""
+        plain floats and packed directly: about a tenth of the cost of pymavlink's message object,
+        which matters for a fleet."""
         px, py, pz = (float(v) for v in cast(Sequence[float], pos_enu_m))
         qx, qy, qz, qw = (float(v) for v in cast(Sequence[float], quat_enu_xyzw))
         n, e, d = frames.enu_to_ned_floats(px, py, pz)
@@ -524,30 +526,6 @@ class MavlinkLink:
 
     def _count(self, name: str) -> None:
         self.counters[name] = self.counters.get(name, 0) + 1
-
-
-def _guard_signing_timestamps(mav_obj: Any) -> None:
-    """Make a forged signature unable to lock a sender out.
-
-    pymavlink's ``check_signature`` stores a stream's timestamp *before* it checks the signature,
-    so one message with a wrong signature and a far-future timestamp, claiming to be the other end
-    (any of the 256 link ids), made every later genuine message of that end fail as a replay.
-    Wrapped: a failed check leaves the stored timestamp as it was."""
-    check = mav_obj.check_signature
-
-    def guarded(msgbuf: Any, src_system: int, src_component: int) -> bool:
-        stamps = mav_obj.signing.stream_timestamps
-        key = (msgbuf[-13], src_system, src_component)
-        before = stamps.get(key)
-        ok = bool(check(msgbuf, src_system, src_component))
-        if not ok:
-            if before is None:
-                stamps.pop(key, None)
-            else:
-                stamps[key] = before
-        return ok
-
-    mav_obj.check_signature = guarded
 
 
 def _upper_triangle_diag(diag: Sequence[float]) -> list[float]:

@@ -4,7 +4,8 @@ Every number has its unit beside it and its source in the comment; ``plant_sim/R
 has the same tables in prose. Frames: body FLU (x forward, y left, z up), world ENU.
 
 The paper's ZY-B/P quadrotor parameters are unknown (its section 4 says so), so the first two
-sets here are published models of the same class of vehicle, and the third is fitted to the paper:
+sets here are published models of the same class of vehicle, the third is fitted to the paper and the
+fourth is a vehicle ``gcs tune`` was not developed on:
 
 * ``indoor`` (default): a 0.55 kg, 0.17 m-arm indoor quadrotor built on the AscTec Hummingbird
   parameter set shipped with RotorPy (``rotorpy/vehicles/hummingbird_params.py``: inertia, c_T,
@@ -16,6 +17,8 @@ sets here are published models of the same class of vehicle, and the third is fi
   fitted yaw inertia) behind a delayed, scaled, slower semi-autopilot with a pure yaw-rate loop,
   a hover wobble and the paper's mocap, calibrated so that PID with Table 2's gains reproduces the
   paper's PID column (``plant_sim/calibrate_paper.py``; plant_sim/README.md, "The paper platform").
+* ``micro``: a 0.25 kg, 0.08 m-arm micro quadrotor on 3" props behind a slow velocity loop and a long
+  command path (80 ms delay, gain 1.15, 0.12 s shaping): other mass, lag and delay than the rest.
 
 Every airframe can use the command path (``InnerLoopParams.cmd_*``, ``yaw_hold``), the hover wobble
 (:class:`HoverWobble`) and mocap defaults (:class:`MocapDefaults`); their defaults are the ideal path,
@@ -32,7 +35,7 @@ from dataclasses import dataclass, field, replace
 GRAVITY_MPS2 = 9.80665
 """Standard gravity, m/s^2 (acts along -z in ENU)."""
 
-AIRFRAME_NAMES: tuple[str, ...] = ("indoor", "heavy", "paper")
+AIRFRAME_NAMES: tuple[str, ...] = ("indoor", "heavy", "paper", "micro")
 DEFAULT_AIRFRAME = "indoor"
 
 
@@ -271,7 +274,7 @@ class Airframe:
         return replace(self, inner_loop=replace(self.inner_loop, **changes))  # type: ignore[arg-type]
 
 
-# --- the two airframes -------------------------------------------------------------------
+# --- the airframes -------------------------------------------------------------------
 
 _INDOOR = Airframe(
     name="indoor",
@@ -430,7 +433,57 @@ _PAPER = replace(
     mocap=MocapDefaults(noise_pos_m=0.0003, noise_att_rad=0.0011, latency_s=0.01),
 )
 
-_AIRFRAMES: dict[str, Airframe] = {a.name: a for a in (_INDOOR, _HEAVY, _PAPER)}
+# A vehicle gcs tune was not developed on: a third of indoor's mass on 3" props, a slower velocity loop
+# behind a long, scaled and shaped command path (a radio link and a companion computer's scheduling).
+_MICRO = Airframe(
+    name="micro",
+    description="0.25 kg micro quadrotor, 0.08 m arm, 3\" props, a slow and delayed command path",
+    source=(
+        "3-inch micro class: mass, inertia (uniform-plate estimate), c_T and c_M scaled from static-thrust "
+        "tables of 1404 motors on 3\" props (0.7 N per motor at 2900 rad/s); semi-autopilot tune and "
+        "command path chosen to differ from every other airframe (80 ms delay, 1.15 gain, 0.12 s shaping)"
+    ),
+    mass_kg=0.25,
+    # A 0.16 m-diagonal plate of 0.25 kg with the battery on top: m (a^2 + b^2) / 12 with a = b = 0.12 m.
+    inertia_kgm2=(3.0e-4, 3.0e-4, 5.5e-4),
+    arm_length_m=0.08,
+    # 0.7 N at 2900 rad/s: c_T = 0.7 / 2900^2; c_M / c_T = 0.012 m (3" props are flat and light).
+    c_t=8.3e-8,
+    c_m=0.012 * 8.3e-8,
+    # Small motors on light props: 20 ms including the ESC's filter.
+    rotor_tau_s=0.02,
+    rotor_idle_radps=400.0,
+    # 4200 rad/s (~40000 rpm): max thrust 5.9 N, thrust-to-weight 2.4 (hover at 2720 rad/s).
+    rotor_max_radps=4200.0,
+    # 3" (0.076 m) 2 g propeller as a rod m L^2 / 12 ~ 1e-6, plus the bell.
+    rotor_inertia_kgm2=1.5e-6,
+    # Rotor drag scaled from indoor's by sum(omega_hover) and disc area (estimate).
+    drag_lin=(0.06, 0.06, 0.12),
+    drag_rot=(1.0e-4, 1.0e-4, 1.5e-4),
+    inner_loop=replace(
+        _INDOOR.inner_loop,
+        vel_xy_p=3.0,
+        vel_xy_i=1.0,
+        vel_z_p=3.5,
+        vel_z_i=2.0,
+        tilt_max_rad=math.radians(30.0),
+        thrust_max_norm=0.95,
+        rate_i=(15.0, 15.0, 8.0),
+        cmd_delay_s=0.08,
+        cmd_gain_xy=1.15,
+        cmd_gain_z=0.9,
+        cmd_gain_yaw=1.1,
+        cmd_tau_xy_s=0.12,
+        cmd_tau_z_s=0.05,
+        cmd_tau_yaw_s=0.05,
+        # Measured (63 % rise of the gain-scaled step from hover, delay included).
+        tau_vel_xy_s=0.56,
+        tau_vel_z_s=0.417,
+        tau_yaw_rate_s=0.226,
+    ),
+)
+
+_AIRFRAMES: dict[str, Airframe] = {a.name: a for a in (_INDOOR, _HEAVY, _PAPER, _MICRO)}
 
 
 def get_airframe(name: str = DEFAULT_AIRFRAME) -> Airframe:

@@ -64,7 +64,7 @@ def hover_cmd(af: Airframe) -> tuple[float, float, float, float]:
 
 
 def test_airframe_lookup_and_unknown_name() -> None:
-    assert AIRFRAME_NAMES == ("indoor", "heavy", "paper")
+    assert AIRFRAME_NAMES == ("indoor", "heavy", "paper", "micro")
     assert get_airframe().name == "indoor"
     for name in AIRFRAME_NAMES:
         af = get_airframe(name)

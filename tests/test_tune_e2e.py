@@ -137,6 +137,48 @@ def test_tuned_then_flown_heavy_circle(tmp_path: Path) -> None:
 
 
 @pytest.mark.e2e
+@pytest.mark.parametrize("airframe", ["paper", "micro"])
+def test_the_shipped_gains_of_the_other_airframes_are_what_gcs_tune_makes(tmp_path: Path, airframe: str) -> None:
+    """gcs/data/tuned/<airframe>.toml is what ``gcs tune --sim --lockstep --airframe`` writes today
+    (indoor's and heavy's are held by the tests above), and its fit finds the lags within 15 %: every
+    channel's, except the paper platform's yaw rate, whose 48 ms rise is of the order of what the
+    station adds to anything it sees (10 ms of mocap latency, a 120 Hz tick): its fit reads 73 ms."""
+    out = tmp_path / f"{airframe}.toml"
+    proc = run_tune("--sim", "--lockstep", "--airframe", airframe, "--out", str(out), "--record", str(tmp_path / "t"))
+    assert proc.returncode == 0, proc.stderr
+    data = tomllib.loads(out.read_text())
+    assert data["gains"] == gains_of(TUNED_DIR / f"{airframe}.toml")
+    doc = documented_rise_s(airframe)
+    for ch in CHANNELS if airframe != "paper" else ("x", "y", "z"):
+        assert data["tune"]["model"][ch]["rise_time_s"] == pytest.approx(doc[ch], rel=0.15), ch
+
+
+@pytest.mark.e2e
+def test_tuned_then_flown_in_real_time_on_an_airframe_tune_was_not_developed_on(tmp_path: Path) -> None:
+    """The micro airframe (a third of indoor's mass, an 80 ms delay, a 1.15 command gain, 0.12 s of
+    setpoint shaping), tuned and flown in real time, as on a vehicle: the fit finds its lags, and the
+    tuned HODFC flies a 60 s circle within 2 cm (xy MAE). The circle starts at full speed from rest, and
+    this plant's 0.56 s of delay and lag cost about 0.3 m of x error over the first second whatever the
+    law: 60 s keep that start below half of the budget."""
+    out = tmp_path / "micro.toml"
+    proc = run_tune("--sim", "--airframe", "micro", "--controller", "hodfc", "--out", str(out),
+                    "--record", str(tmp_path / "t"))
+    assert proc.returncode == 0, proc.stderr
+    data = tomllib.loads(out.read_text())
+    doc = documented_rise_s("micro")
+    for ch in CHANNELS:
+        assert data["tune"]["model"][ch]["rise_time_s"] == pytest.approx(doc[ch], rel=0.15), ch
+    assert data["tune"]["model"]["x"]["delay_s"] >= 0.08  # the command path's delay, at least
+    rec = tmp_path / "circle"
+    fly = run_fly(rec, "--sim", "--airframe", "micro", "--config", str(out), "--traj", "circle", "--duration", "60")
+    assert fly.returncode == 0, fly.stderr
+    metrics = json.loads((rec / "metrics.json").read_text())
+    assert metrics["loop_mode"] != "lockstep"  # the wall clock drives the loop, as on a vehicle
+    assert metrics["metrics"]["xy"]["mae"] <= 0.02, metrics["metrics"]["xy"]
+    assert_landed_and_disarmed(read_truth(rec / "truth.csv"))
+
+
+@pytest.mark.e2e
 def test_mocap_lost_mid_manoeuvre_is_refused_and_the_vehicle_lands(tmp_path: Path) -> None:
     """The mocap drops out for 0.5 s in the z doublets: the flight holds, resumes and lands; nothing
     is fitted, the refusal says why in one sentence, and no gain file appears."""

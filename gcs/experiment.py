@@ -1659,40 +1659,68 @@ def _rel(sim: float | None, paper: float | None) -> float | None:
     return None if sim is None or paper is None or paper == 0 else sim / paper - 1.0
 
 
+TIE = 0.02
+"""Two MAE within this fraction of the larger are a tie in a table's reading: seeds differ by more."""
+
+
+def _tied(a: float | None, b: float | None) -> bool:
+    return a is not None and b is not None and abs(a - b) <= TIE * max(abs(a), abs(b))
+
+
+def _circle_axes_mae(sc: Mapping[str, Any], ctl: str) -> float | None:
+    """The mean of the x and y MAE of a planar headline (the paper's circle reading per axis)."""
+    ex, ey = _mae(sc, "x", ctl), _mae(sc, "y", ctl)
+    return None if ex is None or ey is None else 0.5 * (ex + ey)
+
+
 def reading(table: Table, results: Mapping[str, Any]) -> list[str]:
-    """The table's honest reading: what its numbers say, in sentences, computed from them."""
+    """The table's honest reading: what its numbers say, in sentences, computed from them. MAE within
+    :data:`TIE` of each other count as a tie, not as an ordering."""
     ctls = list(results["controllers"])
     scen = results["scenarios"]
     out: list[str] = []
     if "hodfc" in ctls and "pid" in ctls:
-        held = [sid for sid, sc in scen.items() if str((sc.get("ordering") or {}).get(sc["headline"], {})
-                                                       .get("mae", "")).startswith("held")]
-        rev = [sid for sid in scen if sid not in held]
+        maes = {sid: (_mae(sc, sc["headline"], "hodfc"), _mae(sc, sc["headline"], "pid")) for sid, sc in scen.items()}
+        ties = [sid for sid, (h, p) in maes.items() if _tied(h, p)]
+        held = [sid for sid, sc in scen.items() if sid not in ties and str(
+            (sc.get("ordering") or {}).get(sc["headline"], {}).get("mae", "")).startswith("held")]
+        rev = [sid for sid in scen if sid not in held and sid not in ties]
         cells = [(sid, m) for sid, sc in scen.items() for m in METRICS
                  if str((sc.get("ordering") or {}).get(sc["headline"], {}).get(m, "")).startswith("held")]
         out.append(f"HODFC beats PID in MAE in {len(held)} of {len(scen)} scenarios"
-                   + (f" (not in: {', '.join(rev)})" if rev else "")
+                   + (f", ties with it (within {TIE * 100:.0f} %) in {', '.join(ties)}" if ties else "")
+                   + (f", loses in {', '.join(rev)}" if rev else "")
                    + f"; the paper's ordering holds in {len(cells)} of {3 * len(scen)} MAE/IAE/ITAE cells.")
+        if table.gains != "paper" and len(ties) * 2 >= len(scen):
+            out.append("Tuned, HODFC and PID are the same loop: gcs tune places the same poles for both "
+                       "(HODFC's PID form), so their differences are the seeds'.")
     if table.gains == "paper" and table.airframe == "paper":
         for ctl, tol in (("pid", PID_AGREEMENT), ("hodfc", HODFC_AGREEMENT)):
             if ctl not in ctls:
                 continue
             rels = {sid: _rel(_mae(sc, sc["headline"], ctl), _paper_mae(sc, ctl)) for sid, sc in scen.items()}
             inside = [sid for sid, r in rels.items() if r is not None and abs(r) <= tol]
-            outside = [f"{sid} {r * 100:+.0f} %" for sid, r in rels.items() if r is not None and abs(r) > tol]
+            outside = []
+            for sid, r in rels.items():
+                if r is None or abs(r) <= tol:
+                    continue
+                axes = (_rel(_circle_axes_mae(scen[sid], ctl), _paper_mae(scen[sid], ctl))
+                        if scen[sid]["headline"] == "xy" else None)
+                outside.append(f"{sid} {r * 100:+.0f} %" + (f" (planar; per axis {axes * 100:+.0f} %)"
+                                                           if axes is not None else ""))
             what = "calibrated on it" if ctl == "pid" else "not fitted: a test of the platform model"
             out.append(f"{ctl.upper()} ({what}) is within ±{tol * 100:.0f} % of the paper's MAE in {len(inside)} of "
                        f"{len(rels)} scenarios" + (f"; outside: {', '.join(outside)}" if outside else "") + ".")
     if table.gains != "paper" and "hodfc" in ctls and "adrc" in ctls:
-        worse = [sid for sid in TRACKING_SCENARIOS if sid in scen
-                 and (_mae(scen[sid], scen[sid]["headline"], "hodfc") or 0.0)
-                 > (_mae(scen[sid], scen[sid]["headline"], "adrc") or math.inf)]
         tracked = [sid for sid in TRACKING_SCENARIOS if sid in scen]
+        pairs = {sid: (_mae(scen[sid], scen[sid]["headline"], "hodfc"), _mae(scen[sid], scen[sid]["headline"], "adrc"))
+                 for sid in tracked}
+        worse = [sid for sid, (h, a) in pairs.items() if not _tied(h, a) and (h or 0.0) > (a or math.inf)]
         if tracked:
             out.append(f"On the tracking scenarios ({', '.join(tracked)}) HODFC's MAE is at or below ADRC's "
-                       + ("in every one." if not worse else f"except in {', '.join(worse)}: ADRC's observer estimates "
-                          "the autopilot's lag as a disturbance, HODFC's feed-forward inverts the lag's model; "
-                          "where the model is off the observer can win."))
+                       + ("in every one (a tie counts as at)." if not worse else f"except in {', '.join(worse)}: "
+                          "ADRC's observer estimates the autopilot's lag as a disturbance, HODFC's feed-forward "
+                          "inverts the lag's model; where the model is off the observer can win."))
     if table.gains != "paper" and "static-height" in scen and "hodfc" in ctls and "pid" in ctls:
         h, p = _mae(scen["static-height"], "z", "hodfc"), _mae(scen["static-height"], "z", "pid")
         if h is not None and p is not None:
@@ -1733,7 +1761,8 @@ def render_tables_report(title: str, entries: Sequence[tuple[Table, Mapping[str,
                 for c in ("hodfc", "pid"):
                     r = _rel(row["mae"].get(c), row["paper"][c])
                     cells.append("—" if r is None else f"{r * 100:+.0f} %")
-            cells.append(str(row["ordering"]))
+            tie = row["ordering"] != "n/a" and _tied(row["mae"].get("hodfc"), row["mae"].get("pid"))
+            cells.append(f"tie (within {TIE * 100:.0f} %)" if tie else str(row["ordering"]))
             lines.append("| " + " | ".join(cells) + " |")
         lines += ["", "**Reading.** " + " ".join(reading(table, results)), ""]
     return "\n".join(lines) + "\n"

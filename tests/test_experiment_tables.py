@@ -84,3 +84,18 @@ def test_the_report_over_tables_gives_per_axis_rows_and_an_honest_reading(tmp_pa
     tuned = ex.Table("tuned_paper", "tuned", "paper", "tuned")
     results["scenarios"]["circle"]["stats"]["xy"]["hodfc"]["mae"]["mean"] = 0.2  # type: ignore[index]
     assert "except in circle" in " ".join(ex.reading(tuned, results))
+
+
+def test_a_difference_within_the_seeds_is_a_tie_not_an_ordering(tmp_path: Path) -> None:
+    """Tuned HODFC and PID place the same poles: 1 % apart is a tie in the reading and the table."""
+    results = _results({"static-yaw": {"hodfc": 0.00190, "pid": 0.00188, "adrc": 0.0017},
+                        "circle": {"hodfc": 0.039, "pid": 0.0397, "adrc": 0.0390}},
+                       {"static-yaw": {"hodfc": 0.0052, "pid": 0.0055}, "circle": {"hodfc": 0.3243, "pid": 0.7197}})
+    tuned = ex.Table("tuned_paper", "tuned", "paper", "tuned")
+    text = " ".join(ex.reading(tuned, results))
+    assert "HODFC beats PID in MAE in 0 of 2 scenarios, ties with it (within 2 %) in static-yaw, circle" in text
+    assert "the same loop" in text
+    assert "at or below ADRC's in every one" in text  # 0.039 against 0.0390: a tie
+    report = ex.write_tables_outputs(tmp_path, "t", [(tuned, results, "tuned_paper")]).read_text()
+    assert "| static-yaw (z) |" in report and "tie (within 2 %)" in report and "reversed" not in report
+

@@ -98,9 +98,9 @@ def batch_tick_us(law: str, n: int, ticks: int, warmup: int = 200) -> float:
 
 def fusion_pose_us(ticks: int, warmup: int = 200) -> float:
     """One vehicle, one source: ``add_sample`` (decode, checks) + ``fuse`` per pose, µs."""
-    from gcs import cdr
     from gcs.config import load_config
     from gcs.fusion import Fusion
+    from gcs.wire import cdr
 
     cfg = load_config(None, {})
     fusion = Fusion(cfg.sources, cfg.fusion)

@@ -95,7 +95,7 @@ def station_run(ctx: BenchContext, track_s: float, tag: str) -> dict[str, Any]:
     """One real-time ``gcs fly`` hover against ``plant_sim``, observed from here."""
     import zenoh
 
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire.zenoh_conf import as_options, open_session
     from plant_sim.config import make_config, to_toml
 
     zport = free_port("tcp")
@@ -351,7 +351,7 @@ class StandInFleet:
     def __enter__(self) -> StandInFleet:
         import zenoh
 
-        from gcs.zenoh_conf import as_options, open_session
+        from gcs.wire.zenoh_conf import as_options, open_session
 
         try:
             for v in self.vehicles:
@@ -402,7 +402,7 @@ class StandInFleet:
             ) -> bool:
         """Serve until ``done()`` (checked every loop) or ``timeout_s`` of wall time; whether ``done()``.
         ``every_100ms`` is called about every 0.1 s between ticks (e.g. to sample a process's CPU time)."""
-        from gcs.cdr import encode_pose_stamped
+        from gcs.wire.cdr import encode_pose_stamped
 
         assert self._sel is not None
         period = 1.0 / self.rate_hz
@@ -496,7 +496,7 @@ def tick_of_stamp(stamp_s: float, rate_hz: float = RATE_HZ) -> int:
 
 def stamp_ms(stamp_s: float) -> int:
     """A stamp in whole ms mod 2**32, as the echo peer packs it into ``time_boot_ms``."""
-    from gcs.cdr import stamp_from_seconds
+    from gcs.wire.cdr import stamp_from_seconds
 
     sec, nsec = stamp_from_seconds(stamp_s)
     return (sec * 1000 + nsec // 1_000_000) & 0xFFFFFFFF

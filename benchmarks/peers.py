@@ -2,7 +2,7 @@
 
 * ``echo`` — the bare transport floor: a minimal Zenoh -> UDP echo in Python. It subscribes to
   one key per vehicle (``--key K --reply-port P`` pairs, repeatable; callbacks on Zenoh's receive
-  thread, as ``gcs fly`` does), decodes each PoseStamped with ``gcs.cdr`` and answers with one
+  thread, as ``gcs fly`` does), decodes each PoseStamped with ``gcs.wire.cdr`` and answers with one
   MAVLink 2 SET_POSITION_TARGET_LOCAL_NED datagram to that key's port whose ``time_boot_ms`` is
   the pose's stamp in ms, so the sender can match answers to poses exactly. This is what a ground
   station must do at the least per pose; everything ``gcs fly`` does beyond it is the station's
@@ -79,8 +79,8 @@ def echo(connect: str, keys: list[str], reply_ports: list[int], seconds: float) 
     """Answer every PoseStamped on ``keys[i]`` with one setpoint datagram to ``reply_ports[i]``."""
     import zenoh
 
-    from gcs import cdr
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire import cdr
+    from gcs.wire.zenoh_conf import as_options, open_session
 
     if len(keys) != len(reply_ports) or not keys:
         raise SystemExit("echo: give one --reply-port per --key")

@@ -37,7 +37,7 @@ class Transport:
     sock: socket.socket
 
     def put_pose(self, stamp_ms: int) -> None:
-        from gcs.cdr import encode_pose_stamped
+        from gcs.wire.cdr import encode_pose_stamped
 
         self.publisher.put(encode_pose_stamped(stamp_ms / 1000.0, (1.0, 2.0, 1.0), (0.0, 0.0, 0.0, 1.0)))
 
@@ -60,7 +60,7 @@ def echo_transport(ctx: BenchContext) -> Iterator[Transport]:
     """This process listens on Zenoh and UDP; the echo peer connects and answers; torn down after."""
     import zenoh
 
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire.zenoh_conf import as_options, open_session
 
     zport, uport = free_port("tcp"), free_port("udp")
     endpoint = f"tcp/127.0.0.1:{zport}"

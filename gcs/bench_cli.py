@@ -17,7 +17,7 @@ from typing import Annotated
 import typer
 
 from gcs.cli import app, exit_codes_epilog
-from gcs.errors import UserFacingError, did_you_mean
+from gcs.wire.errors import UserFacingError, did_you_mean
 
 _ROOT = Path(__file__).resolve().parents[1]
 

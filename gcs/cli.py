@@ -1,7 +1,7 @@
 """The ``gcs`` command. Each subcommand lives in the module of its capability and is registered here.
 
 :func:`main` is the console script: it turns every error a user can cause into one line on stderr
-and the exit code of :data:`gcs.errors.EXIT_CODES` (``--debug``, anywhere on the command line, or
+and the exit code of :data:`gcs.wire.errors.EXIT_CODES` (``--debug``, anywhere on the command line, or
 ``GCS_DEBUG=1``, adds the traceback), and gives every command the same help conventions
 (:func:`polish`): plain text (no markup: ``[[vehicle]]`` prints as written), plain metavars, one
 way of writing defaults, ``-h``, case-insensitive choices and an ``Exit codes`` section.
@@ -20,7 +20,7 @@ from typing import Annotated, Any
 import typer
 
 from gcs import __version__
-from gcs.errors import (
+from gcs.wire.errors import (
     EXIT_CODES,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,

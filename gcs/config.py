@@ -32,9 +32,9 @@ from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from gcs import simproto
-from gcs.errors import UserFacingError, did_you_mean
-from gcs.zenoh_conf import DEFAULT_ENDPOINT, ZenohOptions, check_endpoint
+from gcs.wire import simproto
+from gcs.wire.errors import UserFacingError, did_you_mean
+from gcs.wire.zenoh_conf import DEFAULT_ENDPOINT, ZenohOptions, check_endpoint
 
 if TYPE_CHECKING:
     from gcs.trajectories import Trajectory
@@ -113,7 +113,7 @@ class TrajectoryConfig(BaseModel):
 class SourceConfig(BaseModel):
     """One mocap source: a Zenoh key expression carrying PoseStamped CDR.
 
-    The pose is converted from ``frame`` to ENU (:func:`gcs.frames.source_to_enu`),
+    The pose is converted from ``frame`` to ENU (:func:`gcs.wire.frames.source_to_enu`),
     then the source's world frame is aligned to ours:
     ``p_enu = Rz(yaw_offset_rad) @ p + offset_enu_m`` and
     ``q_enu = qz(yaw_offset_rad) * q`` (quaternions x, y, z, w).
@@ -179,7 +179,7 @@ class MavlinkConfig(BaseModel):
 
 
 class ZenohSection(BaseModel):
-    """Zenoh session endpoints. Peer mode, multicast scouting off (see :mod:`gcs.zenoh_conf`).
+    """Zenoh session endpoints. Peer mode, multicast scouting off (see :mod:`gcs.wire.zenoh_conf`).
 
     ``extra`` holds further Zenoh config keys by JSON5 path (TLS, auth, LAN
     scouting): e.g. ``{"scouting/multicast/enabled" = true}``.
@@ -199,7 +199,7 @@ class ZenohSection(BaseModel):
         return v
 
     def options(self) -> ZenohOptions:
-        """The options for :func:`gcs.zenoh_conf.open_session`."""
+        """The options for :func:`gcs.wire.zenoh_conf.open_session`."""
         return ZenohOptions(connect=tuple(self.connect), listen=tuple(self.listen), extra=dict(self.extra))
 
 
@@ -305,7 +305,7 @@ class RecordConfig(BaseModel):
 class DisturbanceConfig(BaseModel):
     """One scheduled disturbance (``[[disturbances]]``; ``gcs fly --disturb "t=20 impulse z -0.4"`` adds
     one). ``t_s`` is trajectory time (s since tracking started, >= 0); the other fields are those of a
-    ``gcs disturb`` request (ENU world, :class:`gcs.simproto.Disturbance`: impulse ``axis``/``value``
+    ``gcs disturb`` request (ENU world, :class:`gcs.wire.simproto.Disturbance`: impulse ``axis``/``value``
     m/s or rad/s; force ``axis``/``value`` N or N m for ``duration_s``; wind ``speed_mps`` toward
     ``direction_deg`` with ``turbulence`` for ``duration_s`` or until cleared; clear). ``target``:
     ``"plant"`` (the SITL's physics) or ``"command"`` (added to the commands sent, see

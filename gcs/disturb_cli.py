@@ -16,11 +16,11 @@ from typing import Annotated, Any
 
 import typer
 
-from gcs import simproto
 from gcs.cli import app, exit_codes_epilog
 from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
-from gcs.errors import EXIT_FAILED, EnvironmentProblem, UserFacingError
-from gcs.zenoh_conf import DEFAULT_ENDPOINT, as_options, open_session
+from gcs.wire import simproto
+from gcs.wire.errors import EXIT_FAILED, EnvironmentProblem, UserFacingError
+from gcs.wire.zenoh_conf import DEFAULT_ENDPOINT, as_options, open_session
 
 
 class DisturbError(UserFacingError, RuntimeError):

@@ -29,8 +29,8 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from gcs import simproto
 from gcs.disturbances import check_command_side
+from gcs.wire import simproto
 
 #: Where a flight listens for ``gcs disturb --target command`` by default (the plant has 7447).
 DEFAULT_COMMAND_ENDPOINT = "tcp/127.0.0.1:7448"
@@ -41,14 +41,14 @@ REFUSED_WITHOUT_FLAG = ("this flight was started without --allow-command-disturb
 
 def open_command_session(options: Any, listen: str | None) -> tuple[Any, str | None]:
     """A Zenoh session for the command-disturbance queryable: it connects where the flight's
-    :class:`gcs.zenoh_conf.ZenohOptions` connect (its listen endpoints belong to the flight's main
+    :class:`gcs.wire.zenoh_conf.ZenohOptions` connect (its listen endpoints belong to the flight's main
     session) and listens on ``listen``. Returns ``(session, problem)``: if ``listen`` cannot be
     opened (the port is taken by another flight) the session is opened without it and ``problem``
-    says so in one sentence. Raises :class:`gcs.zenoh_conf.ZenohConfigError` only if the flight's
+    says so in one sentence. Raises :class:`gcs.wire.zenoh_conf.ZenohConfigError` only if the flight's
     own endpoints fail."""
     from dataclasses import replace
 
-    from gcs.zenoh_conf import ZenohConfigError, ZenohPortInUse, open_session
+    from gcs.wire.zenoh_conf import ZenohConfigError, ZenohPortInUse, open_session
 
     connect_only = replace(options, listen=())
     if listen is None:

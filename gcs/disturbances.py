@@ -6,7 +6,7 @@ command-side model (``gcs disturb --target command``). Pure: no I/O, time passed
 tracking started, the ``t`` column of samples.parquet); a disturbance is due at the first tick at or
 after it, in the tracking phase. Words: ``impulse AXIS VALUE``, ``force AXIS VALUE DURATION_S``,
 ``wind SPEED_MPS DIRECTION_DEG [DURATION_S] [TURBULENCE]`` (no duration: until cleared), ``clear``.
-Axes and directions are ENU world, units as in :class:`gcs.simproto.Disturbance`.
+Axes and directions are ENU world, units as in :class:`gcs.wire.simproto.Disturbance`.
 
 **Command-side disturbances.** With ``--target command`` (a real vehicle has no simulated physics
 to push) the ground station adds a velocity offset to the commands it sends, after the control law
@@ -36,8 +36,8 @@ import shlex
 from dataclasses import dataclass, field
 from typing import Any
 
-from gcs import simproto
-from gcs.errors import UserFacingError
+from gcs.wire import simproto
+from gcs.wire.errors import UserFacingError
 
 IMPULSE_DECAY_S = 0.5
 _MASS_KG, _IZZ_KGM2 = 0.55, 7.03e-3
@@ -157,7 +157,7 @@ def to_scheduled(item: Any, index: int = 0) -> ScheduledDisturbance:
 
 
 def check_command_side(dist: simproto.Disturbance) -> None:
-    """Refuse what the command-side model cannot represent (raises :class:`gcs.simproto.DisturbanceError`)."""
+    """Refuse what the command-side model cannot represent (raises :class:`gcs.wire.simproto.DisturbanceError`)."""
     if dist.kind == "wind" and dist.turbulence != "none":
         raise simproto.DisturbanceError(
             f"turbulence={dist.turbulence!r} is not modelled on --target command (steady wind only); "
@@ -180,7 +180,7 @@ class CommandDisturber:
     applied: int = 0
 
     def apply(self, dist: simproto.Disturbance, now_s: float) -> None:
-        """Start ``dist`` at ``now_s`` (raises :class:`gcs.simproto.DisturbanceError` for what the
+        """Start ``dist`` at ``now_s`` (raises :class:`gcs.wire.simproto.DisturbanceError` for what the
         model refuses)."""
         dist.validate()
         check_command_side(dist)

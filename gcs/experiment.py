@@ -60,8 +60,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from controllers.batch import wrap_pi
-from gcs.errors import UserFacingError, did_you_mean
 from gcs.recordings import EXPERIMENT_FORMAT, format_fields
+from gcs.wire.errors import UserFacingError, did_you_mean
 from gcs.wire.ports import free_port
 
 CONTROLLERS: tuple[str, ...] = ("hodfc", "pid", "adrc")
@@ -437,9 +437,9 @@ def _check_flight(path: Path, where: str, data: Mapping[str, Any]) -> Any:
     """Validate flight data as ``gcs fly --sim --lockstep`` will (FlightConfig, the plant's config, the
     plan against the geofence); returns the FlightConfig."""
     from gcs.config import config_from_dict
-    from gcs.errors import FlightAborted
     from gcs.flight import check_plan
     from gcs.sim_child import plant_config_for_flight
+    from gcs.wire.errors import FlightAborted
 
     probe = _merge(data, {"mavlink": {"connection": "udpin:127.0.0.1:14550"},
                           "zenoh": {"connect": ["tcp/127.0.0.1:7447"]}})

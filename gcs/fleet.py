@@ -39,8 +39,8 @@ from pathlib import Path
 from typing import Any
 
 from gcs.config import FlightConfig
-from gcs.errors import FlightAborted, UserFacingError
 from gcs.recordings import FLEET_FORMAT, final_status, format_fields, in_progress_fields
+from gcs.wire.errors import FlightAborted, UserFacingError
 
 #: How long a station waits for the answers to its ownership query, s (wall). A router answers
 #: from its token table at once; the deadline only matters when a peer never answers.
@@ -321,7 +321,7 @@ class FleetFlight:
         fleet's Zenoh session could not be started (then no vehicle was commanded)."""
         from gcs.disturb_zenoh import open_command_session
         from gcs.fleet_loop import FleetLoop
-        from gcs.zenoh_conf import open_session
+        from gcs.wire.zenoh_conf import open_session
 
         if self._ran:
             raise RuntimeError("a FleetFlight runs once")

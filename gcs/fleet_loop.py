@@ -44,8 +44,8 @@ from typing import Any
 import numpy as np
 
 from gcs.config import CHANNELS
-from gcs.errors import FlightAborted
 from gcs.flight import MOCAP_FALLBACK_PERIODS, CommandEnu, Flight, LawStep, PendingTick
+from gcs.wire.errors import FlightAborted
 
 #: The queue is polled at least this often (s of wall time), so Ctrl-C and the watchdogs are prompt.
 POLL_S = 0.05

@@ -23,7 +23,7 @@ Per tick: the sequencer decides what to send (none, zero velocity, or the laws) 
 (:attr:`gcs.sequencer.Sequencer.reference`); :class:`ControlCore` runs the four channel laws, then
 the limits (horizontal speed as a vector, vertical speed, yaw rate, and the geofence: at or beyond a
 face of the box, no command further out), reports the limited command back to each law
-(``law.applied``), and the command is converted ENU -> NED with :mod:`gcs.frames`. A NaN never
+(``law.applied``), and the command is converted ENU -> NED with :mod:`gcs.wire.frames`. A NaN never
 reaches the wire (the link refuses it; the laws never return one). Each tick measures the latency
 from the newest mocap sample's arrival (monotonic clock) to the setpoint leaving, and every tick is
 recorded (:class:`gcs.recorder.FlightRecorder`, :class:`gcs.rerun_log.RerunLog`).
@@ -62,9 +62,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from gcs import frames, simproto
 from gcs.config import CHANNELS, FlightConfig, GeofenceConfig, LimitsConfig
-from gcs.errors import FlightAborted
 from gcs.fusion import REJECTION_TEXT, FusedPose, Fusion, RejectReason
 from gcs.sequencer import (
     Flavour,
@@ -81,6 +79,8 @@ from gcs.sequencer import (
     TrackRef,
 )
 from gcs.trajectories import RefSample, Trajectory
+from gcs.wire import frames, simproto
+from gcs.wire.errors import FlightAborted
 
 LOCKSTEP_DRAIN_DEADLINE_S = 0.5
 WALL_WATCHDOG_S = 5.0
@@ -608,7 +608,7 @@ class Flight:
         from gcs.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapSubscriber
         from gcs.recorder import FlightRecorder
         from gcs.rerun_log import RerunLog
-        from gcs.zenoh_conf import open_session
+        from gcs.wire.zenoh_conf import open_session
 
         cfg = self.cfg
         if session is None:

@@ -26,9 +26,9 @@ from rich.text import Text
 from gcs.cli import app, exit_codes_epilog
 from gcs.config import MAX_FLEET, FlightConfig, load_config
 from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
-from gcs.errors import EnvironmentProblem, UserFacingError
 from gcs.sequencer import Flavour
-from gcs.zenoh_conf import check_endpoint
+from gcs.wire.errors import EnvironmentProblem, UserFacingError
+from gcs.wire.zenoh_conf import check_endpoint
 
 #: Without --duration or trajectory.duration_s: periodic trajectories fly two laps.
 _TWO_LAPS = {"circle"}
@@ -166,7 +166,7 @@ def with_record_dir(cfg: FlightConfig, *, suffix: bool) -> FlightConfig:
 
 def check_environment(cfgs: Sequence[FlightConfig], *, sim: bool) -> None:
     """What this machine must give the flight (every vehicle's, for a fleet), checked before anything is
-    opened, sent or recorded (:class:`gcs.errors.EnvironmentProblem`, one sentence naming the options to
+    opened, sent or recorded (:class:`gcs.wire.errors.EnvironmentProblem`, one sentence naming the options to
     change): the ports it will own (each MAVLink ``udpin`` port; with ``--sim`` the Zenoh ports the
     plant listens on; its own ``--zenoh-listen``), then the viewer (:func:`gcs.rerun_log.ensure_viewer`,
     which starts a spawned one)."""

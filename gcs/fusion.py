@@ -14,7 +14,7 @@ fails rejects the sample and counts it under its :class:`RejectReason`:
    at most :data:`RATE_BURST` samples (several samples delivered in one lockstep
    step pass; a sustained flood above ``max_rate_hz`` is dropped before decoding);
 2. ``truncated`` / ``oversized`` / ``bad_encapsulation`` / ``bad_string`` - the CDR
-   decoder (:mod:`gcs.cdr`);
+   decoder (:mod:`gcs.wire.cdr`);
 3. ``frame_changed`` - the header's ``frame_id`` differs from the one of the source's first
    accepted sample (the source switched frames, or another publisher shares its key); such a
    sample never re-anchors the source;
@@ -50,7 +50,7 @@ not an outlier: the last of them is accepted and becomes the new reference
 (counted in :attr:`SourceHealth.reanchors`). A single outlier, or noise that
 does not agree with itself, never re-anchors.
 
-Accepted samples are converted to ENU (:func:`gcs.frames.source_to_enu`), then
+Accepted samples are converted to ENU (:func:`gcs.wire.frames.source_to_enu`), then
 aligned by the source's offsets: ``p = Rz(yaw_offset_rad) p_src + offset_enu_m``,
 ``q = qz(yaw_offset_rad) * q_src``. Quaternions are (x, y, z, w) throughout.
 
@@ -84,8 +84,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controllers.angles import wrap_pi
-from gcs import cdr, frames
 from gcs.config import FusionConfig, SourceConfig
+from gcs.wire import cdr, frames
 
 Vec = NDArray[np.float64]
 Pos3 = frames.Pos3
@@ -289,7 +289,7 @@ def _qz(angle_rad: float) -> Quat4:
 
 
 def _yaw(q: Quat4) -> float:
-    """As :func:`gcs.frames.yaw_from_quat`, on a tuple."""
+    """As :func:`gcs.wire.frames.yaw_from_quat`, on a tuple."""
     x, y, z, w = q
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 

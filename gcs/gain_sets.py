@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from gcs.config import ConfigError, FlightConfig, config_from_dict, read_toml
-from gcs.errors import UserFacingError
+from gcs.wire.errors import UserFacingError
 
 PAPER = "paper"
 TUNED = "tuned"

@@ -21,7 +21,7 @@ from typing import Annotated
 import typer
 
 from gcs.cli import app, exit_codes_epilog
-from gcs.errors import UserFacingError
+from gcs.wire.errors import UserFacingError
 
 KEY_BYTES = 32
 

@@ -15,7 +15,7 @@ What it does (../shared/INTERFACES.md, docs/PROTOCOL.md):
   sequencer's event types (HEARTBEAT, COMMAND_ACK addressed to us, EXTENDED_SYS_STATE, STATUSTEXT);
 * sends HEARTBEAT (MAV_TYPE_GCS) once per second of the *flight* clock, velocity + yaw-rate
   setpoints (SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_LOCAL_NED, type_mask 1479), COMMAND_LONG,
-  and the fused pose as ODOMETRY or VISION_POSITION_ESTIMATE (NED, converted with ``gcs.frames``);
+  and the fused pose as ODOMETRY or VISION_POSITION_ESTIMATE (NED, converted with ``gcs.wire.frames``);
 * never puts a non-finite number on the wire: such a send is refused, counted and raised as
   :class:`NonFiniteValue`;
 * MAVLink 2 signing with a key file (64 hex digits, or a passphrase whose SHA-256 is the key, as
@@ -46,9 +46,9 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil as mavutil  # re-exported: pymavlink with MAVLink 2 selected
 
-from gcs import frames
-from gcs.errors import EnvironmentProblem, UserFacingError
 from gcs.sequencer import CommandAck, LandedState, StatusText, VehicleEvent, VehicleHeartbeat
+from gcs.wire import frames
+from gcs.wire.errors import EnvironmentProblem, UserFacingError
 from gcs.wire.signing import guard_signing_timestamps
 
 _mav = mavutil.mavlink

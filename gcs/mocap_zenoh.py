@@ -1,6 +1,6 @@
 """The Zenoh edge of the ground station: mocap poses, the plant's lockstep clock and its events.
 
-Thin adapters over an open Zenoh session (``gcs.zenoh_conf.open_session``); the
+Thin adapters over an open Zenoh session (``gcs.wire.zenoh_conf.open_session``); the
 session is the caller's and outlives them. Each declares its subscribers when
 built and undeclares them in ``close()`` (also usable as context managers).
 Callbacks run on Zenoh's own thread: keep them short (hand the data to the
@@ -22,8 +22,8 @@ import threading
 from collections.abc import Callable, Sequence
 from typing import Any, Self
 
-from gcs import simproto
-from gcs.errors import UserFacingError
+from gcs.wire import simproto
+from gcs.wire.errors import UserFacingError
 
 
 class MocapKeyError(UserFacingError, ValueError):
@@ -102,7 +102,7 @@ class MocapSubscriber(_Subscriptions):
 class ClockSubscriber(_Subscriptions):
     """The SITL plant's lockstep clock on ``sim/<vehicle>/clock``.
 
-    ``on_tick(tick)`` gets each :class:`gcs.simproto.ClockTick`; payloads that do
+    ``on_tick(tick)`` gets each :class:`gcs.wire.simproto.ClockTick`; payloads that do
     not decode are counted in ``bad`` (and not passed on), good ones in ``received``.
     """
 

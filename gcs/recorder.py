@@ -44,7 +44,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from gcs.config import toml_dumps
-from gcs.errors import UserFacingError
 from gcs.flight_metrics import compute_metrics, loop_stats
 from gcs.recordings import (
     RECORDING_FORMAT,
@@ -54,6 +53,7 @@ from gcs.recordings import (
     in_progress_fields,
 )
 from gcs.rerun_log import RerunLog
+from gcs.wire.errors import UserFacingError
 from gcs.writer_pool import WriterPool
 
 SAMPLES_FILE = "samples.parquet"

@@ -28,7 +28,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from gcs.errors import UserFacingError
+from gcs.wire.errors import UserFacingError
 
 FORMAT_VERSION = 1
 RECORDING_FORMAT = "gcs-recording"

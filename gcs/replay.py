@@ -41,8 +41,8 @@ import typer
 
 from gcs import dashboard
 from gcs.cli import app, exit_codes_epilog
-from gcs.errors import UserFacingError
 from gcs.rerun_log import ViewerUnavailable, read_rrd, web_viewer_url
+from gcs.wire.errors import UserFacingError
 from gcs.wire.ports import free_port
 
 RRD_FILE = "flight.rrd"

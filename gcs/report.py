@@ -34,7 +34,6 @@ from rich.text import Text
 
 from controllers.batch import wrap_pi
 from gcs.cli import app, exit_codes_epilog
-from gcs.errors import UserFacingError
 from gcs.recordings import (
     COMPLETED,
     FLEET_FORMAT,
@@ -48,6 +47,7 @@ from gcs.recordings import (
     read_json_object,
     status_of,
 )
+from gcs.wire.errors import UserFacingError
 
 CHANNELS: tuple[str, ...] = ("x", "y", "z", "yaw", "xy")
 METRICS: tuple[str, ...] = ("mae", "iae", "itae")

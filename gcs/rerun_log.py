@@ -95,7 +95,7 @@ from numpy.typing import ArrayLike
 
 from controllers.batch import wrap_pi
 from gcs import dashboard
-from gcs.errors import EnvironmentProblem
+from gcs.wire.errors import EnvironmentProblem
 from gcs.wire.ports import free_port
 from gcs.writer_pool import WriterPool
 

@@ -30,7 +30,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from gcs.errors import EXIT_ENVIRONMENT, EnvironmentProblem, FlightAborted, UserFacingError
+from gcs.wire.errors import EXIT_ENVIRONMENT, EnvironmentProblem, FlightAborted, UserFacingError
 
 READY_LINE = "plant ready"
 TRUTH_FILE = "truth.csv"

@@ -52,7 +52,7 @@ from types import MappingProxyType
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.errors import UserFacingError
+from gcs.wire.errors import UserFacingError
 
 Vec = NDArray[np.float64]
 _NO_PARAMS: Mapping[str, float] = MappingProxyType({})
@@ -430,7 +430,7 @@ def trajectory_params(name: str) -> dict[str, float]:
 
 
 def _unknown(name: str) -> TrajectoryError:
-    from gcs.errors import did_you_mean
+    from gcs.wire.errors import did_you_mean
 
     known = ", ".join(TRAJECTORY_NAMES)
     hint = did_you_mean(name, [n for n in TRAJECTORY_NAMES if n != "csv:PATH"])

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from controllers.angles import wrap_pi
-from gcs.frames import yaw_from_quat
+from gcs.wire.frames import yaw_from_quat
 from plant_sim.config import ArduPilotParams, Px4Params
 
 # --- MAVLink numbers (common.xml) ----------------------------------------------------

@@ -248,7 +248,7 @@ PORT_HINT = "another gcs sim or gcs fly --sim? give this plant another with --ze
 
 
 def _open(plant: Any) -> None:
-    from gcs.zenoh_conf import ZenohPortInUse
+    from gcs.wire.zenoh_conf import ZenohPortInUse
 
     try:
         plant.open()

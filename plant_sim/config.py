@@ -29,9 +29,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from gcs.errors import UserFacingError
-from gcs.simproto import DEFAULT_VEHICLE, default_mocap_key
-from gcs.zenoh_conf import DEFAULT_ENDPOINT, ZenohConfigError, check_endpoint
+from gcs.wire.errors import UserFacingError
+from gcs.wire.simproto import DEFAULT_VEHICLE, default_mocap_key
+from gcs.wire.zenoh_conf import DEFAULT_ENDPOINT, ZenohConfigError, check_endpoint
 
 DEFAULT_MAVLINK = "udpout:127.0.0.1:14550"
 _MAVLINK_SCHEMES = ("udpout", "udpin", "udp", "tcp", "tcpin")

@@ -1,6 +1,6 @@
 """Disturbances over Zenoh: a queryable on ``sim/V/disturb``, acknowledgements on ``sim/V/events``.
 
-A request (``gcs.simproto.Disturbance`` JSON, ENU world) is validated in the Zenoh
+A request (``gcs.wire.simproto.Disturbance`` JSON, ENU world) is validated in the Zenoh
 callback; a malformed one is refused at once (``nack_json``). A valid one is queued
 and applied by the runner at the start of the next step (:meth:`DisturbServer.apply_pending`),
 which then replies ``ack_json`` with that step's sim time and number. Every reply is
@@ -13,7 +13,7 @@ import queue
 import threading
 from typing import Any, Protocol
 
-from gcs import simproto
+from gcs.wire import simproto
 
 
 class DisturbableVehicle(Protocol):

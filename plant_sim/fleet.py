@@ -27,8 +27,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from gcs.errors import UserFacingError
-from gcs.zenoh_conf import as_options, open_session
+from gcs.wire.errors import UserFacingError
+from gcs.wire.zenoh_conf import as_options, open_session
 from plant_sim.config import FleetConfig
 from plant_sim.runner import Plant, RunStats
 

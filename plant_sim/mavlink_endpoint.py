@@ -6,7 +6,7 @@ SET_POSITION_TARGET_LOCAL_NED into ENU :class:`~plant_sim.autopilot.Setpoint` ob
 (or counted rejections), counts ODOMETRY / VISION_POSITION_ESTIMATE and, with a
 signing key, rejects unsigned or wrongly signed messages (counted).
 
-NED exists only here: incoming NED is converted with :mod:`gcs.frames`, outgoing
+NED exists only here: incoming NED is converted with :mod:`gcs.wire.frames`, outgoing
 telemetry is converted from the vehicle's ENU/FLU truth.
 
 Telemetry rates (sim time, adjustable with MAV_CMD_SET_MESSAGE_INTERVAL):
@@ -27,8 +27,8 @@ from typing import Any, Literal
 import numpy as np
 from pymavlink import mavutil
 
-from gcs.errors import UserFacingError
-from gcs.frames import (
+from gcs.wire.errors import UserFacingError
+from gcs.wire.frames import (
     enu_to_ned,
     ned_to_enu,
     quat_enu_flu_to_ned_frd,

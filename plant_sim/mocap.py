@@ -17,7 +17,7 @@ what :meth:`MocapEmulator.deliveries` returns. Per source (``SourceConfig``):
   axis as a small body-frame rotation on the attitude; plus a constant ``bias_enu_m``;
 * no sample in any ``dropouts`` window, nor during random occlusion bursts (Poisson
   starts at ``occlusion_rate_hz``, exponential lengths of mean ``occlusion_mean_s``);
-* output frame ``enu`` | ``ned`` | ``yup`` via :func:`gcs.frames.enu_to_source`.
+* output frame ``enu`` | ``ned`` | ``yup`` via :func:`gcs.wire.frames.enu_to_source`.
 
 Randomness comes from ``numpy.random.Generator`` streams derived from the plant seed
 and the source index, so the same seed gives the same samples.
@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.cdr import encode_pose_stamped
-from gcs.frames import enu_to_source
+from gcs.wire.cdr import encode_pose_stamped
+from gcs.wire.frames import enu_to_source
 from plant_sim.config import SourceConfig
 
 _EPS_S = 1e-9

@@ -37,9 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from gcs import simproto
-from gcs.frames import quat_to_euler
-from gcs.zenoh_conf import as_options, open_session
+from gcs.wire import simproto
+from gcs.wire.frames import quat_to_euler
+from gcs.wire.zenoh_conf import as_options, open_session
 from plant_sim.airframes import get_airframe
 from plant_sim.autopilot import Autopilot, make_autopilot
 from plant_sim.config import PlantConfig, load_signing_key

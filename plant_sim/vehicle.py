@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.frames import quat_to_euler
+from gcs.wire.frames import quat_to_euler
 from plant_sim.airframes import Airframe, HoverWobble, get_airframe
 from plant_sim.dynamics import STATE_SIZE, ground_contact, make_stepper
 from plant_sim.inner_loop import InnerLoop

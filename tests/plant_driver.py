@@ -30,10 +30,10 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
 
-from gcs import simproto
-from gcs.cdr import PoseStamped, decode_pose_stamped
-from gcs.frames import enu_to_ned, yaw_rate_enu_to_ned
-from gcs.zenoh_conf import as_options, open_session
+from gcs.wire import simproto
+from gcs.wire.cdr import PoseStamped, decode_pose_stamped
+from gcs.wire.frames import enu_to_ned, yaw_rate_enu_to_ned
+from gcs.wire.zenoh_conf import as_options, open_session
 
 mavlink = mavutil.mavlink
 VEL_YAWRATE_MASK = 1479  # 0x05C7: vx, vy, vz and yaw_rate used

@@ -32,8 +32,8 @@ from benchmarks.bench_pipeline import (
     window_latencies,
 )
 from benchmarks.common import BenchContext
-from gcs import cdr
 from gcs.config import load_fleet
+from gcs.wire import cdr
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
 
 
@@ -186,7 +186,7 @@ def test_stand_in_vehicles_act_as_px4_for_the_station_and_stamp_its_setpoints(
 def test_stand_in_pose_streams_carry_each_vehicles_hover_pose_with_rising_stamps() -> None:
     import zenoh
 
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire.zenoh_conf import as_options, open_session
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     vehicles = [StandInVehicle(f"drone{i + 1}", free_udp_port(), (float(i), 2.0, 1.0)) for i in range(3)]

@@ -1,4 +1,4 @@
-"""gcs.cdr against a hand-computed buffer and an independent implementation (rosbags)."""
+"""gcs.wire.cdr against a hand-computed buffer and an independent implementation (rosbags)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from rosbags.typesys import Stores, get_typestore
 
-from gcs import cdr
-from gcs.cdr import (
+from gcs.wire import cdr
+from gcs.wire.cdr import (
     DecodeReason,
     PoseDecodeError,
     decode_pose_stamped,

@@ -125,7 +125,7 @@ def mavlink_port_taken(w: World) -> Iterator[None]:
 @contextlib.contextmanager
 def zenoh_port_taken(w: World) -> Iterator[None]:
     """A Zenoh session listening where the command wants to listen (another plant, another router)."""
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire.zenoh_conf import as_options, open_session
 
     port = free_tcp_port()
     session = open_session(as_options(listen=[f"tcp/127.0.0.1:{port}"]))
@@ -140,7 +140,7 @@ def zenoh_port_taken(w: World) -> Iterator[None]:
 def refusing_flight(w: World) -> Iterator[None]:
     """A flight's command-disturbance queryable, started without --allow-command-disturb."""
     from gcs.disturb_zenoh import CommandDisturbServer
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire.zenoh_conf import as_options, open_session
 
     port = free_tcp_port()
     session = open_session(as_options(listen=[f"tcp/127.0.0.1:{port}"]))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from gcs.disturb_cli import Target, connect_endpoints
 from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
-from gcs.zenoh_conf import DEFAULT_ENDPOINT
+from gcs.wire.zenoh_conf import DEFAULT_ENDPOINT
 
 
 def test_each_target_has_its_own_default() -> None:

@@ -24,7 +24,6 @@ import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
-from gcs import simproto
 from gcs.disturb_cli import DisturbError, Target, send_disturbance
 from gcs.disturb_zenoh import REFUSED_WITHOUT_FLAG, CommandDisturbServer, PlantDisturbSender
 from gcs.disturbances import (
@@ -36,7 +35,8 @@ from gcs.disturbances import (
     parse_schedule_item,
     to_scheduled,
 )
-from gcs.zenoh_conf import as_options, open_session
+from gcs.wire import simproto
+from gcs.wire.zenoh_conf import as_options, open_session
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
 
 # --- the schedule ---------------------------------------------------------------------------------

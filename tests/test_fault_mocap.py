@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs.cdr import encode_pose_stamped
+from gcs.wire.cdr import encode_pose_stamped
 from plant_sim.config import SourceConfig as PlantSource
 from plant_sim.mocap import MocapEmulator
 from tests.helpers import free_tcp_port, wait_for
@@ -66,7 +66,7 @@ def test_latency_growth_delays_exposure_by_the_growing_amount() -> None:
         t = k * 0.01
         emu.record(t, np.array([t, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]))  # moving at 1 m/s east
         for _, payload in emu.deliveries(t):
-            from gcs.cdr import decode_pose_stamped
+            from gcs.wire.cdr import decode_pose_stamped
 
             p = decode_pose_stamped(payload)
             stamps[round(t, 6)] = p.stamp_s
@@ -207,7 +207,7 @@ def _rogue_payloads(stamp_s: float) -> list[tuple[str, bytes]]:
         data, _ = BAD_INPUTS[name]
         if name in ("nan_position", "inf_position", "zero_quaternion", "non_unit_quaternion", "absurd_jump_1km",
                     "switched_frame_id"):
-            from gcs.cdr import decode_pose_stamped
+            from gcs.wire.cdr import decode_pose_stamped
 
             p = decode_pose_stamped(data)
             data = encode_pose_stamped(stamp_s, p.position, p.orientation_xyzw, p.frame_id)
@@ -220,9 +220,9 @@ def _rogue_payloads(stamp_s: float) -> list[tuple[str, bytes]]:
 @pytest.mark.e2e
 def test_bad_payloads_published_into_a_live_flight_are_counted_and_change_nothing(
         tmp_path: Path, flying: list[Flying]) -> None:  # noqa: F811
-    from gcs import simproto
     from gcs.fusion import RejectReason
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire import simproto
+    from gcs.wire.zenoh_conf import as_options, open_session
 
     rec = tmp_path / "rec"
     # Zenoh peers do not forward between peers: the rogue reaches the ground station through an
@@ -275,7 +275,7 @@ def test_bad_payloads_published_into_a_live_flight_are_counted_and_change_nothin
 
 @pytest.mark.e2e
 def test_mocap_rejections_are_shown_as_events(tmp_path: Path, flying: list[Flying]) -> None:  # noqa: F811
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire.zenoh_conf import as_options, open_session
 
     rec = tmp_path / "rec"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"

@@ -29,7 +29,7 @@ from tests.test_fly_e2e import events, read_samples, read_truth
 
 _ROUTER = textwrap.dedent("""
     import sys, time
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire.zenoh_conf import as_options, open_session
     endpoint = sys.argv[1]
     session = open_session(as_options(listen=[endpoint], mode="router"))
     print("router ready", flush=True)

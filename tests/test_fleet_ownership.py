@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 
 from gcs.fleet import VehicleOwned, claim_vehicle, owner_key
-from gcs.zenoh_conf import as_options, open_session
+from gcs.wire.zenoh_conf import as_options, open_session
 from tests.helpers import free_tcp_port, wait_for
 
 

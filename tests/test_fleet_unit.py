@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from gcs.config import build_fleet, load_config
-from gcs.errors import FlightAborted
 from gcs.fleet import FleetFlight, FleetResult, VehicleResult, read_fleet_json, write_fleet_json
 from gcs.flight import FlightInterrupted
+from gcs.wire.errors import FlightAborted
 
 
 def _fleet(n: int, **overrides: object) -> list:  # type: ignore[type-arg]

@@ -18,11 +18,11 @@ from typing import Any
 
 import pytest
 
-from gcs import cdr, frames
 from gcs.config import FusionConfig, GeofenceConfig, LimitsConfig, SourceConfig, load_config
 from gcs.flight import ControlCore, Flight, RefPose
 from gcs.fusion import Fusion
 from gcs.sequencer import Outcome
+from gcs.wire import cdr, frames
 from tests.helpers import free_tcp_port, free_udp_port
 
 FRAMES = ("enu", "ned", "yup")
@@ -163,7 +163,7 @@ class FixedMocap:
 
     def __init__(self, endpoint: str, key: str, frame: str, pos_enu: tuple[float, float, float],
                  yaw_enu: float) -> None:
-        from gcs.zenoh_conf import as_options, open_session
+        from gcs.wire.zenoh_conf import as_options, open_session
 
         self.session = open_session(as_options(listen=[endpoint]))
         self.pub = self.session.declare_publisher(key)

@@ -1,4 +1,4 @@
-"""gcs.frames: every conversion round-trips and follows INTERFACES.md's conventions."""
+"""gcs.wire.frames: every conversion round-trips and follows INTERFACES.md's conventions."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from gcs import frames
+from gcs.wire import frames
 
 RNG = np.random.default_rng(7)
 

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs import frames
-from gcs.cdr import encode_pose_stamped
 from gcs.config import FusionConfig, SourceConfig
 from gcs.fusion import BASELINE_MAX_S, BASELINE_S, RATE_BURST, Fusion, RejectReason
+from gcs.wire import frames
+from gcs.wire.cdr import encode_pose_stamped
 
 DT = 1.0 / 120.0
 IDENT = (0.0, 0.0, 0.0, 1.0)

@@ -16,10 +16,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs import frames
-from gcs.cdr import ENCAP_CDR_LE, encode_pose_stamped
 from gcs.config import FusionConfig, SourceConfig
 from gcs.fusion import RATE_BURST, Fusion, RejectReason
+from gcs.wire import frames
+from gcs.wire.cdr import ENCAP_CDR_LE, encode_pose_stamped
 
 DT = 1.0 / 120.0
 IDENT = (0.0, 0.0, 0.0, 1.0)

@@ -11,8 +11,8 @@ from pydantic import BaseModel
 
 from gcs import config as C
 from gcs.config import ConfigError, FlightConfig, load_config, toml_dumps
-from gcs.errors import UserFacingError
-from gcs.zenoh_conf import ZenohOptions
+from gcs.wire.errors import UserFacingError
+from gcs.wire.zenoh_conf import ZenohOptions
 
 DEFAULT_TOML = Path(C.__file__).parent / "data" / "default.toml"
 

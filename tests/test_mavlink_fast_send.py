@@ -52,7 +52,7 @@ def test_setpoint_frames_are_pymavlink_s_bytes(pair: tuple[MavlinkLink, socket.s
 
 
 def test_odometry_frames_are_pymavlink_s_bytes_and_the_sequence_runs_on(pair: tuple[MavlinkLink, socket.socket]) -> None:
-    from gcs import frames
+    from gcs.wire import frames
 
     link, rx = pair
     mav = link._conn.mav  # type: ignore[union-attr]

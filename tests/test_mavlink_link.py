@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs import frames, sequencer
+from gcs import sequencer
 from gcs.mavlink_link import (
     VELOCITY_YAW_RATE_TYPE_MASK,
     MavlinkLink,
@@ -22,6 +22,7 @@ from gcs.mavlink_link import (
     mavutil,  # pymavlink as the link loaded it: MAVLink 2 selected before the import
 )
 from gcs.sequencer import CommandAck, LandedState, StatusText, VehicleHeartbeat
+from gcs.wire import frames
 from tests.helpers import free_udp_port, wait_for
 
 mav = mavutil.mavlink

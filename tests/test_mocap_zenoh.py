@@ -10,12 +10,12 @@ from typing import Any
 
 import pytest
 
-from gcs import simproto
-from gcs.cdr import decode_pose_stamped, encode_pose_stamped
 from gcs.config import FusionConfig, SourceConfig
 from gcs.fusion import Fusion
 from gcs.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapKeyError, MocapSubscriber
-from gcs.zenoh_conf import as_options, open_session
+from gcs.wire import simproto
+from gcs.wire.cdr import decode_pose_stamped, encode_pose_stamped
+from gcs.wire.zenoh_conf import as_options, open_session
 from tests.helpers import free_tcp_port, wait_for
 
 RMW_KEY = "0/vrpn_mocap/drone2/pose/geometry_msgs::msg::dds_::PoseStamped_/RIHS01_" + "ab" * 32

@@ -16,9 +16,9 @@ os.environ.setdefault("MAVLINK20", "1")
 import pytest
 from pymavlink import mavutil
 
-from gcs import simproto
-from gcs.cdr import decode_pose_stamped
-from gcs.zenoh_conf import as_options, open_session
+from gcs.wire import simproto
+from gcs.wire.cdr import decode_pose_stamped
+from gcs.wire.zenoh_conf import as_options, open_session
 from plant_sim.config import (
     PlantConfig,
     PlantConfigError,

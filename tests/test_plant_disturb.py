@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs import simproto
 from gcs.disturb_cli import DisturbError, send_disturbance
-from gcs.frames import yaw_from_quat
-from gcs.zenoh_conf import as_options, open_session
+from gcs.wire import simproto
+from gcs.wire.frames import yaw_from_quat
+from gcs.wire.zenoh_conf import as_options, open_session
 from tests.plant_driver import LockstepDriver, lockstep_plant
 
 

@@ -24,9 +24,9 @@ from typing import Any
 
 import pytest
 
-from gcs import simproto
 from gcs.sim_child import SimChild
-from gcs.zenoh_conf import as_options, open_session
+from gcs.wire import simproto
+from gcs.wire.zenoh_conf import as_options, open_session
 from plant_sim.config import FleetConfig, fleet_to_toml, make_fleet_config
 from plant_sim.fleet import Fleet, FleetOpenError, FleetVehicleFailed
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
@@ -64,7 +64,7 @@ class FleetDriver(LockstepDriver):
             self.statustexts.append(str(msg.text))
 
     def _send_setpoint(self, ms: int) -> None:
-        from gcs.frames import enu_to_ned, yaw_rate_enu_to_ned
+        from gcs.wire.frames import enu_to_ned, yaw_rate_enu_to_ned
 
         sp = self.setpoint
         v = enu_to_ned(sp.vel_enu_mps)

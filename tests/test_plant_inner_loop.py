@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from gcs.frames import quat_to_matrix
+from gcs.wire.frames import quat_to_matrix
 from plant_sim.airframes import AIRFRAME_NAMES, Airframe, HoverWobble, get_airframe
 from plant_sim.inner_loop import InnerLoop
 from plant_sim.vehicle import SimVehicle

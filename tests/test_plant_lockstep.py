@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs import simproto
+from gcs.wire import simproto
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
 from tests.plant_driver import LockstepDriver, lockstep_plant, px4_offboard_takeoff, read_truth
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from gcs.frames import quat_to_euler, yaw_from_quat
+from gcs.wire.frames import quat_to_euler, yaw_from_quat
 from plant_sim import autopilot as ap
 from plant_sim.config import make_config
 from plant_sim.runner import Plant

@@ -1,6 +1,6 @@
 """The mocap emulator: PoseStamped bytes, rate, noise, latency, clock offset, frames, dropouts.
 
-Byte layout is checked independently of ``gcs.cdr``: against a buffer computed by hand
+Byte layout is checked independently of ``gcs.wire.cdr``: against a buffer computed by hand
 with ``struct`` and against rosbags' CDR deserialiser. Rate, noise, latency, frame and
 clock offset are measured by a real Zenoh subscriber (the lockstep test driver).
 """
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from gcs.frames import euler_to_quat, quat_to_matrix, source_to_enu
+from gcs.wire.frames import euler_to_quat, quat_to_matrix, source_to_enu
 from plant_sim.config import SourceConfig
 from plant_sim.mocap import MocapEmulator
 from tests.plant_driver import Pose, lockstep_plant

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from gcs.frames import enu_to_ned, euler_to_quat, quat_enu_flu_to_ned_frd, quat_to_euler, quat_to_matrix
+from gcs.wire.frames import enu_to_ned, euler_to_quat, quat_enu_flu_to_ned_frd, quat_to_euler, quat_to_matrix
 from plant_sim.airframes import AIRFRAME_NAMES, GRAVITY_MPS2, Airframe, get_airframe
 from plant_sim.dynamics import (
     MAX_BODY_RATE_RADPS,

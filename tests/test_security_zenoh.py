@@ -20,12 +20,12 @@ from typing import Any
 
 import pytest
 
-from gcs import simproto
-from gcs.cdr import encode_pose_stamped
 from gcs.config import load_config
 from gcs.fusion import Fusion
 from gcs.mocap_zenoh import MocapSubscriber
-from gcs.zenoh_conf import ZenohOptions, as_options, open_session
+from gcs.wire import simproto
+from gcs.wire.cdr import encode_pose_stamped
+from gcs.wire.zenoh_conf import ZenohOptions, as_options, open_session
 from tests.helpers import free_tcp_port, wait_for
 from tests.test_fault_tools import PlantProc, plants  # noqa: F401  (fixture)
 from tests.test_fly_e2e import fly_command, read_truth

@@ -206,7 +206,7 @@ def test_a_plant_that_cannot_listen_says_why_in_one_sentence_naming_the_flights_
     """Behind gcs fly's own check (a port taken between the check and the plant's start): the plant's
     one-line error, with the option of gcs fly that moves it, and nothing of its stderr besides."""
     from gcs.sim_child import PlantPortInUse, SimChild
-    from gcs.zenoh_conf import as_options, open_session
+    from gcs.wire.zenoh_conf import as_options, open_session
 
     port = free_tcp_port()
     other = open_session(as_options(listen=[f"tcp/127.0.0.1:{port}"]))

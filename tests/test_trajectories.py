@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from gcs.config import GeofenceConfig
-from gcs.errors import UserFacingError
 from gcs.trajectories import TRAJECTORY_NAMES, RefSample, TrajectoryError, make_trajectory, trajectory_params
+from gcs.wire.errors import UserFacingError
 
 ANALYTIC = [n for n in TRAJECTORY_NAMES if n != "csv:PATH"]
 TIMES = [0.3, 1.0, 2.7, 7.9, 15.2, 31.0, 44.4]

@@ -13,15 +13,16 @@ import pytest
 from gcs.wire.ports import PortKind, free_port
 
 
-def test_the_wire_package_imports_nothing_else_of_the_project() -> None:
+def test_the_wire_package_imports_nothing_else_of_the_station_or_the_plant() -> None:
     code = ("import sys, pkgutil, importlib, gcs.wire;"
             "[importlib.import_module('gcs.wire.' + m.name) for m in pkgutil.iter_modules(gcs.wire.__path__)];"
             "import json; print(json.dumps(sorted(m for m in sys.modules"
             " if m.split('.')[0] in ('gcs', 'controllers', 'plant_sim'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     loaded = json.loads(out.stdout)
-    assert "gcs.wire.signing" in loaded and "gcs.wire.ports" in loaded
-    assert [m for m in loaded if m != "gcs" and not m.startswith("gcs.wire")] == []
+    assert {"gcs.wire.signing", "gcs.wire.ports", "gcs.wire.frames", "gcs.wire.errors"} <= set(loaded)
+    assert [m for m in loaded if m != "gcs" and not m.startswith("gcs.wire")
+            and m.split(".")[0] != "controllers"] == []  # controllers: a leaf too (the one wrap_pi)
 
 
 @pytest.mark.parametrize("kind", ["tcp", "udp"])

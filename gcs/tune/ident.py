@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.errors import UserFacingError
+from gcs.wire.errors import UserFacingError
 
 F64 = NDArray[np.float64]
 

@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 
 from gcs.config import FlightConfig, config_from_dict, toml_dumps
-from gcs.errors import UserFacingError
 from gcs.tune.design import ChannelDesign, design_channel
 from gcs.tune.ident import (
     ChannelData,
@@ -35,6 +34,7 @@ from gcs.tune.ident import (
     noise_level,
 )
 from gcs.tune.manoeuvre import CHANNEL_ORDER, Manoeuvre
+from gcs.wire.errors import UserFacingError
 
 LAWS: tuple[str, ...] = ("hodfc", "pid", "adrc")
 #: The recording of a tune flight says so in metrics.json ("tune": {...}); --from reads it back.

@@ -1,6 +1,6 @@
 """Writes fusion_golden.npz: the PoseStamped decoder and the mocap fusion on recorded payload sequences.
 
-tests/test_fusion_fast.py holds ``gcs.cdr.decode_pose_stamped`` and ``gcs.fusion.Fusion`` to these
+tests/test_fusion_fast.py holds ``gcs.wire.cdr.decode_pose_stamped`` and ``gcs.fusion.Fusion`` to these
 outputs bit for bit, so that the fusion's code can be reshaped (its checks, its per-pose path)
 while what it decides stays exactly as it is. Run it only when the fusion's rules themselves are
 meant to change: ``python tests/data/make_fusion_golden.py``.
@@ -9,7 +9,7 @@ Inputs:
 
 * the decoder: 1500 payloads, valid little- and big-endian PoseStamped and mutations of them
   (bytes flipped, cut, extended, the frame_id length and nanosec at and beyond their bounds, random
-  bytes), some handed over as ``bytearray`` or ``memoryview``; every :class:`gcs.cdr.DecodeReason`;
+  bytes), some handed over as ``bytearray`` or ``memoryview``; every :class:`gcs.wire.cdr.DecodeReason`;
 * the fusion: four set-ups (one source; two sources with a rate limit that lets 10 kHz bursts
   through; two sources, one NED, offset and rotated; three sources, Y-up, rotated and offset, a
   tight rate limit and staleness), each a 1000-frame flight of a vehicle circling and turning
@@ -40,9 +40,9 @@ from typing import Any
 
 import numpy as np
 
-from gcs import cdr, frames
 from gcs.config import FusionConfig, SourceConfig
 from gcs.fusion import FusedPose, Fusion, RejectReason
+from gcs.wire import cdr, frames
 
 OUT = Path(__file__).with_name("fusion_golden.npz")
 DT = 1.0 / 120.0

@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from gcs.errors import EnvironmentProblem, UserFacingError
+from gcs.wire.errors import EnvironmentProblem, UserFacingError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 

@@ -1,7 +1,7 @@
 """``gcs sim`` / ``plant-sim``: start the SITL plant standalone — one vehicle or a fleet.
 
-One command function, :func:`sim`, registered on the main ``gcs`` app and on a
-standalone app for the ``plant-sim`` console script (:func:`main`). Options build a
+One command function, :func:`sim`: ``gcs.cli`` registers it as ``gcs sim``, and a standalone
+app runs it as the ``plant-sim`` console script (:func:`main`). Options build a
 :class:`~plant_sim.config.PlantConfig`: ``--config FILE.toml`` first, then every option
 given on the command line overrides it. A config with ``[[vehicle]]`` entries is a fleet
 (:class:`~plant_sim.config.FleetConfig`, run by :class:`~plant_sim.fleet.Fleet`): the
@@ -23,7 +23,7 @@ from typing import Annotated, Any
 
 import typer
 
-from gcs.cli import app, exit_codes_epilog
+from gcs.wire.console import exit_codes_epilog
 from plant_sim.config import (
     PlantConfigError,
     SourceConfig,
@@ -310,7 +310,6 @@ SIM_EXIT_CODES = exit_codes_epilog(0, 1, 2, 4, notes={
     0: "stopped by Ctrl-C or SIGTERM (or --duration reached), cleanly",
     1: "a fleet vehicle's loop failed (every vehicle was stopped), or a bug",
     4: "a port it must listen on is in use (--zenoh-listen, --mavlink)"})
-app.command("sim", epilog=SIM_EXIT_CODES)(sim)
 
 _standalone = typer.Typer(
     name="plant-sim",
@@ -327,10 +326,10 @@ def main() -> None:
     """The ``plant-sim`` console script: the same command as ``gcs sim``, with the same errors."""
     import typer.main
 
-    from gcs.cli import _debug_from, polish, run
+    from gcs.wire.console import debug_from, polish, run
 
     args = sys.argv[1:]
-    debug = _debug_from(args)
+    debug = debug_from(args)
     command = typer.main.get_command(_standalone)
     polish(command)
     sys.exit(run(command, args, prog_name="plant-sim", debug=debug))

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from gcs.disturb_cli import DisturbError, NoAnswer, Target, send_disturbance
+from gcs.cli.disturb import DisturbError, NoAnswer, Target, send_disturbance
 from gcs.wire import simproto
 from gcs.wire.zenoh_conf import as_options, open_session
 from tests.helpers import free_tcp_port

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
-from gcs.disturb_cli import DisturbError, Target, send_disturbance
+from gcs.cli.disturb import DisturbError, Target, send_disturbance
 from gcs.disturb_zenoh import REFUSED_WITHOUT_FLAG, CommandDisturbServer, PlantDisturbSender
 from gcs.disturbances import (
     FORCE_GAIN,

@@ -57,12 +57,9 @@ def test_help_documents_every_option(exe: str, args: list[str]) -> None:
 
 
 def test_every_option_has_help_text() -> None:
-    import typer.main
+    from gcs.cli import command_tree
 
-    from gcs.cli import _register, app
-
-    _register()
-    cmd = typer.main.get_command(app).commands["sim"]  # type: ignore[attr-defined]
+    cmd = command_tree().commands["sim"]
     for param in cmd.params:
         assert param.help and len(param.help) > 10, param.name
 

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs.disturb_cli import DisturbError, send_disturbance
+from gcs.cli.disturb import DisturbError, send_disturbance
 from gcs.wire import simproto
 from gcs.wire.frames import yaw_from_quat
 from gcs.wire.zenoh_conf import as_options, open_session

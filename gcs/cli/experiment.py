@@ -21,15 +21,17 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from gcs.cli import app, exit_codes_epilog
+from gcs.wire.console import exit_codes_epilog
 
-
-@app.command(epilog=exit_codes_epilog(0, 2, 3, 130, notes={
+#: The ``Exit codes`` section of the command's help.
+EXIT_CODES = exit_codes_epilog(0, 2, 3, 130, notes={
     0: "every flight completed; the report is written",
     2: "a bad scenario file or option, an --out that holds another experiment or other files, or (--report-only) "
        "recordings that are not the experiment asked for or would make a worse report; nothing was written",
     3: "some flights failed (the report lists them)",
-    130: "Ctrl-C: the flights in the air were landed; the report shows what ran"}))
+    130: "Ctrl-C: the flights in the air were landed; the report shows what ran"})
+
+
 def experiment(
     suite: Annotated[str, typer.Argument(help="'paper' (the built-in suite: the paper's Section 4) or a scenario file "
                                               "(.toml, see gcs/data/scenarios/paper.toml for the format).")],

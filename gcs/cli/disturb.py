@@ -16,9 +16,9 @@ from typing import Annotated, Any
 
 import typer
 
-from gcs.cli import app, exit_codes_epilog
 from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
 from gcs.wire import simproto
+from gcs.wire.console import exit_codes_epilog
 from gcs.wire.errors import EXIT_FAILED, EnvironmentProblem, UserFacingError
 from gcs.wire.zenoh_conf import DEFAULT_ENDPOINT, as_options, open_session
 
@@ -66,7 +66,6 @@ disturb_app = typer.Typer(
     no_args_is_help=True,
     epilog=DISTURB_EXIT_CODES,
 )
-app.add_typer(disturb_app, name="disturb")
 
 VehicleOpt = Annotated[str, typer.Option("--vehicle", help="Vehicle name (the key prefix sim/NAME/...).")]
 ConnectOpt = Annotated[

@@ -20,7 +20,7 @@ from typing import Annotated
 
 import typer
 
-from gcs.cli import app, exit_codes_epilog
+from gcs.wire.console import exit_codes_epilog
 from gcs.wire.errors import UserFacingError
 
 KEY_BYTES = 32
@@ -58,7 +58,10 @@ def write_key_file(path: Path, key_hex: str, *, force: bool = False) -> None:
         os.close(fd)
 
 
-@app.command(epilog=exit_codes_epilog(0, 2, notes={2: "FILE exists (without --force) or cannot be written"}))
+#: The ``Exit codes`` section of the command's help.
+EXIT_CODES = exit_codes_epilog(0, 2, notes={2: "FILE exists (without --force) or cannot be written"})
+
+
 def keygen(
     out: Annotated[Path | None, typer.Option("--out", metavar="FILE", help="Write the key to FILE (mode 0600). (default: print it)")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace FILE if it exists.")] = False,

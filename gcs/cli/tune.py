@@ -17,13 +17,11 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from gcs.cli import app
-from gcs.fly_cli import Autopilot, FlyUsageError, _Interrupts, build_config
+from gcs.cli.fly import Autopilot, FlyUsageError, _Interrupts, build_config
 
 _LAW_CHOICES = ("hodfc", "pid", "adrc", "all")
 
 
-@app.command()
 def tune(
     out: Annotated[Path, typer.Option("--out", help="The gain file to write (TOML; never replaced). A plot of the "
                                                     "fits goes beside it as <name>-fit.png.")],

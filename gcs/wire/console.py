@@ -1,10 +1,12 @@
-"""The ``gcs`` command. Each subcommand lives in the module of its capability and is registered here.
+"""The conventions both console programs (``gcs`` and ``plant-sim``) share: help and errors.
 
-:func:`main` is the console script: it turns every error a user can cause into one line on stderr
-and the exit code of :data:`gcs.wire.errors.EXIT_CODES` (``--debug``, anywhere on the command line, or
-``GCS_DEBUG=1``, adds the traceback), and gives every command the same help conventions
-(:func:`polish`): plain text (no markup: ``[[vehicle]]`` prints as written), plain metavars, one
-way of writing defaults, ``-h``, case-insensitive choices and an ``Exit codes`` section.
+:func:`run` runs a click command as a console script does: every error a user can cause
+(:class:`gcs.wire.errors.UserFacingError`) becomes one line on stderr and the exit code of
+:data:`gcs.wire.errors.EXIT_CODES`; a click usage error becomes one sentence (exit 2); anything else is
+an internal error (exit 1). ``--debug``, anywhere on the command line (:func:`debug_from`), or
+``GCS_DEBUG=1`` adds the traceback. :func:`polish` gives every command the same help conventions:
+plain text (no markup: ``[[vehicle]]`` prints as written), plain metavars, one way of writing
+defaults; :func:`exit_codes_epilog` writes a command's ``Exit codes`` section.
 """
 
 from __future__ import annotations
@@ -14,12 +16,11 @@ import os
 import re
 import sys
 import traceback
-from collections.abc import Iterable, Sequence
-from typing import Annotated, Any
+from collections.abc import Iterable
+from typing import Any
 
 import typer
 
-from gcs import __version__
 from gcs.wire.errors import (
     EXIT_CODES,
     EXIT_INTERNAL,
@@ -30,23 +31,8 @@ from gcs.wire.errors import (
     did_you_mean,
 )
 
-#: ``gcs --debug ...`` (anywhere on the line) or this variable set to 1: tracebacks with the errors.
+#: ``--debug ...`` (anywhere on the line) or this variable set to 1: tracebacks with the errors.
 DEBUG_ENV = "GCS_DEBUG"
-
-app = typer.Typer(
-    name="gcs",
-    help="Ground control station for model-independent quadrotor control (HODFC, PID, ADRC).\n\n"
-    "Mocap poses come in over Zenoh, velocity + yaw-rate setpoints go out over MAVLink at 120 Hz, "
-    "every flight is recorded. `gcs fly --sim` flies the built-in SITL plant. `gcs COMMAND -h` "
-    "explains each command.",
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    # Help is plain text: option help may quote TOML ([[vehicle]]) and paths, which markup would eat.
-    rich_markup_mode=None,
-    context_settings={"help_option_names": ["-h", "--help"],
-                      # Choices, option names and commands in any case: --controller HODFC.
-                      "token_normalize_func": str.lower},
-)
 
 
 def exit_codes_epilog(*codes: int, notes: dict[int, str] | None = None) -> str:
@@ -61,45 +47,12 @@ def exit_codes_epilog(*codes: int, notes: dict[int, str] | None = None) -> str:
     return "\n".join(lines)
 
 
-def _debug_from(args: list[str]) -> bool:
+def debug_from(args: list[str]) -> bool:
     """Take ``--debug`` out of ``args`` wherever it is; True if it was there or GCS_DEBUG=1."""
     found = "--debug" in args
     while "--debug" in args:
         args.remove("--debug")
     return found or os.environ.get(DEBUG_ENV, "") not in ("", "0")
-
-
-@app.callback(invoke_without_command=True, epilog=exit_codes_epilog(*EXIT_CODES))
-def _root(
-    ctx: typer.Context,
-    version: Annotated[bool, typer.Option("--version", is_eager=True, help="Print the version and exit.")] = False,
-    debug: Annotated[bool, typer.Option("--debug", help="Show the traceback with an error (anywhere on the "
-                                                        "command line; or GCS_DEBUG=1).")] = False,
-) -> None:
-    if version:
-        typer.echo(f"gcs {__version__}")
-        raise typer.Exit(EXIT_OK)
-    if ctx.invoked_subcommand is None:
-        typer.echo(ctx.get_help())
-        raise typer.Exit(EXIT_OK)
-
-
-@app.command(epilog=exit_codes_epilog(0, 2, notes={2: "an argument or option it does not take"}))
-def version() -> None:
-    """Print the installed version."""
-    typer.echo(f"gcs {__version__}")
-
-
-def _register() -> None:
-    # Subcommands register themselves on import; kept in one list so `gcs --help` shows them all.
-    from gcs import bench_cli as _bench_cli  # noqa: F401
-    from gcs import disturb_cli as _disturb_cli  # noqa: F401  (gcs disturb)
-    from gcs import experiment_cli as _experiment_cli  # noqa: F401
-    from gcs import fly_cli as _fly_cli  # noqa: F401
-    from gcs import keygen_cli as _keygen_cli  # noqa: F401
-    from gcs import report as _report  # noqa: F401  (gcs report, gcs runs)
-    from gcs import tune_cli as _tune_cli  # noqa: F401
-    from plant_sim import cli as _sim_cli  # noqa: F401  (gcs sim)
 
 
 # --- the same help conventions for every command -------------------------------------------------
@@ -183,22 +136,6 @@ def polish(command: Any, ctx: Any = None) -> None:
         polish(sub, click.Context(sub, info_name=sub.name, parent=ctx))
 
 
-def command_tree() -> Any:
-    """The ``gcs`` click command with every subcommand registered and :func:`polish` ed."""
-    import typer.main
-
-    _register()
-    cmd = typer.main.get_command(app)
-    polish(cmd)
-    return cmd
-
-
-#: Rerun's log filter unless the user sets RUST_LOG: its warnings stay on, but not the file sink's
-#: one per flight about flight.rrd being streamed without a footer (gcs.rerun_log does that on
-#: purpose, to keep memory flat, and writes the footer when the flight closes).
-RUST_LOG_DEFAULT = "warn,re_log_encoding::rrd::file_sink=error"
-
-
 def print_error(message: str) -> None:
     """``error: <message>`` on stderr, unwrapped (one line per line of the message; a user's mistake
     is one sentence), red on a terminal."""
@@ -225,16 +162,6 @@ def usage_message(exc: Any) -> str:
     ctx = getattr(exc, "ctx", None)
     where = f"; see {ctx.command_path} --help" if ctx is not None else ""
     return f"{msg.rstrip('.')}{where}"
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    args = list(sys.argv[1:] if argv is None else argv)
-    debug = _debug_from(args)
-    if debug:
-        os.environ[DEBUG_ENV] = "1"  # the plant and the experiment's flights are gcs processes too
-    # Before anything imports rerun: its logger reads RUST_LOG once.
-    os.environ.setdefault("RUST_LOG", RUST_LOG_DEFAULT)
-    sys.exit(run(command_tree(), args, prog_name="gcs", debug=debug))
 
 
 def run(command: Any, args: Iterable[str], *, prog_name: str, debug: bool = False) -> int:

@@ -23,10 +23,10 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from gcs.cli import app, exit_codes_epilog
 from gcs.config import MAX_FLEET, FlightConfig, load_config
 from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
 from gcs.sequencer import Flavour
+from gcs.wire.console import exit_codes_epilog
 from gcs.wire.errors import EnvironmentProblem, UserFacingError
 from gcs.wire.zenoh_conf import check_endpoint
 
@@ -426,13 +426,16 @@ def print_summary(console: Console, result: Any, cfg: FlightConfig) -> None:
         console.print(Text(line, style="bold red"), soft_wrap=True)
 
 
-@app.command(epilog=exit_codes_epilog(0, 2, 3, 4, 130, notes={
+#: The ``Exit codes`` section of the command's help.
+EXIT_CODES = exit_codes_epilog(0, 2, 3, 4, 130, notes={
     0: "the flight completed (every vehicle's, for a fleet)",
     2: "bad option or config file, a --record folder that holds a recording or cannot be made; nothing was "
        "sent or recorded",
     3: "the flight could not start or did not complete (no heartbeat, no mocap, refused command, failsafe)",
     4: "a port is in use (MAVLink, Zenoh, the viewer's), no display or viewer for --viewer; nothing was sent",
-    130: "Ctrl-C: landed under control (or, a second Ctrl-C, left holding)"}))
+    130: "Ctrl-C: landed under control (or, a second Ctrl-C, left holding)"})
+
+
 def fly(
     controller: Annotated[Controller | None, typer.Option("--controller", help="Control law for all four channels. (default: hodfc)")] = None,
     traj: Annotated[str | None, typer.Option("--traj", help="Trajectory: hover, step-z, step-yaw, sine-z, sine-yaw, circle, figure8, helix or csv:PATH. (default: hover)")] = None,

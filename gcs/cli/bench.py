@@ -16,10 +16,10 @@ from typing import Annotated
 
 import typer
 
-from gcs.cli import app, exit_codes_epilog
+from gcs.wire.console import exit_codes_epilog
 from gcs.wire.errors import UserFacingError, did_you_mean
 
-_ROOT = Path(__file__).resolve().parents[1]
+_ROOT = Path(__file__).resolve().parents[2]  # the source checkout: gcs/cli/bench.py -> .
 
 
 class BenchUsageError(UserFacingError, ValueError):
@@ -34,11 +34,14 @@ def _benchmarks_importable() -> None:
         sys.path.insert(0, str(_ROOT))
 
 
-@app.command(epilog=exit_codes_epilog(0, 1, 2, notes={
+#: The ``Exit codes`` section of the command's help.
+EXIT_CODES = exit_codes_epilog(0, 1, 2, notes={
     0: "every benchmark ran (targets missed are reported, not failures); --write-readme: the README written",
     1: "a benchmark failed (its JSON says why)",
     2: "an unknown benchmark name, no benchmarks/ folder to run them from, or (--write-readme) no results "
-       "to write or a README without its figures block"}))
+       "to write or a README without its figures block"})
+
+
 def bench(
     names: Annotated[list[str] | None, typer.Argument(help="Benchmarks to run: controllers, pipeline, jitter, lockstep, logging. (default: all)")] = None,
     quick: Annotated[bool, typer.Option("--quick", help="Short runs, one repeat: proves each benchmark runs; the figures are not worth comparing.")] = False,

@@ -1,10 +1,10 @@
 """Benchmark 1: controller step cost, µs per 120 Hz tick.
 
 * scalar: the four channel laws (z, yaw, x, y) of one vehicle, ``update`` + ``applied`` each,
-  as ``gcs.flight.ControlCore`` drives them; and ``ControlCore.step`` itself (laws + limits +
+  as ``gcs.core.control.ControlCore`` drives them; and ``ControlCore.step`` itself (laws + limits +
   geofence), the ground station's per-tick control cost;
 * batched: ``controllers.batch`` for N = 1, 10, 50 vehicles x 4 channels in one call;
-* fusion: ``gcs.fusion.Fusion`` per vehicle per pose (CDR decode, checks, fuse), so that the
+* fusion: ``gcs.core.fusion.Fusion`` per vehicle per pose (CDR decode, checks, fuse), so that the
   target "controller + fusion for 50 vehicles under 10 % of the 8.33 ms period" can be read as
   batched control of 50 + 50 x one vehicle's fusion.
 
@@ -68,8 +68,8 @@ def scalar_tick_us(law: str, ticks: int, warmup: int = 200) -> float:
 
 
 def control_core_tick_us(law: str, ticks: int, warmup: int = 200) -> float:
-    from gcs.config import load_config
-    from gcs.flight import ControlCore, RefPose
+    from gcs.core.config import load_config
+    from gcs.core.control import ControlCore, RefPose
 
     cfg = load_config(None, {"controller": law})
     core = ControlCore.build(law, cfg.gains_for(law), cfg.limits, cfg.geofence)
@@ -98,8 +98,8 @@ def batch_tick_us(law: str, n: int, ticks: int, warmup: int = 200) -> float:
 
 def fusion_pose_us(ticks: int, warmup: int = 200) -> float:
     """One vehicle, one source: ``add_sample`` (decode, checks) + ``fuse`` per pose, µs."""
-    from gcs.config import load_config
-    from gcs.fusion import Fusion
+    from gcs.core.config import load_config
+    from gcs.core.fusion import Fusion
     from gcs.wire import cdr
 
     cfg = load_config(None, {})

@@ -1,8 +1,8 @@
 """Benchmark 3: timer jitter of the fixed-rate loop mode at 120 Hz, idle and with the other core loaded.
 
-The loop is ``gcs fly``'s own timer mode: ``gcs.flight.Flight._wait_timer`` (``next += period``
+The loop is ``gcs fly``'s own timer mode: ``gcs.runtime.flight.Flight._wait_timer`` (``next += period``
 on ``time.monotonic``, waiting on the flight's input queue with a timeout, skipping ahead when
-more than a period behind), called on a real :class:`gcs.flight.Flight` built from the default
+more than a period behind), called on a real :class:`gcs.runtime.flight.Flight` built from the default
 configuration with ``loop.mode = "timer"`` — the same code path, not a copy. Each tick does the
 work of a tick's control step (``ControlCore.step`` with HODFC) so the loop is not empty.
 
@@ -36,8 +36,9 @@ FIFO_PRIORITY = 10
 
 def timer_run(seconds: float, record_dir: Path) -> dict[str, list[float]]:
     """Run ``gcs fly``'s timer loop for ``seconds``; interval deviations and lateness, s."""
-    from gcs.config import load_config
-    from gcs.flight import ControlCore, Flight, RefPose
+    from gcs.core.config import load_config
+    from gcs.core.control import ControlCore, RefPose
+    from gcs.runtime.flight import Flight
 
     cfg = load_config(None, {"loop.mode": "timer", "loop.rate_hz": RATE_HZ, "trajectory.name": "hover"})
     flight = Flight(cfg, record_dir=record_dir)
@@ -128,6 +129,6 @@ def run(ctx: BenchContext) -> BenchResult:
         res.targets.append(Target(f"timer jitter p99, idle, {fifo}", fp99.best, 0.2, "ms",
                                   note="the loop thread at real-time priority, as a lab machine would run it"))
     res.notes.append(f"{round(seconds * RATE_HZ)} ticks per run, {ctx.repeats} runs; Flight._wait_timer of "
-                     f"gcs/flight.py, Python {sys.version.split()[0]}; 'idle' shares the machine with whatever "
+                     f"gcs/runtime/flight.py, Python {sys.version.split()[0]}; 'idle' shares the machine with whatever "
                      "else runs (see the load average)")
     return res

@@ -3,7 +3,7 @@
 * real transports: ``gcs fly --sim --lockstep --traj circle --duration 100`` as a subprocess
   (plant in its own process, Zenoh + MAVLink on 127.0.0.1); the figure is metrics.json's
   ``loop.speedup`` (sim time over wall time of the flight loop, take-off to landing);
-* in-process: :func:`plant_sim.inprocess.fly_inprocess`, the same plant, fusion and control
+* in-process: :func:`gcs.experiment.inprocess.fly_inprocess`, the same plant, fusion and control
   laws in one process without transports (tracking only);
 * the transport ceiling, measured in the same run: a bare Python ping-pong (publish a
   PoseStamped on Zenoh, a separate process decodes it and answers one
@@ -46,8 +46,8 @@ def lockstep_flight(ctx: BenchContext, duration_s: float, tag: str) -> dict[str,
 
 
 def inprocess_flight(duration_s: float) -> dict[str, float]:
-    from gcs.config import load_config
-    from plant_sim.inprocess import fly_inprocess
+    from gcs.core.config import load_config
+    from gcs.experiment.inprocess import fly_inprocess
 
     cfg = load_config(None, {"controller": "hodfc", "trajectory.name": "circle"})
     r = fly_inprocess(cfg, duration_s=duration_s)
@@ -84,9 +84,9 @@ def run(ctx: BenchContext) -> BenchResult:
     ratios = [r["speedup"] / c if c > 0 else math.nan for r, c in zip(lock, ceilings, strict=True)]
     ratio = res.add("real transports / ceiling (same repeat)", "ratio", "%", [100 * v for v in ratios],
                     better="higher")
-    inp = res.add("in-process (plant_sim.inprocess, no transports)", "sim s / wall s", "x real time",
+    inp = res.add("in-process (gcs.experiment.inprocess, no transports)", "sim s / wall s", "x real time",
                   [r["speedup"] for r in inproc], better="higher")
-    res.add("in-process (plant_sim.inprocess, no transports)", "wall per 120 Hz step", "ms",
+    res.add("in-process (gcs.experiment.inprocess, no transports)", "wall per 120 Hz step", "ms",
             [r["step_us"] / 1e3 for r in inproc])
     res.targets.append(Target("lockstep with real transports / transport ceiling", ratio.best, 60.0, "%", kind="min",
                               note=f"{real.best:.1f}x of a {ceiling.best:.1f}x ceiling"))

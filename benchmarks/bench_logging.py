@@ -1,7 +1,7 @@
 """Benchmark 5: Rerun logging cost per tick, and the ground station's CPU share of one core at 120 Hz
 for 1 and 50 vehicles.
 
-* :class:`gcs.rerun_log.RerunLog` writing a file (viewer "none"), called as the flight loop calls it,
+* :class:`gcs.record.rerun_log.RerunLog` writing a file (viewer "none"), called as the flight loop calls it,
   paced at 120 Hz: ``log_tick`` every tick (the cost in the caller, per call), plus ``log_loop``
   every tick and ``log_health`` every 12th (the dashboard's loop and health series), and the
   background writer's time per tick (``RerunLog.write_s`` wall, ``write_cpu_s`` CPU: Arrow
@@ -55,7 +55,7 @@ class _Ref:
 
 def _tick_inputs(k: int) -> tuple[float, Any, _Ref, dict[str, float]]:
     """Tick ``k``'s flight time, fused pose, reference and commands: a circle at 1 m, turning."""
-    from gcs.fusion import FusedPose
+    from gcs.core.fusion import FusedPose
 
     t = k / RATE_HZ
     pose = FusedPose(t, t, np.array([math.sin(0.4 * t), math.cos(0.4 * t), 1.0]),
@@ -71,9 +71,9 @@ def rerun_costs(ctx: BenchContext, ticks: int, tag: str, *, batch_s: float = 0.1
     the close (s; Rerun's own threads included). ``paced``: real time at 120 Hz (a lone vehicle's
     loop sleeps between ticks); else back to back (a fleet's vehicles are logged one after the
     other). ``log``: a stand-in with RerunLog's calls, for the feed's own cost."""
-    from gcs.config import load_config
-    from gcs.fusion import Fusion
-    from gcs.rerun_log import RerunLog
+    from gcs.core.config import load_config
+    from gcs.core.fusion import Fusion
+    from gcs.record.rerun_log import RerunLog
 
     cfg = load_config(None, {})
     health = Fusion(cfg.sources, cfg.fusion).health(0.0)

@@ -240,7 +240,7 @@ class StandInVehicle:
         return int(self.sock.getsockname()[1])
 
     def open(self) -> None:
-        from gcs.mavlink_link import mavutil
+        from gcs.io.mavlink_link import mavutil
 
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind(("127.0.0.1", 0))
@@ -630,7 +630,7 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
     hover, --viewer none), observed from here over the window in which every vehicle tracks
     (from the last one's ``-> track`` to the first one's ``track ->`` in its event log); the
     station's CPU share (``/proc/PID/stat``, all its threads) over the same window."""
-    from gcs.config import ConfigError, load_fleet
+    from gcs.core.config import ConfigError, load_fleet
 
     zport = free_port("tcp")
     endpoint = f"tcp/127.0.0.1:{zport}"
@@ -640,7 +640,7 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
     try:
         configs = load_fleet(cfg_path)
     except ConfigError as exc:
-        raise BenchError(f"gcs.config refuses the {n}-vehicle fleet: {exc}") from None
+        raise BenchError(f"gcs.core.config refuses the {n}-vehicle fleet: {exc}") from None
     vehicles = []
     for cfg, port in zip(configs, ports, strict=True):
         pos, _yaw = cfg.trajectory.build().start_pose()  # hover: yaw 0, the identity quaternion
@@ -742,7 +742,7 @@ def fleet_station_run(ctx: BenchContext, n: int, track_s: float, tag: str) -> Fl
 
 def pose_ticks_by_time_boot_ms(samples: Path) -> dict[int, int]:
     """From a flight's samples.parquet: each tick's setpoint ``time_boot_ms`` (``int(clock_s * 1000)``,
-    as ``gcs.flight`` stamps it outside lockstep) -> the stand-in pose tick its pose came from."""
+    as ``gcs.runtime.flight`` stamps it outside lockstep) -> the stand-in pose tick its pose came from."""
     import pyarrow.parquet as pq
 
     try:
@@ -836,15 +836,15 @@ def fleet_sizes(quick: bool) -> tuple[int, ...]:
 
 def measurable_sizes(sizes: Sequence[int]) -> tuple[list[int], dict[int, str]]:
     """The sizes one ``gcs fly`` accepts, plus its own maximum in place of any it refuses, and why
-    each refused size was refused (``gcs.config.MAX_FLEET``)."""
-    from gcs.config import MAX_FLEET
+    each refused size was refused (``gcs.core.config.MAX_FLEET``)."""
+    from gcs.core.config import MAX_FLEET
 
     out: list[int] = []
     refused: dict[int, str] = {}
     for n in sizes:
         m = n
         if n > MAX_FLEET:
-            refused[n] = (f"gcs.config takes at most {MAX_FLEET} vehicles per ground station (MAX_FLEET): "
+            refused[n] = (f"gcs.core.config takes at most {MAX_FLEET} vehicles per ground station (MAX_FLEET): "
                           f"{MAX_FLEET} measured instead")
             m = MAX_FLEET
         if m not in out:

@@ -47,7 +47,7 @@ def setpoint_time_boot_ms(datagram: bytes) -> int | None:
 def setpoint_encoder() -> Any:
     """A callable ``(time_boot_ms) -> bytes``: one zero-velocity SET_POSITION_TARGET_LOCAL_NED frame,
     packed by pymavlink as the ground station packs its setpoints (MAVLink 2, type_mask 1479)."""
-    from gcs.mavlink_link import VELOCITY_YAW_RATE_TYPE_MASK, mavutil
+    from gcs.io.mavlink_link import VELOCITY_YAW_RATE_TYPE_MASK, mavutil
 
     mav = mavutil.mavlink.MAVLink(None, srcSystem=245, srcComponent=190)
     frame = mavutil.mavlink.MAV_FRAME_LOCAL_NED

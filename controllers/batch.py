@@ -60,7 +60,7 @@ _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 # tanh(x) is exactly 1.0 in double precision from x = 19.1 on (math and numpy alike).
 _TANH_ONE = 20.0
-# Step lengths cached per parameter group: a real-time fleet's jittering loop (gcs.flight's
+# Step lengths cached per parameter group: a real-time fleet's jittering loop (gcs.runtime.flight's
 # FLEET_LAW_DT_GRID_S) visits about a hundred.
 _CACHE_SIZE = 256
 

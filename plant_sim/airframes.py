@@ -16,7 +16,7 @@ fourth is a vehicle ``gcs tune`` was not developed on:
 * ``paper``: the paper's platform as its PID numbers describe it: ``indoor``'s physics (with a
   fitted yaw inertia) behind a delayed, scaled, slower semi-autopilot with a pure yaw-rate loop,
   a hover wobble and the paper's mocap, calibrated so that PID with Table 2's gains reproduces the
-  paper's PID column (``plant_sim/calibrate_paper.py``; plant_sim/README.md, "The paper platform").
+  paper's PID column (``gcs/experiment/calibrate_paper.py``; plant_sim/README.md, "The paper platform").
 * ``micro``: a 0.25 kg, 0.08 m-arm micro quadrotor on 3" props behind a slow velocity loop and a long
   command path (80 ms delay, gain 1.15, 0.12 s shaping): other mass, lag and delay than the rest.
 
@@ -389,7 +389,7 @@ _HEAVY = Airframe(
     ),
 )
 
-# The paper's platform, fitted by plant_sim/calibrate_paper.py (python -m plant_sim.calibrate_paper --fit
+# The paper's platform, fitted by gcs/experiment/calibrate_paper.py (python -m gcs.experiment.calibrate_paper --fit
 # --seeds 2 --jobs 2) so that PID with Table 2's gains gives the paper's PID column (Tables 3-5); the
 # values are the fit's, to 3 significant figures. Everything not set here is indoor's. plant_sim/README.md,
 # "The paper platform", has what each is fitted to and the residuals.
@@ -400,7 +400,7 @@ _PAPER = replace(
     "with a pure yaw-rate loop, a hover wobble and the paper's mocap",
     source=(
         "indoor (RotorPy Hummingbird) physics with a fitted yaw inertia; semi-autopilot, wobble and mocap "
-        "attitude noise fitted to the paper's PID column, Tables 3-5 (plant_sim/calibrate_paper.py)"
+        "attitude noise fitted to the paper's PID column, Tables 3-5 (gcs/experiment/calibrate_paper.py)"
     ),
     # Fitted to the four yaw scenarios: the fan's torque against the pokes' rate kicks (2.2 x indoor's).
     inertia_kgm2=(3.65e-3, 3.68e-3, 0.0154),

@@ -32,7 +32,7 @@ from benchmarks.bench_pipeline import (
     window_latencies,
 )
 from benchmarks.common import BenchContext
-from gcs.config import load_fleet
+from gcs.core.config import load_fleet
 from gcs.wire import cdr
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
 
@@ -90,7 +90,7 @@ class _Station:
     """A ground station's side of one stand-in vehicle: pymavlink udpin on 127.0.0.1."""
 
     def __init__(self, port: int) -> None:
-        from gcs.mavlink_link import mavutil
+        from gcs.io.mavlink_link import mavutil
 
         self.m = mavutil.mavlink
         self.conn: Any = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=245,
@@ -225,12 +225,12 @@ def test_the_floor_for_n_vehicles_answers_every_pose_of_every_stream(tmp_path: P
 
 def test_sizes_beyond_the_configs_maximum_are_reported_and_the_maximum_measured_instead(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    import gcs.config
+    import gcs.core.config
 
-    monkeypatch.setattr(gcs.config, "MAX_FLEET", 16)
+    monkeypatch.setattr(gcs.core.config, "MAX_FLEET", 16)
     sizes, refused = measurable_sizes((1, 10, 50))
     assert sizes == [1, 10, 16] and list(refused) == [50] and "at most 16" in refused[50]
     sizes, refused = measurable_sizes((1, 16, 50))
     assert sizes == [1, 16] and list(refused) == [50]
-    monkeypatch.setattr(gcs.config, "MAX_FLEET", 64)
+    monkeypatch.setattr(gcs.core.config, "MAX_FLEET", 64)
     assert measurable_sizes((1, 10, 50)) == ([1, 10, 50], {})

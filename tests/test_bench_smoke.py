@@ -72,7 +72,7 @@ def test_each_benchmark_runs_quick_and_writes_json(name: str, tmp_path: Path) ->
                      *(fleet_case(kind, n) for kind in ("floor", "station") for n in (1, 3))},
         "jitter": {"idle", "other core loaded"},
         "lockstep": {"transport ceiling", "gcs fly --sim --lockstep (real transports)",
-                     "in-process (plant_sim.inprocess, no transports)"},
+                     "in-process (gcs.experiment.inprocess, no transports)"},
         "logging": {"RerunLog.log_tick (caller)", "gcs fly --sim, hover, tracking phase",
                     "gcs fly, 1 stand-in vehicle, tracking phase", "gcs fly, 3 stand-in vehicles, tracking phase"},
     }[name]

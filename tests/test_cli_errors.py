@@ -139,7 +139,7 @@ def zenoh_port_taken(w: World) -> Iterator[None]:
 @contextlib.contextmanager
 def refusing_flight(w: World) -> Iterator[None]:
     """A flight's command-disturbance queryable, started without --allow-command-disturb."""
-    from gcs.disturb_zenoh import CommandDisturbServer
+    from gcs.io.disturb_zenoh import CommandDisturbServer
     from gcs.wire.zenoh_conf import as_options, open_session
 
     port = free_tcp_port()

@@ -1,4 +1,4 @@
-"""The live dashboard's stream (gcs.rerun_log) and layout (gcs.dashboard), read back from flight.rrd.
+"""The live dashboard's stream (gcs.record.rerun_log) and layout (gcs.record.dashboard), read back from flight.rrd.
 
 A flight is fed to a real RerunLog the way the loop feeds it (log_tick and log_loop every tick at
 120 Hz, log_health every 12th tick, events, geofence, reference path); the file is read back with
@@ -20,10 +20,10 @@ import pytest
 from rerun.chunk import RrdReader
 
 from controllers import CHANNELS
-from gcs import dashboard
-from gcs.fusion import FusedPose
-from gcs.rerun_log import MAX_QUEUED, RerunLog
-from gcs.trajectories import make_trajectory
+from gcs.core.fusion import FusedPose
+from gcs.core.trajectories import make_trajectory
+from gcs.record import dashboard
+from gcs.record.rerun_log import MAX_QUEUED, RerunLog
 
 RATE_HZ = 120.0
 DT = 1.0 / RATE_HZ
@@ -32,7 +32,7 @@ SERIES = ("ref", "actual", "error", "cmd")
 
 @dataclass
 class Health:
-    """The fields of gcs.fusion.SourceHealth that the dashboard reads."""
+    """The fields of gcs.core.fusion.SourceHealth that the dashboard reads."""
 
     name: str
     rate_hz: float

@@ -7,7 +7,7 @@ end in tests/test_security_disturb.py and tests/test_disturb_flight.py on free p
 from __future__ import annotations
 
 from gcs.cli.disturb import Target, connect_endpoints
-from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
+from gcs.io.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
 from gcs.wire.zenoh_conf import DEFAULT_ENDPOINT
 
 

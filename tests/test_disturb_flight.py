@@ -1,5 +1,5 @@
-"""Disturbances: the schedule parser and the command-side model (gcs.disturbances), their Zenoh
-edge (gcs.disturb_zenoh) against real Zenoh sessions on 127.0.0.1 and the real ``gcs disturb``
+"""Disturbances: the schedule parser and the command-side model (gcs.core.disturbances), their Zenoh
+edge (gcs.io.disturb_zenoh) against real Zenoh sessions on 127.0.0.1 and the real ``gcs disturb``
 client, and end to end: ``gcs fly --sim --lockstep`` poked by ``gcs disturb`` subprocesses, checked
 from the flight's samples.parquet, events.jsonl, metrics.json and flight.rrd."""
 
@@ -25,8 +25,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from gcs.cli.disturb import DisturbError, Target, send_disturbance
-from gcs.disturb_zenoh import REFUSED_WITHOUT_FLAG, CommandDisturbServer, PlantDisturbSender
-from gcs.disturbances import (
+from gcs.core.disturbances import (
     FORCE_GAIN,
     IMPULSE_DECAY_S,
     WIND_GAIN,
@@ -35,6 +34,7 @@ from gcs.disturbances import (
     parse_schedule_item,
     to_scheduled,
 )
+from gcs.io.disturb_zenoh import REFUSED_WITHOUT_FLAG, CommandDisturbServer, PlantDisturbSender
 from gcs.wire import simproto
 from gcs.wire.zenoh_conf import as_options, open_session
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
@@ -466,7 +466,7 @@ def _events(rec: Path) -> list[dict[str, Any]]:
 
 
 def test_command_session_falls_back_when_its_port_is_taken(flight_session: tuple[str, Any]) -> None:
-    from gcs.disturb_zenoh import open_command_session
+    from gcs.io.disturb_zenoh import open_command_session
 
     taken, _ = flight_session
     session, problem = open_command_session(as_options(), taken)
@@ -489,7 +489,7 @@ def test_command_session_falls_back_when_its_port_is_taken(flight_session: tuple
 
 def test_command_session_leaves_the_flights_own_listeners_alone(flight_session: tuple[str, Any]) -> None:
     """``gcs fly --zenoh-listen X``: the main session holds X; the command session must not listen on it."""
-    from gcs.disturb_zenoh import open_command_session
+    from gcs.io.disturb_zenoh import open_command_session
 
     held, _ = flight_session
     session, problem = open_command_session(as_options(listen=[held]), f"tcp/127.0.0.1:{free_tcp_port()}")

@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs import experiment as ex
-from gcs.flight_metrics import compute_metrics
-from gcs.report import load_run
-from gcs.trajectories import make_trajectory
+from gcs.core.flight_metrics import compute_metrics
+from gcs.core.trajectories import make_trajectory
+from gcs.experiment import suites as ex
+from gcs.tools.report import load_run
 
 PAPER_IDS = ["static-height", "static-yaw", "sine-height", "sine-yaw", "circle", "poke-height", "poke-yaw", "wind-yaw"]
 EXPERIMENT_TIMEOUT_S = 280.0
@@ -84,7 +84,7 @@ def test_builtin_paper_suite_plans_every_flight(tmp_path: Path) -> None:
 def test_start_pose_override_waits_there_and_flies_the_trajectory_itself() -> None:
     """A scenario's start pose becomes the flight's trajectory.start_pos_enu_m: the vehicle waits there
     and the reference from t = 0 is the trajectory with its analytic derivatives (a new segment)."""
-    from gcs.config import config_from_dict
+    from gcs.core.config import config_from_dict
 
     suite = ex.load_suite(ex.resolve_suite("paper"))
     scen = next(s for s in suite.scenarios if s.id == "circle")

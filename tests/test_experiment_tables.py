@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from gcs import experiment as ex
-from gcs.gain_sets import PAPER_DESCRIPTION
+from gcs.core.gain_sets import PAPER_DESCRIPTION
+from gcs.experiment import suites as ex
 
 
 def test_without_options_three_tables_fly_else_the_one_named() -> None:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs.mavlink_link import mavutil
+from gcs.io.mavlink_link import mavutil
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
 from tests.test_fault_tools import children_of, mavlink_udp_port
 from tests.test_flight_failsafes import Flying, flying  # noqa: F401  (fixture)
@@ -134,7 +134,7 @@ FORGED_HEADER = b"\xfd\xff" + b"\x00" * 20  # a MAVLink 2 header claiming a 255-
 def test_garbage_datagrams_do_not_swallow_the_vehicles_messages(garbage: str) -> None:
     # pymavlink parses UDP as a byte stream: before the link parsed each datagram on its own, one
     # forged header before every heartbeat hid all of them (0 of 30 heard), random bytes 25 of 30.
-    from gcs.mavlink_link import MavlinkLink
+    from gcs.io.mavlink_link import MavlinkLink
 
     port = free_udp_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}").open()
@@ -276,9 +276,9 @@ def stubborn() -> Iterator[list[Any]]:
 ])
 def test_a_vehicle_that_never_arms_ends_the_flight_before_anything_moves(
         tmp_path: Path, stubborn: list[Any], arm: str, message: str, attempts: int) -> None:
-    from gcs.config import load_config
-    from gcs.flight import Flight
-    from gcs.sequencer import Outcome
+    from gcs.core.config import load_config
+    from gcs.core.sequencer import Outcome
+    from gcs.runtime.flight import Flight
     from tests.test_flight_frames import FixedMocap
 
     udp, tcp = free_udp_port(), free_tcp_port()
@@ -311,9 +311,9 @@ def test_a_vehicle_that_never_arms_ends_the_flight_before_anything_moves(
 def test_command_ack_refusals_end_the_flight_in_words_before_anything_moves(
         tmp_path: Path, stubborn: list[Any], mode: str, arm: str, message: str, mode_requests: int,
         arm_requests: int) -> None:
-    from gcs.config import load_config
-    from gcs.flight import Flight
-    from gcs.sequencer import Outcome
+    from gcs.core.config import load_config
+    from gcs.core.sequencer import Outcome
+    from gcs.runtime.flight import Flight
     from tests.test_flight_frames import FixedMocap
 
     udp, tcp = free_udp_port(), free_tcp_port()

@@ -220,7 +220,7 @@ def _rogue_payloads(stamp_s: float) -> list[tuple[str, bytes]]:
 @pytest.mark.e2e
 def test_bad_payloads_published_into_a_live_flight_are_counted_and_change_nothing(
         tmp_path: Path, flying: list[Flying]) -> None:  # noqa: F811
-    from gcs.fusion import RejectReason
+    from gcs.core.fusion import RejectReason
     from gcs.wire import simproto
     from gcs.wire.zenoh_conf import as_options, open_session
 

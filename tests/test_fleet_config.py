@@ -1,5 +1,5 @@
-"""Fleet configuration ([[vehicle]], gcs.config.load_fleet / build_fleet) and the formation
-trajectories (gcs.trajectories.Formation, formation_slots): pure, no network."""
+"""Fleet configuration ([[vehicle]], gcs.core.config.load_fleet / build_fleet) and the formation
+trajectories (gcs.core.trajectories.Formation, formation_slots): pure, no network."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.config import ConfigError, build_fleet, fleet_from_dict, load_config, load_fleet
-from gcs.trajectories import (
+from gcs.core.config import ConfigError, build_fleet, fleet_from_dict, load_config, load_fleet
+from gcs.core.trajectories import (
     Formation,
     FormationError,
     formation_slots,

@@ -1,6 +1,6 @@
 """The fleet dashboard: every vehicle's RerunLog writes under ``/vehicles/<name>/...`` with one
 shared recording id, so the viewer merges the vehicles' flight.rrd files into ONE recording laid out by
-:func:`gcs.dashboard.fleet_blueprint`; read back from the files with rerun's chunk API."""
+:func:`gcs.record.dashboard.fleet_blueprint`; read back from the files with rerun's chunk API."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from rerun.chunk import ChunkStore, RrdReader
 
-from gcs import dashboard
-from gcs.fusion import FusedPose
-from gcs.rerun_log import RerunLog
-from gcs.trajectories import make_trajectory
+from gcs.core.fusion import FusedPose
+from gcs.core.trajectories import make_trajectory
+from gcs.record import dashboard
+from gcs.record.rerun_log import RerunLog
 
 DT = 1.0 / 120.0
 FLEET_ID = "20260304T050607Z_fleet_circle"

@@ -1,6 +1,6 @@
 """``gcs report`` and ``gcs replay`` on a fleet recording: fleet.json plus one ordinary
 recording per vehicle in ``<fleet>/<vehicle>/``, written by the real recorder and Rerun log (and
-fleet.json by gcs.fleet's own writer); the commands run as the CLI does, in a subprocess."""
+fleet.json by gcs.runtime.fleet's own writer); the commands run as the CLI does, in a subprocess."""
 
 from __future__ import annotations
 
@@ -19,13 +19,13 @@ import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
-from gcs import dashboard
-from gcs.fleet import FleetResult, VehicleResult, write_fleet_json, write_fleet_start
-from gcs.fusion import FusedPose
-from gcs.recorder import FlightRecorder
-from gcs.replay import viewer_executable
-from gcs.rerun_log import RerunLog
-from gcs.trajectories import make_trajectory
+from gcs.core.fusion import FusedPose
+from gcs.core.trajectories import make_trajectory
+from gcs.record import dashboard
+from gcs.record.recorder import FlightRecorder
+from gcs.record.rerun_log import RerunLog
+from gcs.runtime.fleet import FleetResult, VehicleResult, write_fleet_json, write_fleet_start
+from gcs.tools.replay import viewer_executable
 
 RATE_HZ = 120.0
 DT = 1.0 / RATE_HZ

@@ -1,4 +1,4 @@
-"""gcs.fleet_loop without a network: which vehicles tick together (mocap frames gathered), the
+"""gcs.runtime.fleet_loop without a network: which vehicles tick together (mocap frames gathered), the
 fleet's law clock (one dt for vehicles ticking in the same passes), and the batched laws against
 each vehicle's own scalar laws. Flights build without sockets."""
 
@@ -10,12 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.config import build_fleet, load_config
-from gcs.fleet import FleetFlight
-from gcs.fleet_loop import GATHER_S, BatchControl, FleetLoop
-from gcs.flight import FLEET_LAW_DT_GRID_S, ControlCore, LawStep, PendingTick, RefPose
-from gcs.fusion import FusedPose
-from gcs.sequencer import Output
+from gcs.core.config import build_fleet, load_config
+from gcs.core.control import FLEET_LAW_DT_GRID_S, ControlCore, RefPose
+from gcs.core.fusion import FusedPose
+from gcs.core.sequencer import Output
+from gcs.runtime.fleet import FleetFlight
+from gcs.runtime.fleet_loop import GATHER_S, BatchControl, FleetLoop
+from gcs.runtime.flight import LawStep, PendingTick
 
 
 def _loop(tmp_path: Path, n: int, **overrides: object) -> FleetLoop:

@@ -1,4 +1,4 @@
-"""Ownership tokens (gcs.fleet.claim_vehicle) on real Zenoh sessions joined by a router in this
+"""Ownership tokens (gcs.io.ownership.claim_vehicle) on real Zenoh sessions joined by a router in this
 process: a second station is refused a vehicle whose token is alive, gets it once the owner lets go
 (or its session closes), and a claim never counts its own token."""
 
@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from gcs.fleet import VehicleOwned, claim_vehicle, owner_key
+from gcs.io.ownership import VehicleOwned, claim_vehicle, owner_key
 from gcs.wire.zenoh_conf import as_options, open_session
 from tests.helpers import free_tcp_port, wait_for
 

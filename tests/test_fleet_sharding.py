@@ -14,8 +14,8 @@ from typing import Any
 
 import pytest
 
-from gcs.config import load_fleet
-from gcs.sim_child import SimChild, plant_config_for_fleet
+from gcs.core.config import load_fleet
+from gcs.io.sim_child import SimChild, plant_config_for_fleet
 from tests.helpers import free_tcp_port, free_udp_port, wait_for
 from tests.test_fault_zenoh import Router, routers  # noqa: F401  (fixture)
 from tests.test_fleet_sitl import BackgroundFly, background  # noqa: F401  (fixture)

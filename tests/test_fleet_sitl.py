@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.trajectories import in_formation, make_trajectory
+from gcs.core.trajectories import in_formation, make_trajectory
 from tests.helpers import free_tcp_port, free_udp_port, reap, wait_for
 from tests.test_fly_e2e import (
     FLY_TIMEOUT_S,
@@ -303,7 +303,7 @@ sim = {{ sources = [{{ key = "vrpn_mocap/cut/pose", dropouts = [[10.0, 1000.0]] 
 
 def test_a_real_time_fleet_takes_its_mocap_from_zenohs_channels_and_hovers_in_place(tmp_path: Path) -> None:
     """Real time (mocap mode, no lockstep): one loop for three vehicles of one plant, the poses taken
-    from Zenoh's ring channels (gcs.fleet_loop.ChannelHub), the laws of all three in one batch."""
+    from Zenoh's ring channels (gcs.runtime.fleet_loop.ChannelHub), the laws of all three in one batch."""
     port, zen = consecutive_udp_ports(3), free_tcp_port()
     rec = tmp_path / "rec"
     r = gcs_fly("--sim", "--vehicles", "3", "--traj", "hover", "--duration", "2", "--mavlink",

@@ -1,4 +1,4 @@
-"""gcs.fleet without a network: how a FleetFlight is put together (viewer, dashboard, plans), its
+"""gcs.runtime.fleet without a network: how a FleetFlight is put together (viewer, dashboard, plans), its
 compact progress line, its verdict and fleet.json. Nothing is opened: Flight and FleetFlight build
 without sockets."""
 
@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from gcs.config import build_fleet, load_config
-from gcs.fleet import FleetFlight, FleetResult, VehicleResult, read_fleet_json, write_fleet_json
-from gcs.flight import FlightInterrupted
+from gcs.core.config import build_fleet, load_config
+from gcs.runtime.fleet import FleetFlight, FleetResult, VehicleResult, read_fleet_json, write_fleet_json
+from gcs.runtime.flight import FlightInterrupted
 from gcs.wire.errors import FlightAborted
 
 

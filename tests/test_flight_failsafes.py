@@ -253,9 +253,10 @@ def test_ctrl_c_while_starting_stops_cleanly(tmp_path: Path, flying: list[Flying
 
 
 def test_an_internal_error_in_flight_asks_the_autopilot_to_land(tmp_path: Path) -> None:
-    from gcs.config import load_config
-    from gcs.flight import CommandEnu, Flight
-    from gcs.sequencer import MAV_CMD_NAV_LAND, Phase
+    from gcs.core.config import load_config
+    from gcs.core.control import CommandEnu
+    from gcs.core.sequencer import MAV_CMD_NAV_LAND, Phase
+    from gcs.runtime.flight import Flight
     from tests.helpers import free_tcp_port, free_udp_port
     from tests.test_flight_frames import FixedMocap, ScriptedPx4
 

@@ -18,10 +18,11 @@ from typing import Any
 
 import pytest
 
-from gcs.config import FusionConfig, GeofenceConfig, LimitsConfig, SourceConfig, load_config
-from gcs.flight import ControlCore, Flight, RefPose
-from gcs.fusion import Fusion
-from gcs.sequencer import Outcome
+from gcs.core.config import FusionConfig, GeofenceConfig, LimitsConfig, SourceConfig, load_config
+from gcs.core.control import ControlCore, RefPose
+from gcs.core.fusion import Fusion
+from gcs.core.sequencer import Outcome
+from gcs.runtime.flight import Flight
 from gcs.wire import cdr, frames
 from tests.helpers import free_tcp_port, free_udp_port
 
@@ -102,7 +103,7 @@ class ScriptedPx4:
     records every velocity setpoint it receives as (vn, ve, vd, yaw_rate_ned)."""
 
     def __init__(self, port: int) -> None:
-        from gcs.mavlink_link import mavutil
+        from gcs.io.mavlink_link import mavutil
 
         self.m = mavutil.mavlink
         self.conn: Any = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)

@@ -1,4 +1,4 @@
-"""The control laws' step length in real time (gcs.flight.law_step_s): on a grid, so a jittering
+"""The control laws' step length in real time (gcs.core.control.law_step_s): on a grid, so a jittering
 loop reuses cached discretisations, and with the laws' clock never drifting from the loop's."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import random
 
 from controllers import make_law
-from gcs.flight import LAW_DT_GRID_S, law_step_s
+from gcs.core.control import LAW_DT_GRID_S, law_step_s
 
 
 def test_exact_without_a_grid() -> None:

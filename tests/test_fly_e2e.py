@@ -20,7 +20,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from gcs.flight_metrics import compute_metrics
+from gcs.core.flight_metrics import compute_metrics
 from tests.helpers import free_tcp_port, free_udp_port
 
 FLY_TIMEOUT_S = 240.0
@@ -83,7 +83,7 @@ def check_recording(rec: Path, *, real_time: bool = False) -> dict[str, Any]:
     Lockstep (default): a tick for every step of the tracking phase, each with a pose. ``real_time``:
     the loop ticks on mocap arrivals, so a busy machine coalesces late samples into fewer ticks and
     a tick can find no fresh pose (its row has NaN position; the metrics leave such rows out, as
-    :func:`gcs.flight_metrics.compute_metrics` documents). Then the tracking phase must still cover
+    :func:`gcs.core.flight_metrics.compute_metrics` documents). Then the tracking phase must still cover
     the whole trajectory, and the independent recomputation uses the rows with a pose."""
     for name in ("metrics.json", "samples.parquet", "flight.rrd", "config.toml", "events.jsonl"):
         assert (rec / name).is_file(), f"{name} missing in {rec}"

@@ -1,4 +1,4 @@
-"""gcs.fusion: checks and rejections, frames and offsets, multi-source combination, robustness."""
+"""gcs.core.fusion: checks and rejections, frames and offsets, multi-source combination, robustness."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs.config import FusionConfig, SourceConfig
-from gcs.fusion import BASELINE_MAX_S, BASELINE_S, RATE_BURST, Fusion, RejectReason
+from gcs.core.config import FusionConfig, SourceConfig
+from gcs.core.fusion import BASELINE_MAX_S, BASELINE_S, RATE_BURST, Fusion, RejectReason
 from gcs.wire import frames
 from gcs.wire.cdr import encode_pose_stamped
 

@@ -1,4 +1,4 @@
-"""The per-pose path (gcs.wire.cdr.decode_pose_stamped and its fields, gcs.fusion.Fusion) on recorded inputs:
+"""The per-pose path (gcs.wire.cdr.decode_pose_stamped and its fields, gcs.core.fusion.Fusion) on recorded inputs:
 its rejections, exceptions and fused poses equal the recorded ones bit for bit.
 
 ``tests/data/fusion_golden.npz`` holds payload sequences (good poses of one to three sources in
@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs.config import FusionConfig, SourceConfig
-from gcs.fusion import FusedPose, Fusion, RejectReason
+from gcs.core.config import FusionConfig, SourceConfig
+from gcs.core.fusion import FusedPose, Fusion, RejectReason
 from gcs.wire import cdr
 
 GOLDEN = np.load(Path(__file__).parent / "data" / "fusion_golden.npz")

@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs.config import ConfigError, load_config
+from gcs.core.config import ConfigError, load_config
 
 REFUSED: list[tuple[dict[str, Any], list[str]]] = [
     ({"bogus": 1}, ["unknown key 'bogus'", "known: vehicle"]),

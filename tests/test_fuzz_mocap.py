@@ -16,8 +16,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs.config import FusionConfig, SourceConfig
-from gcs.fusion import RATE_BURST, Fusion, RejectReason
+from gcs.core.config import FusionConfig, SourceConfig
+from gcs.core.fusion import RATE_BURST, Fusion, RejectReason
 from gcs.wire import frames
 from gcs.wire.cdr import ENCAP_CDR_LE, encode_pose_stamped
 

@@ -1,4 +1,4 @@
-"""Which gains a flight flies: --gains paper|tuned|FILE and the SITL's default (gcs.gain_sets)."""
+"""Which gains a flight flies: --gains paper|tuned|FILE and the SITL's default (gcs.core.gain_sets)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from controllers.defaults import PAPER_HODFC
-from gcs.config import load_config
-from gcs.gain_sets import PAPER_DESCRIPTION, TUNED_DIR, GainSetError, shipped_tuned, with_gain_set
+from gcs.core.config import load_config
+from gcs.core.gain_sets import PAPER_DESCRIPTION, TUNED_DIR, GainSetError, shipped_tuned, with_gain_set
 from tests.test_fly_e2e import run_fly
 
 

@@ -1,4 +1,4 @@
-"""gcs.config: loading, overrides, and errors that name the key, the value and the range."""
+"""gcs.core.config: loading, overrides, and errors that name the key, the value and the range."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ from pathlib import Path
 import pytest
 from pydantic import BaseModel
 
-from gcs import config as C
-from gcs.config import ConfigError, FlightConfig, load_config, toml_dumps
+from gcs.core import config as C
+from gcs.core.config import ConfigError, FlightConfig, load_config, toml_dumps
 from gcs.wire.errors import UserFacingError
 from gcs.wire.zenoh_conf import ZenohOptions
 
-DEFAULT_TOML = Path(C.__file__).parent / "data" / "default.toml"
+DEFAULT_TOML = Path(C.__file__).parents[1] / "data" / "default.toml"  # gcs/data/default.toml
 
 
 def problems(overrides: dict[str, object], path: Path | None = None) -> list[str]:

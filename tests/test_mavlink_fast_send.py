@@ -1,4 +1,4 @@
-"""The link's direct MAVLink 2 framing (gcs.mavlink_link._send_fast) puts exactly the bytes on the
+"""The link's direct MAVLink 2 framing (gcs.io.mavlink_link._send_fast) puts exactly the bytes on the
 wire that pymavlink's own senders do, over a real UDP socket, and a receiver decodes them."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from gcs.mavlink_link import MavlinkLink, _mav, mavutil
+from gcs.io.mavlink_link import MavlinkLink, _mav, mavutil
 from tests.helpers import free_udp_port
 
 
@@ -63,7 +63,7 @@ def test_odometry_frames_are_pymavlink_s_bytes_and_the_sequence_runs_on(pair: tu
         quat = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
         q_ned = frames.quat_enu_flu_to_ned_frd(quat)
         n, e, d = frames.enu_to_ned(pos)
-        from gcs.mavlink_link import _odometry_covariances
+        from gcs.io.mavlink_link import _odometry_covariances
 
         cov = _odometry_covariances(0.002, 0.01, 1.0e4)
         expected = _reference(link, "odometry_send", 1_000_000 + k, _mav.MAV_FRAME_LOCAL_NED, _mav.MAV_FRAME_BODY_FRD,
@@ -76,7 +76,7 @@ def test_odometry_frames_are_pymavlink_s_bytes_and_the_sequence_runs_on(pair: tu
 
 
 def test_a_non_finite_pose_is_refused_and_nothing_is_sent(pair: tuple[MavlinkLink, socket.socket]) -> None:
-    from gcs.mavlink_link import NonFiniteValue
+    from gcs.io.mavlink_link import NonFiniteValue
 
     link, rx = pair
     with pytest.raises(NonFiniteValue):

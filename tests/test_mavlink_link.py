@@ -1,4 +1,4 @@
-"""gcs.mavlink_link against a real pymavlink peer over loopback UDP (the peer plays the vehicle,
+"""gcs.io.mavlink_link against a real pymavlink peer over loopback UDP (the peer plays the vehicle,
 a router forwarding other systems' traffic, and a second ground station)."""
 
 from __future__ import annotations
@@ -12,8 +12,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs import sequencer
-from gcs.mavlink_link import (
+from gcs.core import sequencer
+from gcs.core.sequencer import CommandAck, LandedState, StatusText, VehicleHeartbeat
+from gcs.io.mavlink_link import (
     VELOCITY_YAW_RATE_TYPE_MASK,
     MavlinkLink,
     MavlinkLinkError,
@@ -21,7 +22,6 @@ from gcs.mavlink_link import (
     load_signing_key,
     mavutil,  # pymavlink as the link loaded it: MAVLink 2 selected before the import
 )
-from gcs.sequencer import CommandAck, LandedState, StatusText, VehicleHeartbeat
 from gcs.wire import frames
 from tests.helpers import free_udp_port, wait_for
 

@@ -1,4 +1,4 @@
-"""gcs.mocap_zenoh over real Zenoh sessions on loopback (one listens, one connects)."""
+"""gcs.io.mocap_zenoh over real Zenoh sessions on loopback (one listens, one connects)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from typing import Any
 
 import pytest
 
-from gcs.config import FusionConfig, SourceConfig
-from gcs.fusion import Fusion
-from gcs.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapKeyError, MocapSubscriber
+from gcs.core.config import FusionConfig, SourceConfig
+from gcs.core.fusion import Fusion
+from gcs.io.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapKeyError, MocapSubscriber
 from gcs.wire import simproto
 from gcs.wire.cdr import decode_pose_stamped, encode_pose_stamped
 from gcs.wire.zenoh_conf import as_options, open_session

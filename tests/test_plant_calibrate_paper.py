@@ -1,4 +1,4 @@
-"""The ``paper`` platform's calibration (plant_sim.calibrate_paper): the parameter plumbing, the metric the
+"""The ``paper`` platform's calibration (gcs.experiment.calibrate_paper): the parameter plumbing, the metric the
 paper's circle row is compared with, and the committed preset, flown in process with PID and Table 2's gains,
 against the paper's PID column."""
 
@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from plant_sim import calibrate_paper as cp
+from gcs.experiment import calibrate_paper as cp
 from plant_sim.airframes import get_airframe
 
 #: The target of the calibration: each MAE within this of the paper's.

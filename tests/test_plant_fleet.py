@@ -24,7 +24,7 @@ from typing import Any
 
 import pytest
 
-from gcs.sim_child import SimChild
+from gcs.io.sim_child import SimChild
 from gcs.wire import simproto
 from gcs.wire.zenoh_conf import as_options, open_session
 from plant_sim.config import FleetConfig, fleet_to_toml, make_fleet_config

@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 
-from gcs.config import config_from_dict
-from gcs.sim_child import SimConfigError, plant_config_for_fleet, plant_config_for_flight
+from gcs.core.config import config_from_dict
+from gcs.io.sim_child import SimConfigError, plant_config_for_fleet, plant_config_for_flight
 from plant_sim.cli import build_config_dict
 from plant_sim.config import (
     PlantConfigError,

@@ -1,13 +1,13 @@
-"""The in-process flight (plant_sim.inprocess): the flight's scheduled plant disturbances reach the vehicle at
+"""The in-process flight (gcs.experiment.inprocess): the flight's scheduled plant disturbances reach the vehicle at
 their time, and a parameter set given as an object is the one flown."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from gcs.config import FlightConfig, load_config
+from gcs.core.config import FlightConfig, load_config
+from gcs.experiment.inprocess import fly_inprocess
 from plant_sim.airframes import get_airframe
-from plant_sim.inprocess import fly_inprocess
 
 
 def hover_config(**extra: object) -> FlightConfig:

@@ -1,4 +1,4 @@
-"""The flight's files: gcs.flight_metrics, gcs.recorder and gcs.rerun_log (read back from disk)."""
+"""The flight's files: gcs.core.flight_metrics, gcs.record.recorder and gcs.record.rerun_log (read back from disk)."""
 
 from __future__ import annotations
 
@@ -22,12 +22,12 @@ import pytest
 from rerun.chunk import RrdReader
 
 from controllers import metrics as cm
-from gcs.config import load_config
-from gcs.flight_metrics import compute_metrics, loop_stats
-from gcs.fusion import FusedPose
-from gcs.recorder import CORE_COLUMNS, FlightRecorder, RecorderError, default_run_dir
-from gcs.rerun_log import RerunLog
-from gcs.trajectories import make_trajectory
+from gcs.core.config import load_config
+from gcs.core.flight_metrics import compute_metrics, loop_stats
+from gcs.core.fusion import FusedPose
+from gcs.core.trajectories import make_trajectory
+from gcs.record.recorder import CORE_COLUMNS, FlightRecorder, RecorderError, default_run_dir
+from gcs.record.rerun_log import RerunLog
 from tests.helpers import free_tcp_port, wait_for
 
 RATE = 120.0
@@ -197,7 +197,7 @@ def test_write_failures_during_flight_never_raise(tmp_path: Path, meta: dict[str
 _KILL_CHILD = textwrap.dedent("""
     import sys, time
     from pathlib import Path
-    from gcs.recorder import FlightRecorder
+    from gcs.record.recorder import FlightRecorder
     rec = FlightRecorder(Path(sys.argv[1]), meta={"rate_hz": 120.0}, config={}, flush_interval_s=0.1)
     rec.open()
     k = 0
@@ -385,7 +385,7 @@ def test_recorder_drives_the_rerun_log(tmp_path: Path, meta: dict[str, Any]) -> 
 def test_rows_are_stored_in_chunks_a_rewrite_never_copies(tmp_path: Path, meta: dict[str, Any]) -> None:
     """The once-a-second rewrite reads the full chunks in place (the same objects, their Arrow form
     built once) and copies only the open chunk: its cost in memory does not grow with the flight."""
-    from gcs.recorder import CHUNK_ROWS
+    from gcs.record.recorder import CHUNK_ROWS
 
     out = tmp_path / "run"
     rec = FlightRecorder(out, meta=meta, config={}, flush_interval_s=3600.0)
@@ -427,7 +427,7 @@ def test_rows_are_stored_in_chunks_a_rewrite_never_copies(tmp_path: Path, meta: 
 def test_a_row_without_some_columns_reads_nan_and_null_there_across_chunks() -> None:
     """Each row writes only its own columns (the chunks start as NaN / null): a column a row lacks
     reads NaN (numbers) or null (text) in that row, also in chunks opened after the column's first."""
-    from gcs.recorder import CHUNK_ROWS, _Columns
+    from gcs.record.recorder import CHUNK_ROWS, _Columns
 
     cols = _Columns()
     n = CHUNK_ROWS + 50
@@ -459,7 +459,7 @@ def test_flight_rrd_streams_without_a_footer_and_closes_with_one(tmp_path: Path)
     one, and the streamed file reads back chunk by chunk, as after a crash."""
     from rerun_bindings import check_for_rrd_footer
 
-    from gcs.rerun_log import read_rrd
+    from gcs.record.rerun_log import read_rrd
 
     path = tmp_path / "flight.rrd"
     log = RerunLog(path, recording_id="footer", batch_s=0.02)
@@ -482,7 +482,7 @@ def test_flight_rrd_streams_without_a_footer_and_closes_with_one(tmp_path: Path)
 _CHUNKS_CHILD = textwrap.dedent("""
     import os, sys
     import rerun as rr
-    from gcs.rerun_log import streaming_file_sink
+    from gcs.record.rerun_log import streaming_file_sink
     from tests.test_fault_tools import rss_kib
 
     rec = rr.RecordingStream("hodfc-gcs-test", recording_id="chunks")

@@ -1,6 +1,6 @@
 """``gcs report``, ``gcs runs`` and ``gcs replay`` on flight folders written by the real recorder.
 
-The folders are made by gcs.recorder.FlightRecorder with a gcs.rerun_log.RerunLog (the flight
+The folders are made by gcs.record.recorder.FlightRecorder with a gcs.record.rerun_log.RerunLog (the flight
 loop's own writers); the commands run as the CLI does, in a subprocess.
 """
 
@@ -21,12 +21,12 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from gcs import dashboard
-from gcs.fusion import FusedPose
-from gcs.recorder import FlightRecorder
-from gcs.replay import overlay_path, viewer_executable
-from gcs.rerun_log import RerunLog
-from gcs.trajectories import make_trajectory
+from gcs.core.fusion import FusedPose
+from gcs.core.trajectories import make_trajectory
+from gcs.record import dashboard
+from gcs.record.recorder import FlightRecorder
+from gcs.record.rerun_log import RerunLog
+from gcs.tools.replay import overlay_path, viewer_executable
 from tests.helpers import free_tcp_port, wait_for
 
 RATE_HZ = 120.0
@@ -121,7 +121,7 @@ def test_report_two_runs_prints_the_ratio(runs: dict[str, Path], tmp_path: Path)
 
 
 def test_report_marks_the_disturbances(runs: dict[str, Path], tmp_path: Path) -> None:
-    from gcs.report import disturbance_marks, load_run
+    from gcs.tools.report import disturbance_marks, load_run
 
     run = load_run(runs["hodfc2"])
     marks = disturbance_marks(run)

@@ -1,4 +1,4 @@
-"""The Rerun logging path (gcs.rerun_log): every tick's values read back from flight.rrd when the
+"""The Rerun logging path (gcs.record.rerun_log): every tick's values read back from flight.rrd when the
 writer flushes a dozen ticks at a time (120 Hz, batch_s 0.1 s), and malformed rows rejected and
 counted. What logging costs per tick is measured by ``gcs bench logging`` (benchmarks/bench_logging.py).
 """
@@ -25,7 +25,7 @@ SERIES = ("ref", "actual", "error", "cmd")
 
 @dataclass
 class Health:
-    """The fields of gcs.fusion.SourceHealth that the dashboard reads."""
+    """The fields of gcs.core.fusion.SourceHealth that the dashboard reads."""
 
     name: str
     rate_hz: float
@@ -85,7 +85,7 @@ def feed(log: Any, ticks: list[Tick], *, per_flush: int | None = 12, health: lis
 
     ``per_flush``: after every so many ticks wait (condition, deadline) until the writer has taken
     them, so that each flush holds that many ticks, as at 120 Hz with batch_s = per_flush / 120 s."""
-    from gcs.fusion import FusedPose
+    from gcs.core.fusion import FusedPose
 
     health = health or [Health("vicon", 120.0, 0.004, {"jump": 1}), Health("vrpn", 119.0, 0.005)]
     for k, tk in enumerate(ticks):
@@ -111,7 +111,7 @@ def feed(log: Any, ticks: list[Tick], *, per_flush: int | None = 12, health: lis
 
 def entity_rows(path: Path) -> dict[str, dict[str, list[Any]]]:
     """Temporal rows per entity, sorted by flight time: {"flight_time": [ns], "wall_time": [ns], component: [..]}."""
-    from gcs.rerun_log import read_rrd
+    from gcs.record.rerun_log import read_rrd
 
     out: dict[str, dict[str, list[Any]]] = {}
     for chunk in read_rrd(path).stream():
@@ -141,9 +141,9 @@ def test_every_tick_reads_back_at_twelve_ticks_per_flush(tmp_path: Path, prefix:
     """20 s at 120 Hz, a flush per 12 ticks (what batch_s 0.1 s gives): every value of every tick is in
     the file at its tick's flight time, the sparse entities only where they have data. The fleet
     vehicles pass their loop series with log_tick (``loop=``); one is flushed by a shared writer
-    thread (gcs.writer_pool)."""
-    from gcs import rerun_log
-    from gcs.writer_pool import WriterPool
+    thread (gcs.record.writer_pool)."""
+    from gcs.record import rerun_log
+    from gcs.record.writer_pool import WriterPool
     from tests.helpers import wait_for
 
     n = 2400 if not prefix else 600
@@ -225,7 +225,7 @@ def test_every_tick_reads_back_at_twelve_ticks_per_flush(tmp_path: Path, prefix:
 
 
 def test_malformed_rows_are_rejected_by_name_and_the_rest_kept(tmp_path: Path) -> None:
-    from gcs import rerun_log
+    from gcs.record import rerun_log
 
     ticks = synthetic_ticks(60)
     path = tmp_path / "flight.rrd"

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from gcs import dashboard
+from gcs.record import dashboard
 from tests.helpers import free_tcp_port, wait_for
 
 if TYPE_CHECKING:
@@ -147,7 +147,7 @@ def test_dashboard_renders_a_flight(tmp_path: Path) -> None:
 def test_fleet_dashboard_renders_every_vehicle(tmp_path: Path) -> None:
     """``gcs replay FLEET`` draws the three vehicles of a fleet in one 3-D view, each in its own colour
     (drone1's channel plots in the first tab)."""
-    from gcs.fleet import FleetResult, VehicleResult, write_fleet_json
+    from gcs.runtime.fleet import FleetResult, VehicleResult, write_fleet_json
     from tests.test_fleet_dashboard_cli import fly_vehicle
 
     fleet = tmp_path / "20260101T000000Z_hodfc_circle"

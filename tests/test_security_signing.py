@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs import mavlink_link
-from gcs.mavlink_link import mavutil
+from gcs.io import mavlink_link
+from gcs.io.mavlink_link import mavutil
 from plant_sim import config as plant_config
 from tests.test_fault_tools import children_of, mavlink_udp_port
 from tests.test_flight_failsafes import Flying, flying  # noqa: F401  (fixture)
@@ -201,8 +201,8 @@ def test_a_forged_signature_cannot_lock_the_ground_station_out_of_the_plant() ->
 def test_a_forged_signature_cannot_lock_the_vehicle_out_of_the_ground_station() -> None:
     import socket
 
-    from gcs.mavlink_link import MavlinkLink
-    from gcs.sequencer import VehicleHeartbeat
+    from gcs.core.sequencer import VehicleHeartbeat
+    from gcs.io.mavlink_link import MavlinkLink
     from tests.helpers import free_udp_port, wait_for
 
     key = os.urandom(32)

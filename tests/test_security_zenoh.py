@@ -20,9 +20,9 @@ from typing import Any
 
 import pytest
 
-from gcs.config import load_config
-from gcs.fusion import Fusion
-from gcs.mocap_zenoh import MocapSubscriber
+from gcs.core.config import load_config
+from gcs.core.fusion import Fusion
+from gcs.io.mocap_zenoh import MocapSubscriber
 from gcs.wire import simproto
 from gcs.wire.cdr import encode_pose_stamped
 from gcs.wire.zenoh_conf import ZenohOptions, as_options, open_session

@@ -1,5 +1,5 @@
-"""gcs.sequencer: the flight state machine, driven by a scripted vehicle (pure, deterministic), plus
-one run over real MAVLink (gcs.mavlink_link) against a scripted pymavlink vehicle endpoint."""
+"""gcs.core.sequencer: the flight state machine, driven by a scripted vehicle (pure, deterministic), plus
+one run over real MAVLink (gcs.io.mavlink_link) against a scripted pymavlink vehicle endpoint."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from gcs.sequencer import (
+from gcs.core.sequencer import (
     APM_GUIDED,
     MAV_AUTOPILOT_ARDUPILOTMEGA,
     MAV_AUTOPILOT_PX4,
@@ -461,7 +461,7 @@ class MavlinkVehicle:
     """A scripted PX4-like vehicle on a real pymavlink UDP endpoint, in a thread (acks, modes, arming)."""
 
     def __init__(self, port: int, deny_arm: bool = False) -> None:
-        from gcs.mavlink_link import mavutil  # pymavlink with MAVLink 2 selected
+        from gcs.io.mavlink_link import mavutil  # pymavlink with MAVLink 2 selected
 
         self.mav = mavutil.mavlink
         self.conn: Any = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
@@ -520,7 +520,7 @@ class MavlinkVehicle:
 
 @pytest.fixture
 def wire() -> Iterator[Callable[[bool], tuple[Any, MavlinkVehicle]]]:
-    from gcs.mavlink_link import MavlinkLink
+    from gcs.io.mavlink_link import MavlinkLink
     from tests.helpers import free_udp_port
 
     made: list[tuple[Any, MavlinkVehicle]] = []

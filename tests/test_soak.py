@@ -14,7 +14,7 @@ RRD footer's manifest (some 450 B per chunk, about 200 chunks a second) in memor
 flight, so the stream is written without a footer and compacted at the end, in a child process
 (``rerun rrd optimize``); and a recorder copying every column once a second for its rewrite of
 samples.parquet would grow with the flight, so the rows are immutable chunks read in place
-(gcs/rerun_log.py, gcs/recorder.py)."""
+(gcs/record/rerun_log.py, gcs/record/recorder.py)."""
 
 from __future__ import annotations
 

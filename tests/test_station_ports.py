@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 import pytest
 
 # Before anything imports pymavlink: the station's link selects MAVLink 2 first.
-from gcs.mavlink_link import MavlinkLink, MavlinkPortInUse, mavutil
+from gcs.io.mavlink_link import MavlinkLink, MavlinkPortInUse, mavutil
 from tests.helpers import free_tcp_port, free_udp_port, reap, wait_for
 
 ENV = {**{k: v for k, v in os.environ.items() if k != "GCS_DEBUG"}, "COLUMNS": "200", "NO_COLOR": "1"}
@@ -205,7 +205,7 @@ def test_the_link_refuses_a_taken_port_and_holds_its_own() -> None:
 def test_a_plant_that_cannot_listen_says_why_in_one_sentence_naming_the_flights_option(tmp_path: Path) -> None:
     """Behind gcs fly's own check (a port taken between the check and the plant's start): the plant's
     one-line error, with the option of gcs fly that moves it, and nothing of its stderr besides."""
-    from gcs.sim_child import PlantPortInUse, SimChild
+    from gcs.io.sim_child import PlantPortInUse, SimChild
     from gcs.wire.zenoh_conf import as_options, open_session
 
     port = free_tcp_port()

@@ -1,4 +1,4 @@
-"""gcs.trajectories: the paper's formulas, analytic derivatives against finite differences, csv:PATH."""
+"""gcs.core.trajectories: the paper's formulas, analytic derivatives against finite differences, csv:PATH."""
 
 from __future__ import annotations
 
@@ -8,8 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.config import GeofenceConfig
-from gcs.trajectories import TRAJECTORY_NAMES, RefSample, TrajectoryError, make_trajectory, trajectory_params
+from gcs.core.config import GeofenceConfig
+from gcs.core.trajectories import (
+    TRAJECTORY_NAMES,
+    RefSample,
+    TrajectoryError,
+    make_trajectory,
+    trajectory_params,
+)
 from gcs.wire.errors import UserFacingError
 
 ANALYTIC = [n for n in TRAJECTORY_NAMES if n != "csv:PATH"]

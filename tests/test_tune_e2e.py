@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from controllers import CHANNELS
-from gcs.gain_sets import TUNED_DIR
+from gcs.core.gain_sets import TUNED_DIR
 from plant_sim.airframes import get_airframe
 from tests.helpers import free_tcp_port, free_udp_port, reap, wait_for
 from tests.test_fly_e2e import assert_landed_and_disarmed, events, read_samples, read_truth, run_fly

@@ -10,17 +10,17 @@ import pytest
 from scipy import signal
 
 from controllers import make_law
-from gcs.config import load_config
-from gcs.tune.design import (
+from gcs.core.config import load_config
+from gcs.tools.tune.design import (
     DesignError,
     design_channel,
     phase_margin_deg,
     pid_from_hodfc,
     place_hodfc,
 )
-from gcs.tune.ident import ChannelData, ChannelModel, FitError, check_fit, fit_channel, noise_level
-from gcs.tune.manoeuvre import CHANNEL_ORDER, LEAD_S, Manoeuvre
-from gcs.tune.session import TuneError, manoeuvre_config, segments
+from gcs.tools.tune.ident import ChannelData, ChannelModel, FitError, check_fit, fit_channel, noise_level
+from gcs.tools.tune.manoeuvre import CHANNEL_ORDER, LEAD_S, Manoeuvre
+from gcs.tools.tune.session import TuneError, manoeuvre_config, segments
 
 H = 1.0 / 120.0
 

@@ -27,7 +27,7 @@ from gcs.wire.console import DEBUG_ENV, debug_from, exit_codes_epilog, polish, r
 from gcs.wire.errors import EXIT_CODES, EXIT_OK
 
 #: Rerun's log filter unless the user sets RUST_LOG: its warnings stay on, but not the file sink's
-#: one per flight about flight.rrd being streamed without a footer (gcs.rerun_log does that on
+#: one per flight about flight.rrd being streamed without a footer (gcs.record.rerun_log does that on
 #: purpose, to keep memory flat, and writes the footer when the flight closes).
 RUST_LOG_DEFAULT = "warn,re_log_encoding::rrd::file_sink=error"
 

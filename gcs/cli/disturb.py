@@ -16,7 +16,7 @@ from typing import Annotated, Any
 
 import typer
 
-from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
+from gcs.io.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
 from gcs.wire import simproto
 from gcs.wire.console import exit_codes_epilog
 from gcs.wire.errors import EXIT_FAILED, EnvironmentProblem, UserFacingError

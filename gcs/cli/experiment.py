@@ -1,6 +1,6 @@
 """``gcs experiment``: the paper's Tables 3-5 and Figs. 8-18 (``gcs experiment paper``), or a user's own
 scenario file (``gcs experiment my_scenarios.toml``), flown in lockstep SITL for several controllers
-and seeds, with a report. The work is in :mod:`gcs.experiment`; this module is the command line.
+and seeds, with a report. The work is in :mod:`gcs.experiment.suites`; this module is the command line.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def experiment(
     the `paper` platform, and every controller tuned by gcs tune on that platform. Either option
     flies the one table it names. Exits non-zero if any flight failed (the report lists it with its
     error)."""
-    from gcs import experiment as ex
+    from gcs.experiment import suites as ex
 
     loaded = ex.load_suite(ex.resolve_suite(suite))
     ctls = ex.parse_controllers(controllers)
@@ -159,7 +159,7 @@ def experiment(
 
 
 def _print_headline(console: Console, results: dict[str, Any], title: str | None = None) -> None:
-    from gcs import experiment as ex
+    from gcs.experiment import suites as ex
 
     what = title or f"{results.get('airframe', 'indoor')}, gains: {results.get('gain_set', 'paper')}"
     table = Table(title=f"Headline ({what}): MAE / IAE / ITAE of each scenario's headline channel",

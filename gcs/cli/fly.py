@@ -1,6 +1,6 @@
 """``gcs fly``: fly a trajectory with HODFC, PID or ADRC — a real vehicle, or the SITL plant with ``--sim``.
 
-Options build a :class:`gcs.config.FlightConfig` (``--config FILE.toml`` first, then the options on
+Options build a :class:`gcs.core.config.FlightConfig` (``--config FILE.toml`` first, then the options on
 top); ``--sim`` starts ``plant_sim`` as a child process with matching endpoints and stops it
 afterwards. A completed flight exits 0 and prints a summary table; anything else (no heartbeat, no
 mocap, a refused command, a failsafe landing, Ctrl-C) prints one sentence and exits non-zero.
@@ -23,9 +23,9 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from gcs.config import MAX_FLEET, FlightConfig, load_config
-from gcs.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
-from gcs.sequencer import Flavour
+from gcs.core.config import MAX_FLEET, FlightConfig, load_config
+from gcs.core.sequencer import Flavour
+from gcs.io.disturb_zenoh import DEFAULT_COMMAND_ENDPOINT
 from gcs.wire.console import exit_codes_epilog
 from gcs.wire.errors import EnvironmentProblem, UserFacingError
 from gcs.wire.zenoh_conf import check_endpoint
@@ -84,7 +84,7 @@ def default_duration_s(name: str, params: dict[str, float], traj_default_s: floa
     """The tracking time when none is given: two laps of a circle (2 x 2 pi / omega), else the
     trajectory's own default."""
     if name in _TWO_LAPS:
-        from gcs.trajectories import make_trajectory
+        from gcs.core.trajectories import make_trajectory
 
         omega = float(make_trajectory(name, params).params.get("omega_radps", 0.0))
         if omega > 0:
@@ -124,7 +124,7 @@ def build_config(*, config: Path | None, controller: str | None, traj: str | Non
         overrides[f"trajectory.params.{name}"] = value
     cfg = load_config(config, overrides)
     if disturb:
-        from gcs.disturbances import parse_schedule_item
+        from gcs.core.disturbances import parse_schedule_item
 
         parsed = [parse_schedule_item(spec) for spec in disturb]
         overrides["disturbances"] = [d.model_dump(mode="json", exclude_none=True) for d in cfg.disturbances] + parsed
@@ -138,7 +138,7 @@ def build_config(*, config: Path | None, controller: str | None, traj: str | Non
         overrides["sources"] = sources
         cfg = load_config(config, overrides)
     if cfg.trajectory.duration_s is None:
-        from gcs.trajectories import make_trajectory
+        from gcs.core.trajectories import make_trajectory
 
         t = make_trajectory(cfg.trajectory.name, cfg.trajectory.params)
         overrides["trajectory.duration_s"] = default_duration_s(cfg.trajectory.name, dict(cfg.trajectory.params),
@@ -148,10 +148,10 @@ def build_config(*, config: Path | None, controller: str | None, traj: str | Non
 
 
 def with_record_dir(cfg: FlightConfig, *, suffix: bool) -> FlightConfig:
-    """``cfg`` with its recording folder checked before anything starts (:func:`gcs.recorder.prepare_record_dir`:
+    """``cfg`` with its recording folder checked before anything starts (:func:`gcs.record.recorder.prepare_record_dir`:
     ``record.dir`` must not hold a recording already, or with ``suffix`` becomes ``DIR-2``, ...;
-    ``record.root`` must be a writable folder to be). Raises :class:`gcs.recorder.RecorderError`."""
-    from gcs.recorder import check_record_root, prepare_record_dir
+    ``record.root`` must be a writable folder to be). Raises :class:`gcs.record.recorder.RecorderError`."""
+    from gcs.record.recorder import check_record_root, prepare_record_dir
 
     if cfg.record.dir is None:
         if suffix:
@@ -168,9 +168,9 @@ def check_environment(cfgs: Sequence[FlightConfig], *, sim: bool) -> None:
     """What this machine must give the flight (every vehicle's, for a fleet), checked before anything is
     opened, sent or recorded (:class:`gcs.wire.errors.EnvironmentProblem`, one sentence naming the options to
     change): the ports it will own (each MAVLink ``udpin`` port; with ``--sim`` the Zenoh ports the
-    plant listens on; its own ``--zenoh-listen``), then the viewer (:func:`gcs.rerun_log.ensure_viewer`,
+    plant listens on; its own ``--zenoh-listen``), then the viewer (:func:`gcs.record.rerun_log.ensure_viewer`,
     which starts a spawned one)."""
-    from gcs.mavlink_link import udp_port_taken
+    from gcs.io.mavlink_link import udp_port_taken
 
     cfg = cfgs[0]
     taken: list[str] = []
@@ -186,7 +186,7 @@ def check_environment(cfgs: Sequence[FlightConfig], *, sim: bool) -> None:
     if taken:
         who = "another gcs fly --sim or gcs sim" if sim else "another gcs fly, QGroundControl, MAVProxy"
         raise EnvironmentProblem(f"another program ({who}?) holds the ports this flight needs: {'; '.join(taken)}")
-    from gcs.rerun_log import ensure_viewer
+    from gcs.record.rerun_log import ensure_viewer
 
     ensure_viewer(cfg.viewer, cfg.viewer_url)
 
@@ -215,7 +215,7 @@ def _is_fleet_file(config: Path | None) -> bool:
     """Whether the config file has [[vehicle]] tables (unreadable: no; load_fleet/load_config say why)."""
     if config is None:
         return False
-    from gcs.config import ConfigError, is_fleet_data, read_toml
+    from gcs.core.config import ConfigError, is_fleet_data, read_toml
 
     try:
         return is_fleet_data(read_toml(config))
@@ -230,9 +230,9 @@ def build_fleet_configs(*, config: Path | None, vehicles: int | None, spacing: f
                         loop_mode: str | None, sim: bool, lockstep: bool,
                         disturb: list[str] | None = None) -> list[FlightConfig]:
     """A fleet's per-vehicle configurations: the file's [[vehicle]] tables, or ``--vehicles N`` built
-    from the single-vehicle configuration (:func:`gcs.config.build_fleet`). The shared options
+    from the single-vehicle configuration (:func:`gcs.core.config.build_fleet`). The shared options
     apply to every vehicle; options that name one vehicle's link or keys are refused for a fleet file."""
-    from gcs.config import build_fleet, load_fleet
+    from gcs.core.config import build_fleet, load_fleet
 
     if _is_fleet_file(config):
         if vehicles is not None:
@@ -264,7 +264,7 @@ def build_fleet_configs(*, config: Path | None, vehicles: int | None, spacing: f
         fleet = load_fleet(config, overrides)
         if fleet[0].trajectory.duration_s is None:
             t = fleet[0].trajectory
-            from gcs.trajectories import make_trajectory
+            from gcs.core.trajectories import make_trajectory
 
             overrides["trajectory.duration_s"] = default_duration_s(
                 t.name, dict(t.params), make_trajectory(t.name, t.params).default_duration_s)
@@ -306,8 +306,8 @@ def print_fleet_summary(console: Console, result: Any, cfg: FlightConfig) -> Non
 
 def _fly_fleet(holder: _Interrupts, fleet: list[FlightConfig], *, sim: bool, lockstep: bool, quiet: bool,
                allow_command_disturb: bool, sim_overrides: dict[str, Any], record_suffix: bool = False) -> None:
-    from gcs.fleet import FleetFlight
-    from gcs.recorder import default_run_dir, remove_unused_record_dir
+    from gcs.record.recorder import default_run_dir, remove_unused_record_dir
+    from gcs.runtime.fleet import FleetFlight
 
     cfg = fleet[0]
     if cfg.record.dir is not None:
@@ -388,7 +388,7 @@ def _file_trajectory_name(config: Path | None) -> str | None:
 
 def print_summary(console: Console, result: Any, cfg: FlightConfig) -> None:
     """The metrics table (MAE/IAE/ITAE per channel and xy), loop figures and the recording folder."""
-    from gcs.flight import summary_rows
+    from gcs.runtime.flight import summary_rows
 
     m = result.metrics
     tracked = any(v is not None for v in ((m.get("metrics") or {}).get("xy") or {}).values())
@@ -420,7 +420,7 @@ def print_summary(console: Console, result: Any, cfg: FlightConfig) -> None:
                       f"({loop['speedup']:.1f}x real time), sync misses {loop.get('lockstep_sync_miss', 0)}",
                       soft_wrap=True)
     console.print(f"recording: {result.record_dir}", soft_wrap=True)
-    from gcs.flight import recording_problems
+    from gcs.runtime.flight import recording_problems
 
     for line in recording_problems(m):
         console.print(Text(line, style="bold red"), soft_wrap=True)
@@ -470,7 +470,7 @@ def fly(
     Exit 0 only for a completed flight. Ctrl-C lands under control; a second Ctrl-C leaves the vehicle
     holding position and exits.
     """
-    from gcs.flight import FlightInterrupted
+    from gcs.runtime.flight import FlightInterrupted
 
     holder = _Interrupts()
     # Signal-safe: the handler only counts and passes the count on (Flight.interrupt counts too);
@@ -505,7 +505,7 @@ class _Interrupts:
 
     def attach(self, target: Any) -> None:
         """From now on Ctrl-C goes to ``target``; stop here if it was pressed before (nothing sent yet)."""
-        from gcs.flight import FlightInterrupted
+        from gcs.runtime.flight import FlightInterrupted
 
         self.target = target
         if self.count:
@@ -520,9 +520,9 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
          disturb: list[str] | None = None, allow_command_disturb: bool = False,
          disturb_endpoint: str = "none", vehicles: int | None = None, spacing: float | None = None,
          record_suffix: bool = False, gains: str | None = None) -> None:
-    from gcs.flight import Flight
-    from gcs.gain_sets import with_gain_set
-    from gcs.recorder import default_run_dir, remove_unused_record_dir
+    from gcs.core.gain_sets import with_gain_set
+    from gcs.record.recorder import default_run_dir, remove_unused_record_dir
+    from gcs.runtime.flight import Flight
 
     if not sim and (autopilot is not None or airframe is not None or seed is not None):
         raise FlyUsageError("--autopilot, --airframe and --seed describe the SITL plant: they need --sim")
@@ -557,7 +557,7 @@ def _fly(holder: _Interrupts, *, controller: Controller | None, traj: str | None
     child = None
     meta: dict[str, Any] = {}
     if sim:
-        from gcs.sim_child import TRUTH_FILE, SimChild, plant_config_for_flight
+        from gcs.io.sim_child import TRUTH_FILE, SimChild, plant_config_for_flight
 
         plant_cfg = plant_config_for_flight(
             cfg, lockstep=lockstep, truth_log=Path(record_dir) / TRUTH_FILE,

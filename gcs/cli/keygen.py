@@ -1,7 +1,7 @@
 """``gcs keygen``: a new MAVLink 2 signing key file.
 
 The file holds 64 hexadecimal digits (the 32-byte secret) and a newline, the form that
-:func:`gcs.mavlink_link.load_signing_key` and :func:`plant_sim.config.load_signing_key` read
+:func:`gcs.io.mavlink_link.load_signing_key` and :func:`plant_sim.config.load_signing_key` read
 as the key itself (anything else in such a file is taken as a passphrase and hashed). Give the
 same file to the ground station (``mavlink.signing_key``) and to the vehicle (the SITL plant's
 ``signing_key``; for PX4 or ArduPilot, set the same 32 bytes with MAVProxy's ``signing setup`` or

@@ -1,4 +1,4 @@
-"""``gcs replay``: the command line of :mod:`gcs.replay` (saved flights in the Rerun viewer, on the
+"""``gcs replay``: the command line of :mod:`gcs.tools.replay` (saved flights in the Rerun viewer, on the
 dashboard's layout)."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from typing import Annotated, Any
 
 import typer
 
-from gcs.replay import check_replay_paths, plan_replay
-from gcs.rerun_log import ViewerUnavailable
+from gcs.record.rerun_log import ViewerUnavailable
+from gcs.tools.replay import check_replay_paths, plan_replay
 from gcs.wire.console import exit_codes_epilog
 
 #: The ``Exit codes`` section of the command's help.
@@ -40,7 +40,7 @@ def replay(
                                                                         "without launching it.")] = False,
 ) -> None:
     """Open saved flights in the Rerun viewer with the dashboard layout; two runs are overlaid."""
-    from gcs.rerun_log import display_problem
+    from gcs.record.rerun_log import display_problem
 
     check_replay_paths(runs)
     problem = None if serve or print_command else display_problem()

@@ -1,4 +1,4 @@
-"""``gcs report`` and ``gcs runs``: the command lines of :mod:`gcs.report` (the paper's tables and
+"""``gcs report`` and ``gcs runs``: the command lines of :mod:`gcs.tools.report` (the paper's tables and
 figures from saved flights, and the list of recorded flights)."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from gcs.recordings import kind_of, not_a_recording_message
-from gcs.report import (
+from gcs.record.recordings import kind_of, not_a_recording_message
+from gcs.tools.report import (
     ReportError,
     comparison_problems,
     disturbance_marks,

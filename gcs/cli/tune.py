@@ -1,6 +1,6 @@
 """``gcs tune``: fly the identification manoeuvre, fit a model per channel, design the gains of every
 law to one bandwidth per channel, and write them as a configuration ``gcs fly --config`` and
-``gcs experiment --gains`` accept. The work is in :mod:`gcs.tune`; this module is the command line.
+``gcs experiment --gains`` accept. The work is in :mod:`gcs.tools.tune`; this module is the command line.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ def tune(
     Works on a real vehicle exactly as on the SITL: the same connections, pre-flight checks, limits,
     geofence and failsafes as gcs fly, and Ctrl-C lands. Exit 0 only when the gain file was written.
     """
-    from gcs.flight import FlightInterrupted
+    from gcs.runtime.flight import FlightInterrupted
 
     holder = _Interrupts()
     previous = signal.signal(signal.SIGINT, holder.on_sigint)
@@ -87,7 +87,7 @@ def _laws(controller: str) -> tuple[str, ...]:
 
 
 def _check_out(out: Path) -> None:
-    from gcs.tune.session import TuneError
+    from gcs.tools.tune.session import TuneError
 
     if out.exists():
         raise TuneError(f"--out {out} exists already; give another name (gcs tune never replaces a file)")
@@ -102,8 +102,8 @@ def _tune(holder: _Interrupts, *, out: Path, controller: str, sim: bool, lockste
           autopilot: Autopilot | None, seed: int | None, mavlink: str | None, mocap_key: list[str] | None,
           zenoh_connect: list[str] | None, config: Path | None, bandwidth: float | None, amplitude: float,
           record: Path | None, from_recording: Path | None, quiet: bool) -> None:
-    from gcs.tune.manoeuvre import Manoeuvre
-    from gcs.tune.session import (
+    from gcs.tools.tune.manoeuvre import Manoeuvre
+    from gcs.tools.tune.session import (
         describe_vehicle,
         fit_and_write,
         manoeuvre_config,
@@ -133,7 +133,7 @@ def _tune(holder: _Interrupts, *, out: Path, controller: str, sim: bool, lockste
                         mocap_key=mocap_key, zenoh_connect=zenoh_connect, zenoh_listen=None, viewer=None,
                         viewer_url=None, record=record, vehicle=None, loop_mode=None, sim=sim, lockstep=lockstep)
     cfg = manoeuvre_config(base, manoeuvre)
-    from gcs.recorder import default_run_dir
+    from gcs.record.recorder import default_run_dir
 
     record_dir = Path(cfg.record.dir) if cfg.record.dir is not None else default_run_dir(
         cfg.record.root, "tune", cfg.vehicle)
@@ -148,11 +148,11 @@ def _tune(holder: _Interrupts, *, out: Path, controller: str, sim: bool, lockste
 
 def _fly_manoeuvre(holder: _Interrupts, cfg: Any, manoeuvre: Any, *, record_dir: Path, sim: bool, lockstep: bool,
                    overrides: dict[str, Any], quiet: bool) -> dict[str, Any] | None:
-    """Fly the manoeuvre (a :class:`gcs.flight.Flight` with the manoeuvre as its excitation); the
+    """Fly the manoeuvre (a :class:`gcs.runtime.flight.Flight` with the manoeuvre as its excitation); the
     plant's settings with ``--sim``. Raises the flight's own error when it did not complete (it has
     landed the vehicle, or left it holding after a second Ctrl-C)."""
-    from gcs.flight import Flight
-    from gcs.sequencer import Flavour
+    from gcs.core.sequencer import Flavour
+    from gcs.runtime.flight import Flight
 
     err = Console(stderr=True)
     show_progress = not quiet and err.is_terminal
@@ -160,14 +160,14 @@ def _fly_manoeuvre(holder: _Interrupts, cfg: Any, manoeuvre: Any, *, record_dir:
     expected = None
     sim_info: dict[str, Any] | None = None
     if sim:
-        from gcs.sim_child import TRUTH_FILE, SimChild, plant_config_for_flight
+        from gcs.io.sim_child import TRUTH_FILE, SimChild, plant_config_for_flight
 
         plant_cfg = plant_config_for_flight(cfg, lockstep=lockstep, truth_log=record_dir / TRUTH_FILE,
                                             overrides=overrides)
         expected = Flavour(plant_cfg["autopilot"])
         child = SimChild(plant_cfg)
         sim_info = {k: plant_cfg.get(k) for k in ("autopilot", "airframe", "seed", "lockstep")}
-    from gcs.tune.session import describe_vehicle, recording_meta
+    from gcs.tools.tune.session import describe_vehicle, recording_meta
 
     meta: dict[str, Any] = recording_meta(cfg, manoeuvre, describe_vehicle(cfg, sim_info), sim_info)
     live: Live | None = None
@@ -210,7 +210,7 @@ def _fly_manoeuvre(holder: _Interrupts, cfg: Any, manoeuvre: Any, *, record_dir:
 
 
 def _print(console: Console, result: Any, laws: tuple[str, ...]) -> None:
-    from gcs.tune.manoeuvre import CHANNEL_ORDER
+    from gcs.tools.tune.manoeuvre import CHANNEL_ORDER
 
     chans = [ch for ch in CHANNEL_ORDER if ch in result.models]
     model = Table(title="identified: speed / command = K e^(-L s) / ((tau1 s + 1)(tau2 s + 1))", title_justify="left")

@@ -1,6 +1,6 @@
 """Writes fusion_golden.npz: the PoseStamped decoder and the mocap fusion on recorded payload sequences.
 
-tests/test_fusion_fast.py holds ``gcs.wire.cdr.decode_pose_stamped`` and ``gcs.fusion.Fusion`` to these
+tests/test_fusion_fast.py holds ``gcs.wire.cdr.decode_pose_stamped`` and ``gcs.core.fusion.Fusion`` to these
 outputs bit for bit, so that the fusion's code can be reshaped (its checks, its per-pose path)
 while what it decides stays exactly as it is. Run it only when the fusion's rules themselves are
 meant to change: ``python tests/data/make_fusion_golden.py``.
@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from gcs.config import FusionConfig, SourceConfig
-from gcs.fusion import FusedPose, Fusion, RejectReason
+from gcs.core.config import FusionConfig, SourceConfig
+from gcs.core.fusion import FusedPose, Fusion, RejectReason
 from gcs.wire import cdr, frames
 
 OUT = Path(__file__).with_name("fusion_golden.npz")

@@ -2,8 +2,8 @@
 
 For sweeps and tuning (and benchmark 4's in-process figure): per 120 Hz step the same parts as a
 lockstep ``gcs fly --sim`` run, minus Zenoh and MAVLink — the mocap emulator encodes its
-PoseStamped payloads, ``gcs.fusion.Fusion`` decodes and fuses them, the reference comes from
-``gcs.trajectories``, ``gcs.flight.ControlCore`` runs the four channel laws with the flight's
+PoseStamped payloads, ``gcs.core.fusion.Fusion`` decodes and fuses them, the reference comes from
+``gcs.core.trajectories``, ``gcs.core.control.ControlCore`` runs the four channel laws with the flight's
 limits and geofence, and the ENU command goes straight to the autopilot
 (``plant_sim.autopilot``) as an external setpoint; then the physics integrate one step
 (``plant_sim.vehicle.SimVehicle``, RK4 at the plant's physics rate).
@@ -14,10 +14,10 @@ failsafes, recording and telemetry. The flight's scheduled plant disturbances (`
 with ``target = "plant"``) are applied to the vehicle at the first tracking step at or after their
 time, as the plant applies what a lockstep flight sends it. The plant's parameters (airframe, physics rate, seed,
 mocap sources, autopilot) are those ``gcs fly --sim`` would give its plant
-(``gcs.sim_child.plant_config_for_flight``), so a configuration tuned here flies the same there.
+(``gcs.io.sim_child.plant_config_for_flight``), so a configuration tuned here flies the same there.
 
-    from gcs.config import load_config
-    from plant_sim.inprocess import fly_inprocess
+    from gcs.core.config import load_config
+    from gcs.experiment.inprocess import fly_inprocess
     result = fly_inprocess(load_config(None, {"controller": "pid", "trajectory.name": "circle"}))
     result.speedup, result.metrics["xy"]["mae"]
 
@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from gcs.config import FlightConfig
+from gcs.core.config import FlightConfig
 from plant_sim.airframes import Airframe
 from plant_sim.autopilot import MavCmd, Setpoint, make_autopilot
 from plant_sim.config import make_config
@@ -81,10 +81,10 @@ def fly_inprocess(cfg: FlightConfig, *, duration_s: float | None = None, keep_sa
     named one (a candidate in a sweep or a calibration; the mocap sources are still the plant
     configuration's).
     """
-    from gcs.disturbances import to_scheduled
-    from gcs.flight import ControlCore, RefPose, check_plan
-    from gcs.fusion import Fusion
-    from gcs.sim_child import plant_config_for_flight
+    from gcs.core.control import ControlCore, RefPose, check_plan
+    from gcs.core.disturbances import to_scheduled
+    from gcs.core.fusion import Fusion
+    from gcs.io.sim_child import plant_config_for_flight
     traj = cfg.trajectory.build()
     track_s = float(duration_s if duration_s is not None else cfg.trajectory.duration_s or traj.default_duration_s)
     check_plan(traj, track_s, cfg)
@@ -176,6 +176,6 @@ def _airframe(name: str) -> Any:
 
 
 def _metrics(s: dict[str, np.ndarray], rate_hz: float) -> dict[str, dict[str, float | None]]:
-    from gcs.flight_metrics import compute_metrics
+    from gcs.core.flight_metrics import compute_metrics
 
     return compute_metrics({**s, "phase": np.full(len(s["t"]), "track")}, rate_hz)

@@ -1,6 +1,6 @@
 """Gains for HODFC, PID and ADRC from an identified channel model, to one bandwidth per channel.
 
-The design model is the identified one (:mod:`gcs.tune.ident`) with its lags and its delay lumped
+The design model is the identified one (:mod:`gcs.tools.tune.ident`) with its lags and its delay lumped
 into one lag, tau = tau1 + tau2 + L (e^{-Ls} ~ 1 / (L s + 1): the same mean delay): a command gain K,
 a lag tau and the integrator from speed to position, P(s) = K / (s (tau s + 1)). HODFC is u = (1 + λ/s)(k2 e + k1 ė) + kff ṙ with k3 = 0 (the second
 derivative of the measured position is mostly noise; the paper drops it on yaw and height for the
@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 
 from controllers import make_law
 from controllers.hod import hod_gains
-from gcs.tune.ident import ChannelModel
+from gcs.tools.tune.ident import ChannelModel
 
 F64 = NDArray[np.float64]
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from gcs.config import CHANNELS
+from gcs.core.config import CHANNELS
 
 CHANNEL_ORDER: tuple[str, ...] = CHANNELS
 #: Doublet amplitude per channel at scale 1: m/s, rad/s on yaw.

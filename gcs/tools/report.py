@@ -11,7 +11,7 @@ ordinary recording per vehicle in ``<fleet>/<vehicle>/``) is reported vehicle by
 one fleet table (outcome, xy / z / yaw MAE per vehicle). The vehicles are those fleet.json lists
 (:func:`fleet_members`; the fleet writes it when its flights start).
 
-Every folder is checked before anything is read or written (:mod:`gcs.recordings`: a recording or a
+Every folder is checked before anything is read or written (:mod:`gcs.record.recordings`: a recording or a
 fleet by its files and format version); a recording's status (completed, aborted and why, in
 progress, unfinished) is said beside its numbers. Runs compared in one table must have flown the
 same trajectory for the same time (``--force`` compares them anyway): a ratio between a 10 s and a
@@ -32,7 +32,7 @@ from rich.console import Console
 from rich.table import Table
 
 from controllers.batch import wrap_pi
-from gcs.recordings import (
+from gcs.record.recordings import (
     COMPLETED,
     FLEET_FORMAT,
     RECORDING_FORMAT,
@@ -322,7 +322,7 @@ def disturbance_marks(run: Run) -> list[tuple[float, str]]:
 
 
 def recompute(run: Run) -> dict[str, dict[str, float | None]]:
-    from gcs.flight_metrics import compute_metrics
+    from gcs.core.flight_metrics import compute_metrics
 
     return dict(compute_metrics(run.columns, run.rate_hz))
 

@@ -1,6 +1,6 @@
 """One background thread flushing many writers in turn (a fleet's recorders, its Rerun logs).
 
-Alone, a flight's :class:`gcs.recorder.FlightRecorder` and :class:`gcs.rerun_log.RerunLog` each
+Alone, a flight's :class:`gcs.record.recorder.FlightRecorder` and :class:`gcs.record.rerun_log.RerunLog` each
 have a writer thread. Fifty vehicles in one process would be a hundred threads waking 10 to 20
 times a second each, all contending for one GIL with the control loop: measured with 50 stand-in
 vehicles, those wake-ups and the GIL hand-overs cost more than the flushing itself. A

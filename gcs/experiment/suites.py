@@ -2,7 +2,7 @@
 write the paper-style report: ``report.md``, ``results.json`` and PNG figures (Figs. 8-18 style).
 
 A *scenario file* (TOML; the built-in ``paper`` suite is ``gcs/data/scenarios/paper.toml``, whose
-header documents the format) lists scenarios: a flight configuration (any :class:`gcs.config.FlightConfig`
+header documents the format) lists scenarios: a flight configuration (any :class:`gcs.core.config.FlightConfig`
 keys: trajectory, flight phases, ``[[disturbances]]``, ``[sim]``...), a tracking duration, the metric
 channels to tabulate and, optionally, the paper's own numbers to compare with. Every scenario is
 flown for every controller and every seed ``0..N-1``; all controllers fly the same seeds, so they see
@@ -14,7 +14,7 @@ side and a failing flight cannot take the others down. Its recording stays in
 ``OUT/runs/<scenario>/<controller>_seed<k>/`` (``gcs fly``'s files, plus ``experiment_flight.toml``,
 the configuration it was given, and ``fly.out`` / ``fly.err``, its console output).
 
-Metrics are recomputed from each flight's ``samples.parquet`` with :func:`gcs.flight_metrics.compute_metrics`
+Metrics are recomputed from each flight's ``samples.parquet`` with :func:`gcs.core.flight_metrics.compute_metrics`
 (the paper's eqs. 26-28 over the tracking phase) and checked against its ``metrics.json``. A flight
 that failed (non-zero exit, a tracking phase shorter than planned, scheduled disturbances that left
 no trace) is reported as failed with its error sentence, never dropped.
@@ -60,7 +60,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from controllers.batch import wrap_pi
-from gcs.recordings import EXPERIMENT_FORMAT, format_fields
+from gcs.record.recordings import EXPERIMENT_FORMAT, format_fields
 from gcs.wire.errors import UserFacingError, did_you_mean
 from gcs.wire.ports import free_port
 
@@ -71,7 +71,7 @@ UNITS = {"x": "m", "y": "m", "z": "m", "yaw": "rad", "xy": "m"}
 #: Improvement ratios "numerator / denominator": > 1 means the denominator did better. The first is
 #: the paper's "PID / HODFC".
 RATIO_PAIRS: tuple[tuple[str, str], ...] = (("pid", "hodfc"), ("pid", "adrc"), ("hodfc", "adrc"))
-BUILTIN_SUITES: dict[str, Path] = {"paper": Path(__file__).parent / "data" / "scenarios" / "paper.toml"}
+BUILTIN_SUITES: dict[str, Path] = {"paper": Path(__file__).parent.parent / "data" / "scenarios" / "paper.toml"}
 FLIGHT_CONFIG_FILE = "experiment_flight.toml"
 #: Keys the runner sets for every flight; a scenario file may not set them.
 RUNNER_KEYS: tuple[str, ...] = (
@@ -400,7 +400,7 @@ def flight_data(suite: Suite, scenario: Scenario, *, controller: str, seed: int,
     :func:`table_gains` result: ``gains``, ``gain_set``, ``tune``) replaces the gains, else the
     scenario's own gains fly, else the paper's. Disturbances due at or after ``duration_s`` are left
     out (they would never fire)."""
-    from gcs.gain_sets import PAPER_DESCRIPTION
+    from gcs.core.gain_sets import PAPER_DESCRIPTION
 
     data = _merge(suite.model.defaults, scenario.config)
     data["controller"] = controller
@@ -436,9 +436,9 @@ def flight_data(suite: Suite, scenario: Scenario, *, controller: str, seed: int,
 def _check_flight(path: Path, where: str, data: Mapping[str, Any]) -> Any:
     """Validate flight data as ``gcs fly --sim --lockstep`` will (FlightConfig, the plant's config, the
     plan against the geofence); returns the FlightConfig."""
-    from gcs.config import config_from_dict
-    from gcs.flight import check_plan
-    from gcs.sim_child import plant_config_for_flight
+    from gcs.core.config import config_from_dict
+    from gcs.core.control import check_plan
+    from gcs.io.sim_child import plant_config_for_flight
     from gcs.wire.errors import FlightAborted
 
     probe = _merge(data, {"mavlink": {"connection": "udpin:127.0.0.1:14550"},
@@ -455,7 +455,7 @@ def _check_flight(path: Path, where: str, data: Mapping[str, Any]) -> Any:
 
 def _describe_disturbances(data: Mapping[str, Any]) -> tuple[tuple[float, str], ...]:
     """``(t_s, description)`` of the flight's scheduled disturbances, in time order."""
-    from gcs.disturbances import to_scheduled
+    from gcs.core.disturbances import to_scheduled
 
     out = []
     for i, d in enumerate(data.get("disturbances") or []):
@@ -492,8 +492,8 @@ def table_gains(spec: str, airframe: str | None, feedforward: str | None = None)
     file) for flights on ``airframe``, as ``gains``, ``gain_set`` and ``tune``; ``feedforward`` "off"
     takes every law's feed-forward away (kff = 0, no lead), "on" gives every law kff = 1 (keeping a
     lead the file has), None keeps the set's own."""
-    from gcs.config import config_from_dict
-    from gcs.gain_sets import GainSetError, with_gain_set
+    from gcs.core.config import config_from_dict
+    from gcs.core.gain_sets import GainSetError, with_gain_set
     from plant_sim.airframes import DEFAULT_AIRFRAME
 
     try:
@@ -702,7 +702,7 @@ class FlightRunner:
         return out
 
     def _fly_once(self, spec: RunSpec) -> tuple[int | None, str]:
-        from gcs.config import toml_dumps
+        from gcs.core.config import toml_dumps
 
         data = _merge(spec.config, {"mavlink": {"connection": f"udpin:127.0.0.1:{free_port('udp')}"},
                                     "zenoh": {"connect": [f"tcp/127.0.0.1:{free_port('tcp')}"]}})
@@ -775,7 +775,7 @@ def _disturbances_heard(run: Any, t_end_s: float) -> list[float] | int:
     """The tracking-phase times (s) at which a recording shows the disturbances it heard (the samples'
     ``disturbance`` column: one non-empty cell per disturbance, at the tick it was heard), or, for a
     recording without that column, only how many events.jsonl lines of kind ``disturbance`` it has."""
-    from gcs.report import disturbance_marks
+    from gcs.tools.report import disturbance_marks
 
     if "disturbance" in run.columns:
         return [t for t, _ in disturbance_marks(run) if -1e-6 <= t <= t_end_s + 1e-6]
@@ -800,8 +800,8 @@ LATE_AFTER_S = 2.5 / 120.0
 def check_recording(out: RunOutcome) -> None:
     """Read a completed flight's folder into ``out``: metrics recomputed from samples.parquet and
     compared with metrics.json, the tracked time, the disturbances heard. Sets ``status``."""
-    from gcs.flight_metrics import compute_metrics
-    from gcs.report import ReportError, load_run
+    from gcs.core.flight_metrics import compute_metrics
+    from gcs.tools.report import ReportError, load_run
 
     spec = out.spec
     try:
@@ -1087,7 +1087,7 @@ def plot_scenario(scenario_id: str, title: str, channels: Sequence[str], outcome
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from gcs.report import load_run
+    from gcs.tools.report import load_run
 
     runs = []
     for o in outcomes:
@@ -1475,7 +1475,7 @@ class ExperimentFolderError(UserFacingError, ValueError):
 def check_out_dir(out_dir: Path) -> None:
     """An experiment flies into a new or empty folder only: never over another experiment's flights
     (report.md, results.json, runs/), nor into a folder of other files."""
-    from gcs.recordings import kind_of
+    from gcs.record.recordings import kind_of
 
     out_dir = Path(out_dir)
     kind = kind_of(out_dir)
@@ -1502,8 +1502,8 @@ def check_report_only(suite: Suite, specs: Sequence[RunSpec], *, out_dir: Path, 
     results.json, of format ``gcs-experiment``), of the suite, controllers, seeds and ``--short``
     asked for, and every planned flight that it holds was flown with the configuration the plan gives
     it now. Returns the existing results.json. Raises :class:`ExperimentFolderError` naming what differs."""
-    from gcs.config import toml_dumps
-    from gcs.recordings import NotARecording, check_format, kind_of, read_json_object
+    from gcs.core.config import toml_dumps
+    from gcs.record.recordings import NotARecording, check_format, kind_of, read_json_object
 
     out_dir = Path(out_dir)
     kind = kind_of(out_dir)

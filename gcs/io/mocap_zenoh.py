@@ -9,7 +9,7 @@ counted in ``callback_errors``, so it never kills Zenoh's thread; the last one
 is kept in ``last_callback_error``.
 
 Mocap payloads are passed on as raw bytes; decoding and validation are the
-fusion's (:mod:`gcs.fusion`). rmw_zenoh publishes with a 33-byte attachment
+fusion's (:mod:`gcs.core.fusion`). rmw_zenoh publishes with a 33-byte attachment
 (sequence number, timestamp, publisher GID): it is ignored, so a key expression
 with wildcards (``*/vrpn_mocap/drone1/pose/**``) can match zenoh-bridge-ros2dds
 and rmw_zenoh keys alike.

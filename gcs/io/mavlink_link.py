@@ -46,7 +46,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil as mavutil  # re-exported: pymavlink with MAVLink 2 selected
 
-from gcs.sequencer import CommandAck, LandedState, StatusText, VehicleEvent, VehicleHeartbeat
+from gcs.core.sequencer import CommandAck, LandedState, StatusText, VehicleEvent, VehicleHeartbeat
 from gcs.wire import frames
 from gcs.wire.errors import EnvironmentProblem, UserFacingError
 from gcs.wire.signing import guard_signing_timestamps

@@ -37,7 +37,7 @@ from gcs.wire.errors import UserFacingError, did_you_mean
 from gcs.wire.zenoh_conf import DEFAULT_ENDPOINT, ZenohOptions, check_endpoint
 
 if TYPE_CHECKING:
-    from gcs.trajectories import Trajectory
+    from gcs.core.trajectories import Trajectory
 
 ControllerName = Literal["hodfc", "pid", "adrc"]
 #: The control channels in controllers.CHANNELS's order (spelled here, not imported: the
@@ -69,7 +69,7 @@ class ConfigError(UserFacingError, ValueError):
 
 
 class TrajectoryConfig(BaseModel):
-    """Which reference to track (see :mod:`gcs.trajectories` for names and parameters)."""
+    """Which reference to track (see :mod:`gcs.core.trajectories` for names and parameters)."""
 
     model_config = _MODEL_CONFIG
 
@@ -102,9 +102,9 @@ class TrajectoryConfig(BaseModel):
 
     def build(self) -> Trajectory:
         """The trajectory to fly: ``name`` with ``params``, waiting at ``start_pos_enu_m`` /
-        ``start_yaw_rad`` when given (:func:`gcs.trajectories.with_start_pose`), moved by
-        ``offset_enu_m`` and shifted by ``time_shift_s`` (:func:`gcs.trajectories.in_formation`)."""
-        from gcs.trajectories import in_formation, make_trajectory, with_start_pose
+        ``start_yaw_rad`` when given (:func:`gcs.core.trajectories.with_start_pose`), moved by
+        ``offset_enu_m`` and shifted by ``time_shift_s`` (:func:`gcs.core.trajectories.in_formation`)."""
+        from gcs.core.trajectories import in_formation, make_trajectory, with_start_pose
 
         base = with_start_pose(make_trajectory(self.name, self.params), self.start_pos_enu_m, self.start_yaw_rad)
         return in_formation(base, self.offset_enu_m, self.time_shift_s)
@@ -262,7 +262,7 @@ class FailsafeConfig(BaseModel):
 
 
 class FusionConfig(BaseModel):
-    """Mocap fusion (see :class:`gcs.fusion.Fusion` for what each threshold does)."""
+    """Mocap fusion (see :class:`gcs.core.fusion.Fusion` for what each threshold does)."""
 
     model_config = _MODEL_CONFIG
 
@@ -309,7 +309,7 @@ class DisturbanceConfig(BaseModel):
     m/s or rad/s; force ``axis``/``value`` N or N m for ``duration_s``; wind ``speed_mps`` toward
     ``direction_deg`` with ``turbulence`` for ``duration_s`` or until cleared; clear). ``target``:
     ``"plant"`` (the SITL's physics) or ``"command"`` (added to the commands sent, see
-    :mod:`gcs.disturbances`)."""
+    :mod:`gcs.core.disturbances`)."""
 
     model_config = _MODEL_CONFIG
 
@@ -325,7 +325,7 @@ class DisturbanceConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check_request(self) -> DisturbanceConfig:
-        from gcs.disturbances import DisturbScheduleError, to_scheduled
+        from gcs.core.disturbances import DisturbScheduleError, to_scheduled
 
         try:
             to_scheduled(self)
@@ -512,7 +512,7 @@ def config_from_dict(data: Mapping[str, Any]) -> FlightConfig:
     """Validate a plain dict (as TOML gives it) into a :class:`FlightConfig`."""
     if isinstance(data.get("vehicle"), list):
         raise ConfigError("config: [[vehicle]] tables make this a fleet configuration: load it with "
-                          "gcs.config.load_fleet (gcs fly does)")
+                          "gcs.core.config.load_fleet (gcs fly does)")
     try:
         return FlightConfig.model_validate(dict(data))
     except ValidationError as exc:
@@ -523,7 +523,7 @@ def config_from_dict(data: Mapping[str, Any]) -> FlightConfig:
 
 #: ``gcs fly --vehicles N``: the clearance between neighbouring vehicles' paths, m.
 DEFAULT_SPACING_M = 1.0
-#: The most vehicles one ground station process flies (one loop for all: gcs.fleet_loop). 50
+#: The most vehicles one ground station process flies (one loop for all: gcs.runtime.fleet_loop). 50
 #: stand-in vehicles fly at about 60 Hz each on the 2-core benchmark machine (README, Performance);
 #: beyond that, split the fleet across station processes (docs/FLEET.md).
 MAX_FLEET = 64
@@ -779,11 +779,11 @@ def build_fleet(base: FlightConfig, n: int, *, spacing_m: float | None = None) -
     Vehicle ``i`` (0-based) uses ``base``'s MAVLink connection with the port plus ``i``
     (``udpin:127.0.0.1:14550..14550+n-1`` by default), mocap key ``vrpn_mocap/drone<i+1>/pose``
     (or ``base``'s keys with its vehicle name replaced), and a place in a formation that fits the
-    geofence (:func:`gcs.trajectories.formation_slots`, ``spacing_m`` clear between paths, default
+    geofence (:func:`gcs.core.trajectories.formation_slots`, ``spacing_m`` clear between paths, default
     :data:`DEFAULT_SPACING_M`). With ``--sim`` each plant vehicle starts on the floor under its
     own start point (``sim.initial_pos_enu_m``) with its own seed (``sim.seed`` + i).
     """
-    from gcs.trajectories import FormationError, formation_slots
+    from gcs.core.trajectories import FormationError, formation_slots
 
     if not 1 <= n <= MAX_FLEET:
         raise ConfigError(f"config: --vehicles {n}: must be 1..{MAX_FLEET}")

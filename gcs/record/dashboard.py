@@ -4,7 +4,7 @@ The live viewer, the saved ``flight.rrd`` and ``gcs replay`` all use :func:`make
 first view is useful without clicking: the 3D view on the left; on the right one row per channel (z, yaw, x, y: reference vs actual, error, control output), their time axes linked,
 and along the bottom the event log, fusion health per source and the loop's latency and overruns.
 
-Entity layout (logged by :class:`gcs.rerun_log.RerunLog`; ENU world frame, SI units):
+Entity layout (logged by :class:`gcs.record.rerun_log.RerunLog`; ENU world frame, SI units):
 
 * ``world``                    view coordinates: right-handed, z up (ENU)
 * ``world/path/reference``     static line strip: the planned path (m)
@@ -119,7 +119,7 @@ def series_names(channel: str, controller: str | None) -> dict[str, str]:
 def make_blueprint(sources: Sequence[str] = (), *, overlay: bool = False) -> Any:
     """The dashboard layout (a ``rerun.blueprint.Blueprint``).
 
-    ``sources``: the mocap sources' names (as given to :meth:`gcs.rerun_log.RerunLog.log_health`);
+    ``sources``: the mocap sources' names (as given to :meth:`gcs.record.rerun_log.RerunLog.log_health`);
     with them the health row has one view per quantity listing every source, without them a single
     view of everything under ``health``. ``overlay``: several runs in one recording (``gcs replay
     RUN_A RUN_B``): the event log shows which run an event belongs to.

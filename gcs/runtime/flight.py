@@ -20,15 +20,15 @@ tick runs. Three clocks (``loop.mode``):
   period late is an overrun (counted), and the schedule skips ahead instead of bursting.
 
 Per tick: the sequencer decides what to send (none, zero velocity, or the laws) and where to go
-(:attr:`gcs.sequencer.Sequencer.reference`); :class:`ControlCore` runs the four channel laws, then
+(:attr:`gcs.core.sequencer.Sequencer.reference`); :class:`gcs.core.control.ControlCore` runs the four channel laws, then
 the limits (horizontal speed as a vector, vertical speed, yaw rate, and the geofence: at or beyond a
 face of the box, no command further out), reports the limited command back to each law
 (``law.applied``), and the command is converted ENU -> NED with :mod:`gcs.wire.frames`. A NaN never
 reaches the wire (the link refuses it; the laws never return one). Each tick measures the latency
 from the newest mocap sample's arrival (monotonic clock) to the setpoint leaving, and every tick is
-recorded (:class:`gcs.recorder.FlightRecorder`, :class:`gcs.rerun_log.RerunLog`).
+recorded (:class:`gcs.record.recorder.FlightRecorder`, :class:`gcs.record.rerun_log.RerunLog`).
 
-Disturbances (docs/PROTOCOL.md, :mod:`gcs.disturbances`): the flight hears every disturbance the plant
+Disturbances (docs/PROTOCOL.md, :mod:`gcs.core.disturbances`): the flight hears every disturbance the plant
 applies (``sim/<vehicle>/events``, whoever sent it) and logs it as an event and in the samples'
 ``disturbance`` column (the description, at the tick it was heard); it sends its scheduled ones
 (``[[disturbances]]``, ``--disturb``) at their trajectory time, to the plant from a background
@@ -37,7 +37,7 @@ it answers ``gcs disturb --target command`` on ``gcs/<vehicle>/disturb`` — wit
 started with ``allow_command_disturb``. A command-side disturbance is a velocity offset added to
 the laws' output before the limits and the geofence; the laws are told their own share only.
 
-The dashboard (:mod:`gcs.rerun_log`) gets every tick, the loop's latency and overruns, the fusion's
+The dashboard (:mod:`gcs.record.rerun_log`) gets every tick, the loop's latency and overruns, the fusion's
 health per source at about 10 Hz (:data:`HEALTH_PERIOD_S`), the geofence and every event; what that
 costs is measured and written to metrics.json (``rerun``: µs per tick in the loop and in the writer).
 
@@ -58,13 +58,23 @@ import math
 import queue
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from gcs.config import CHANNELS, FlightConfig, GeofenceConfig, LimitsConfig
-from gcs.fusion import REJECTION_TEXT, FusedPose, Fusion, RejectReason
-from gcs.sequencer import (
+from gcs.core.config import CHANNELS, FlightConfig
+from gcs.core.control import (
+    FLEET_LAW_DT_GRID_S,
+    LAW_DT_GRID_S,
+    ZERO_COMMAND,
+    CommandEnu,
+    ControlCore,
+    RefPose,
+    check_plan,
+    law_step_s,
+)
+from gcs.core.fusion import REJECTION_TEXT, FusedPose, Fusion, RejectReason
+from gcs.core.sequencer import (
     Flavour,
     HoldRef,
     Outcome,
@@ -78,7 +88,6 @@ from gcs.sequencer import (
     SequencerConfig,
     TrackRef,
 )
-from gcs.trajectories import RefSample, Trajectory
 from gcs.wire import frames, simproto
 from gcs.wire.errors import FlightAborted
 
@@ -91,16 +100,6 @@ _POLL_S = 0.05
 _PROGRESS_PERIOD_S = 0.2
 #: Fusion health goes to the dashboard this often (s of flight clock).
 HEALTH_PERIOD_S = 0.1
-#: Real-time modes: the laws' step length is rounded to this grid, s (2^-17 s, about 7.6 us; a
-#: 0.09 % change of an 8.33 ms step at most). A wall-clock dt is a new value every tick, and each
-#: new value costs every channel's discretisation a matrix exponential (HODFC 0.69 ms of CPU a
-#: tick instead of 0.12 ms); on the grid a jittering loop reuses a few hundred cached step lengths.
-#: The law's clock advances by the rounded steps, so the rounding never accumulates.
-LAW_DT_GRID_S = 2.0**-17
-#: Real-time fleets: the laws' clock is the flight clock rounded to this grid, s (2^-14 s, 61 us: at
-#: most 0.37 % of an 8.33 ms step, never accumulating), coarse enough that a jittering loop's step
-#: lengths stay within the batched laws' cache of step matrices.
-FLEET_LAW_DT_GRID_S = 2.0**-14
 #: A kind of mocap rejection (source, reason) is shown at once, then summed at most this often, s
 #: (monotonic): a source sending garbage at 120 Hz must not drown the event log.
 REJECTION_EVENT_PERIOD_S = 1.0
@@ -113,189 +112,6 @@ class FlightInterrupted(FlightAborted):
     """The operator stopped the flight with Ctrl-C (the vehicle was landed or left holding)."""
 
     exit_code = 130
-
-
-# --- the pure control core -------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class CommandEnu:
-    """A velocity command in the world ENU frame (m/s) and a yaw rate about +z (rad/s, CCW positive)."""
-
-    vel_enu_mps: tuple[float, float, float]
-    yaw_rate_radps: float
-
-    def to_ned(self) -> tuple[tuple[float, float, float], float]:
-        """``(vel_ned_mps (north, east, down), yaw_rate_ned_radps (clockwise positive))``."""
-        return frames.enu_to_ned_floats(*self.vel_enu_mps), frames.yaw_rate_enu_to_ned(self.yaw_rate_radps)
-
-    def by_channel(self) -> dict[str, float]:
-        return {"x": self.vel_enu_mps[0], "y": self.vel_enu_mps[1], "z": self.vel_enu_mps[2],
-                "yaw": self.yaw_rate_radps}
-
-
-ZERO_COMMAND = CommandEnu((0.0, 0.0, 0.0), 0.0)
-
-_ZERO3 = (0.0, 0.0, 0.0)
-
-
-@dataclass(frozen=True, slots=True)
-class RefPose:
-    """The reference of one tick: position (ENU m) and yaw (ENU rad), with their first and second
-    derivatives (m/s, m/s^2, rad/s, rad/s^2; zero for a hold). The derivatives are the
-    trajectory's analytic ones: they start the reference differentiators of a new segment
-    (:meth:`ControlCore.restart_reference`) and drive the laws' feed-forward (``kff``)."""
-
-    pos_enu_m: tuple[float, float, float]
-    yaw_rad: float
-    vel_enu_mps: tuple[float, float, float] = _ZERO3
-    yaw_rate_radps: float = 0.0
-    acc_enu_mps2: tuple[float, float, float] = _ZERO3
-    yaw_acc_radps2: float = 0.0
-
-    @classmethod
-    def from_sample(cls, s: RefSample) -> RefPose:
-        """From a trajectory sample (:meth:`gcs.trajectories.Trajectory.sample`)."""
-        p, v, a = s.pos_enu_m, s.vel_enu_mps, s.acc_enu_mps2
-        return cls((float(p[0]), float(p[1]), float(p[2])), float(s.yaw_rad),
-                   (float(v[0]), float(v[1]), float(v[2])), float(s.yaw_rate_radps),
-                   (float(a[0]), float(a[1]), float(a[2])), float(s.yaw_acc_radps2))
-
-    def rates(self) -> dict[str, float]:
-        """The first derivatives by channel (m/s, rad/s)."""
-        v = self.vel_enu_mps
-        return {"x": v[0], "y": v[1], "z": v[2], "yaw": self.yaw_rate_radps}
-
-    def accelerations(self) -> dict[str, float]:
-        """The second derivatives by channel (m/s^2, rad/s^2)."""
-        a = self.acc_enu_mps2
-        return {"x": a[0], "y": a[1], "z": a[2], "yaw": self.yaw_acc_radps2}
-
-
-@dataclass
-class ControlCore:
-    """The four channel laws plus limits and geofence. Pure: time comes in as ``dt_s``.
-
-    ``laws`` maps "z", "yaw", "x", "y" to a ``controllers.ChannelLaw``; positions ENU (m), yaw ENU (rad).
-    """
-
-    laws: Mapping[str, Any]
-    limits: LimitsConfig
-    geofence: GeofenceConfig
-    counters: dict[str, int] = field(default_factory=dict)
-    raw: dict[str, float] = field(default_factory=dict)
-
-    @classmethod
-    def build(cls, controller: str, gains: Mapping[Any, Mapping[str, Any]], limits: LimitsConfig,
-              geofence: GeofenceConfig) -> ControlCore:
-        from controllers import make_law
-
-        laws = {ch: make_law(controller, ch, dict(gains.get(ch, {}))) for ch in CHANNELS}
-        return cls(laws, limits, geofence)
-
-    def reset(self, ref: RefPose, pos_enu_m: Any, yaw_rad: float) -> None:
-        """Bumpless restart of every law on the reference (its differentiators on the reference's
-        derivatives) and the measurement (at rest)."""
-        refs, meas = _channels(ref.pos_enu_m, ref.yaw_rad), _channels(pos_enu_m, yaw_rad)
-        rates, accs = ref.rates(), ref.accelerations()
-        for ch, law in self.laws.items():
-            law.reset(refs[ch], meas[ch], ref_rate=rates[ch], ref_acc=accs[ch])
-
-    def restart_reference(self, ref: RefPose) -> None:
-        """A new reference segment starts (the trajectory after the approach): every law's reference
-        side restarts on it (``ChannelLaw.restart_reference``); the rest keeps running."""
-        refs, rates, accs = _channels(ref.pos_enu_m, ref.yaw_rad), ref.rates(), ref.accelerations()
-        for ch, law in self.laws.items():
-            law.restart_reference(refs[ch], ref_rate=rates[ch], ref_acc=accs[ch])
-
-    def step(self, ref: RefPose, pos_enu_m: Any, yaw_rad: float, dt_s: float,
-             offset: Mapping[str, float] | None = None) -> CommandEnu:
-        """One control tick: laws, then limits and geofence; the limited command is reported to the laws.
-
-        The laws get the reference's analytic derivatives for their feed-forward. ``offset``: a
-        command-side disturbance by channel (m/s, rad/s), added to the laws' output before the
-        limits; each law is told the limited command minus the offset (its own share), so the
-        disturbance acts on the loop like an outside push, not like the law's own output."""
-        refs, meas = _channels(ref.pos_enu_m, ref.yaw_rad), _channels(pos_enu_m, yaw_rad)
-        rates, accs = ref.rates(), ref.accelerations()
-        u = {ch: float(self.laws[ch].update(refs[ch], meas[ch], dt_s, ref_rate=rates[ch], ref_acc=accs[ch]))
-             for ch in CHANNELS}
-        cmd, applied = self.finish(u, pos_enu_m, offset)
-        for ch, value in applied.items():
-            self.laws[ch].applied(value)
-        return cmd
-
-    def finish(self, u: Mapping[str, float], pos_enu_m: Any,
-               offset: Mapping[str, float] | None = None) -> tuple[CommandEnu, dict[str, float]]:
-        """The laws' raw output ``u`` by channel -> (the limited command, what each law is told it
-        applied). The second half of :meth:`step`, for a caller that stepped the laws itself (a
-        fleet steps every vehicle's laws in one batch: :mod:`gcs.fleet_loop`)."""
-        self.raw = dict(u)
-        off = {ch: float(offset.get(ch, 0.0)) for ch in CHANNELS} if offset else None
-        cmd = self.limit({ch: u[ch] + off[ch] for ch in CHANNELS} if off else u, pos_enu_m)
-        by = cmd.by_channel()
-        applied = {ch: by[ch] - off[ch] for ch in CHANNELS} if off else by
-        return cmd, applied
-
-    def limit(self, u: Mapping[str, float], pos_enu_m: Any) -> CommandEnu:
-        """Speed limits (horizontal as a vector, so the direction is kept), then the geofence."""
-        lim = self.limits
-        ux, uy = u["x"], u["y"]
-        speed = math.hypot(ux, uy)
-        if speed > lim.max_xy_speed_mps:
-            s = lim.max_xy_speed_mps / speed
-            ux, uy = ux * s, uy * s
-            self._count("limit_xy")
-        uz = _clamp(u["z"], lim.max_z_speed_mps)
-        if uz != u["z"]:
-            self._count("limit_z")
-        uyaw = _clamp(u["yaw"], lim.max_yaw_rate_radps)
-        if uyaw != u["yaw"]:
-            self._count("limit_yaw")
-        vel = [ux, uy, uz]
-        lo, hi = self.geofence.min_enu_m, self.geofence.max_enu_m
-        for i in range(3):
-            p = float(pos_enu_m[i])
-            if (p >= hi[i] and vel[i] > 0.0) or (p <= lo[i] and vel[i] < 0.0):
-                vel[i] = 0.0
-                self._count("geofence")
-        return CommandEnu((vel[0], vel[1], vel[2]), uyaw)
-
-    def _count(self, name: str) -> None:
-        self.counters[name] = self.counters.get(name, 0) + 1
-
-
-def law_step_s(last_s: float, now_s: float, *, grid_s: float | None) -> float:
-    """The control laws' step from their clock ``last_s`` to ``now_s``, s: exact without a grid,
-    else rounded to a multiple of ``grid_s`` (see :data:`LAW_DT_GRID_S`). Advancing the laws'
-    clock by the returned step keeps it within ``grid_s / 2`` of ``now_s`` for ever."""
-    dt = now_s - last_s
-    if grid_s is None:
-        return dt
-    return round(dt / grid_s) * grid_s
-
-
-def _clamp(v: float, m: float) -> float:
-    return max(-m, min(m, v))
-
-
-def _channels(pos: Any, yaw: float) -> dict[str, float]:
-    return {"x": float(pos[0]), "y": float(pos[1]), "z": float(pos[2]), "yaw": float(yaw)}
-
-
-def check_plan(traj: Trajectory, duration_s: float, cfg: FlightConfig) -> None:
-    """Refuse, before anything is sent, a plan that leaves the geofence or the speed limits."""
-    lo, hi = traj.extent(duration_s)
-    box_lo, box_hi = cfg.geofence.min_enu_m, cfg.geofence.max_enu_m
-    for i, axis in enumerate("xyz"):
-        if lo[i] < box_lo[i] or hi[i] > box_hi[i]:
-            raise FlightAborted(
-                f"the trajectory {traj.name} spans {axis} = {lo[i]:.2f}..{hi[i]:.2f} m, outside the geofence "
-                f"{box_lo[i]:g}..{box_hi[i]:g} m (geofence.min_enu_m / max_enu_m)")
-    h = cfg.flight.takeoff_height_m
-    if not box_lo[2] < h < box_hi[2]:
-        raise FlightAborted(f"flight.takeoff_height_m = {h:g} m is outside the geofence height "
-                            f"{box_lo[2]:g}..{box_hi[2]:g} m")
 
 
 # --- the loop --------------------------------------------------------------------------------------
@@ -335,7 +151,7 @@ class Excitation(Protocol):
 class LawStep:
     """What the laws take this tick: reference, fused pose (ENU m, rad), step ``dt_s`` (s), whether
     they restart first (``reset``, bumpless on this reference and pose), whether a new reference
-    segment starts (``restart_ref``: the reference side restarts on it, :meth:`ControlCore.restart_reference`)
+    segment starts (``restart_ref``: the reference side restarts on it, :meth:`gcs.core.control.ControlCore.restart_reference`)
     and a command-side disturbance by channel (m/s, rad/s; None: none)."""
 
     ref: RefPose
@@ -401,7 +217,7 @@ class Flight:
                  allow_command_disturb: bool = False, command_disturb_endpoint: str | None = None,
                  entity_prefix: str = "", recording_id: str | None = None, blueprint: Any = None,
                  claim_owner: bool = True, excitation: Excitation | None = None) -> None:
-        from gcs.disturbances import CommandDisturber, to_scheduled
+        from gcs.core.disturbances import CommandDisturber, to_scheduled
 
         self.cfg = cfg
         self.record_dir = Path(record_dir)
@@ -411,7 +227,7 @@ class Flight:
         # place; zero for one vehicle).
         self.traj = cfg.trajectory.build()
         #: Fleet dashboard: entity paths under ``/<entity_prefix>/...``, one shared recording id, the
-        #: fleet's blueprint (gcs.rerun_log.RerunLog; "" / None / None: one vehicle, at the root).
+        #: fleet's blueprint (gcs.record.rerun_log.RerunLog; "" / None / None: one vehicle, at the root).
         self.entity_prefix = entity_prefix
         self.recording_id = recording_id
         self.blueprint = blueprint
@@ -450,7 +266,7 @@ class Flight:
         self.schedule = sorted((to_scheduled(d, i) for i, d in enumerate(cfg.disturbances)), key=lambda s: s.t_s)
         self.disturber = CommandDisturber()
         #: Added to the commands in the tracking phase, like a command-side disturbance (the laws are
-        #: told their own share only): ``gcs tune``'s identification manoeuvre (gcs.tune.manoeuvre).
+        #: told their own share only): ``gcs tune``'s identification manoeuvre (gcs.tools.tune.manoeuvre).
         self.excitation = excitation
         self.seq: Sequencer | None = None
         self.counters: dict[str, int] = {}
@@ -468,11 +284,11 @@ class Flight:
         self._subs: list[Any] = []
         #: The Rerun writer's flush period, s (None: RerunLog's default); a big fleet flushes less often.
         self.rerun_batch_s: float | None = None
-        #: A fleet's shared writer threads for the recorder and the Rerun log (gcs.writer_pool;
+        #: A fleet's shared writer threads for the recorder and the Rerun log (gcs.record.writer_pool;
         #: None: a thread of their own).
         self.writer_pool: Any = None
         self.rerun_pool: Any = None
-        #: Driven by gcs.fleet_loop (one thread for many vehicles): the driver counts overruns.
+        #: Driven by gcs.runtime.fleet_loop (one thread for many vehicles): the driver counts overruns.
         self.shared_loop = False
         #: Set by that driver for one tick when the link has nothing to read (the poll is skipped).
         self.link_quiet = False
@@ -574,7 +390,7 @@ class Flight:
             self.close()
         return self.result()
 
-    # The steps of run(), for a driver that flies many vehicles in one thread (gcs.fleet_loop):
+    # The steps of run(), for a driver that flies many vehicles in one thread (gcs.runtime.fleet_loop):
     # open_link() for every vehicle, then the plant, then open_rest() for every vehicle, then
     # ticks (take_item / tick_begin / tick_end), then close() and result().
 
@@ -586,7 +402,7 @@ class Flight:
 
     def open_link(self) -> None:
         """Open the MAVLink link (before the plant starts, so that none of its messages is missed)."""
-        from gcs.mavlink_link import MavlinkLink, load_signing_key
+        from gcs.io.mavlink_link import MavlinkLink, load_signing_key
 
         if not self._ran:
             self._claim_run()
@@ -604,10 +420,10 @@ class Flight:
         """Open Zenoh, the ownership claim, the recording, the subscribers and the disturbance
         endpoints. ``session``/``command_session``: Zenoh sessions shared with other vehicles (a
         fleet; they stay open at :meth:`close`), else the flight opens its own."""
-        from gcs.disturb_zenoh import CommandDisturbServer, PlantDisturbSender, open_command_session
-        from gcs.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapSubscriber
-        from gcs.recorder import FlightRecorder
-        from gcs.rerun_log import RerunLog
+        from gcs.io.disturb_zenoh import CommandDisturbServer, PlantDisturbSender, open_command_session
+        from gcs.io.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapSubscriber
+        from gcs.record.recorder import FlightRecorder
+        from gcs.record.rerun_log import RerunLog
         from gcs.wire.zenoh_conf import open_session
 
         cfg = self.cfg
@@ -615,7 +431,7 @@ class Flight:
             session = open_session(cfg.zenoh.options())
             self._session = session
         if self.claim_owner:
-            from gcs.fleet import claim_vehicle
+            from gcs.io.ownership import claim_vehicle
 
             # Before anything is recorded or sent: two stations must never command one vehicle.
             self._owner = claim_vehicle(session, cfg.vehicle)
@@ -657,7 +473,7 @@ class Flight:
         elif self._rerun.viewer_url:
             self._say_raw("viewer", f"streaming to the Rerun viewer at {self._rerun.viewer_url}")
         ordered = _InOrderSession(session)
-        # A real-time fleet's loop takes the poses from Zenoh's channels (gcs.fleet_loop.ChannelHub).
+        # A real-time fleet's loop takes the poses from Zenoh's channels (gcs.runtime.fleet_loop.ChannelHub).
         mocap_session = self.mocap_hub.session(session) if self.mocap_hub is not None else ordered
         self._subs.append(MocapSubscriber(mocap_session, [s.key for s in cfg.sources], self.on_sample))
         if self.mode == "lockstep":
@@ -787,7 +603,7 @@ class Flight:
 
     def _emergency_land(self, exc: Exception) -> None:
         """A bug in the loop: ask the autopilot to land (best effort) before the error propagates."""
-        from gcs.sequencer import AIRBORNE_PHASES, MAV_CMD_NAV_LAND
+        from gcs.core.sequencer import AIRBORNE_PHASES, MAV_CMD_NAV_LAND
 
         seq = self.seq
         text = f"internal error {type(exc).__name__}: {exc}"
@@ -828,7 +644,7 @@ class Flight:
 
     def _absorb_sample(self, idx: int, payload: bytes, arrival_s: float, mono: float) -> bool:
         reason = self.fusion.add_sample(idx, arrival_s, payload)
-        if reason is RejectReason.SETTLING:  # not a rejection (gcs.fusion, "timing baseline"): not shown
+        if reason is RejectReason.SETTLING:  # not a rejection (gcs.core.fusion, "timing baseline"): not shown
             self._count("mocap_settling")
             return False
         if reason is not None:
@@ -1052,7 +868,7 @@ class Flight:
     def tick_begin(self, now: float) -> PendingTick:
         """The first half of a tick: MAVLink in, fusion, the sequencer, disturbances, the reference
         and what to command. When the laws must step (``law`` is set) the caller steps them (one
-        vehicle: :meth:`_tick`; a fleet: one batch for all, :mod:`gcs.fleet_loop`) and reports with
+        vehicle: :meth:`_tick`; a fleet: one batch for all, :mod:`gcs.runtime.fleet_loop`) and reports with
         :meth:`law_done` / :meth:`law_refused` before :meth:`tick_end`."""
         started = self._last_tick_mono = time.monotonic()
         link = self._link
@@ -1066,7 +882,7 @@ class Flight:
         if self.mode == "lockstep" and self._tick_info is not None:
             events = self._drain(self._tick_info.mavlink_tx_count)
         elif self.link_quiet:
-            events = []  # a fleet's poller saw nothing to read on the link (gcs.fleet_loop)
+            events = []  # a fleet's poller saw nothing to read on the link (gcs.runtime.fleet_loop)
         else:
             events = link.poll()
         self.link_quiet = False
@@ -1251,7 +1067,7 @@ class Flight:
             else:
                 _, dist, ack, error = item
                 if error is not None:
-                    from gcs.disturbances import describe
+                    from gcs.core.disturbances import describe
 
                     self._event(now, "warning", f"scheduled {describe(dist)}: {error}")
         seq = self.seq
@@ -1279,7 +1095,7 @@ class Flight:
                 self._event(now, "disturbance", f"sent to the plant: {due.describe()}")
 
     def _apply_command_disturbance(self, now: float, dist: simproto.Disturbance) -> None:
-        from gcs.disturbances import describe
+        from gcs.core.disturbances import describe
 
         try:
             self.disturber.apply(dist, now)
@@ -1292,7 +1108,7 @@ class Flight:
         self._event(now, "disturbance", text)
 
     def _plant_event(self, now: float, ack: dict[str, Any]) -> None:
-        from gcs.disturbances import describe
+        from gcs.core.disturbances import describe
 
         if not ack.get("ok"):
             self._event(now, "warning", f"the plant refused a disturbance: {ack.get('error', 'no reason given')}")
@@ -1319,7 +1135,7 @@ class Flight:
         return int(now * 1000.0)
 
     def _send_setpoint(self, now: float, cmd: CommandEnu) -> None:
-        from gcs.mavlink_link import NonFiniteValue
+        from gcs.io.mavlink_link import NonFiniteValue
 
         vel_ned, yaw_rate_ned = cmd.to_ned()
         ms = self._time_boot_ms(now)
@@ -1341,7 +1157,7 @@ class Flight:
         mode = self.cfg.mavlink.odometry
         if mode == "none" or fused is None or now < self._next_odometry_s:
             return
-        from gcs.mavlink_link import NonFiniteValue
+        from gcs.io.mavlink_link import NonFiniteValue
 
         period = 1.0 / self.cfg.mavlink.odometry_rate_hz
         self._next_odometry_s = max(self._next_odometry_s + period, now + 0.5 * period)

@@ -84,7 +84,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controllers.angles import wrap_pi
-from gcs.config import FusionConfig, SourceConfig
+from gcs.core.config import FusionConfig, SourceConfig
 from gcs.wire import cdr, frames
 
 Vec = NDArray[np.float64]

@@ -17,12 +17,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from gcs.config import ConfigError, FlightConfig, config_from_dict, read_toml
+from gcs.core.config import ConfigError, FlightConfig, config_from_dict, read_toml
 from gcs.wire.errors import UserFacingError
 
 PAPER = "paper"
 TUNED = "tuned"
-TUNED_DIR = Path(__file__).parent / "data" / "tuned"
+TUNED_DIR = Path(__file__).parent.parent / "data" / "tuned"  # gcs/data/tuned
 PAPER_DESCRIPTION = "paper (Tables 1-2; ADRC: its defaults)"
 
 

@@ -1,28 +1,27 @@
 """Many vehicles from one ground station, and who owns which vehicle when several stations share Zenoh.
 
-:class:`FleetFlight` flies a fleet (``gcs.config.load_fleet`` / ``build_fleet``: one
-:class:`gcs.config.FlightConfig` per vehicle) as one :class:`gcs.flight.Flight` per vehicle, each
-with its own MAVLink link, all driven by one thread (:class:`gcs.fleet_loop.FleetLoop`: every
+:class:`FleetFlight` flies a fleet (``gcs.core.config.load_fleet`` / ``build_fleet``: one
+:class:`gcs.core.config.FlightConfig` per vehicle) as one :class:`gcs.runtime.flight.Flight` per vehicle, each
+with its own MAVLink link, all driven by one thread (:class:`gcs.runtime.fleet_loop.FleetLoop`: every
 vehicle's laws stepped in one batch) on one shared Zenoh session, their recorders and Rerun logs
-flushed by two shared writer threads (:mod:`gcs.writer_pool`). The vehicles are independent: one that fails (link lost, mocap lost, refused) fails safe on its own exactly as a
+flushed by two shared writer threads (:mod:`gcs.record.writer_pool`). The vehicles are independent: one that fails (link lost, mocap lost, refused) fails safe on its own exactly as a
 single flight does, and the others go on. :meth:`FleetFlight.interrupt` (signal-safe) passes the
 operator's Ctrl-C to every flight: the first lands them all, a second leaves them all holding and
 ends. With ``sim`` one ``plant_sim`` process simulates every vehicle
-(:func:`gcs.sim_child.plant_config_for_fleet`); it starts once every vehicle's MAVLink link is
+(:func:`gcs.io.sim_child.plant_config_for_fleet`); it starts once every vehicle's MAVLink link is
 open, so that no vehicle misses the plant's first messages. The fleet claims every vehicle's
-ownership token with one query (:func:`claim_vehicles`).
+ownership token with one query (:func:`gcs.io.ownership.claim_vehicles`).
 
 Recording (docs/FLEET.md): ``<record_dir>/fleet.json`` (written ``in progress`` when the vehicles'
 flights start, then with the status, the vehicles, each one's outcome and headline metrics) and one
 ordinary single-vehicle recording per vehicle in ``<record_dir>/<vehicle>/``, so
 ``gcs report`` / ``gcs replay`` work on each unchanged. The dashboard: every vehicle's Rerun log
 writes under ``/vehicles/<name>/...`` with one shared recording id (the fleet folder's name), so a
-viewer merges them into one recording laid out by ``gcs.dashboard.fleet_blueprint``.
+viewer merges them into one recording laid out by ``gcs.record.dashboard.fleet_blueprint``.
 
-Ownership (docs/PROTOCOL.md, Ownership): a flying station declares the Zenoh liveliness token
-``gcs/<vehicle>/owner/<station zid>`` for each vehicle it flies and, before it records or sends
-anything, refuses a vehicle for which another station's token is alive (:func:`claim_vehicle`).
-Liveliness tokens vanish with their session, so a crashed station releases its vehicles.
+Ownership (docs/PROTOCOL.md, Ownership): before it records or sends anything the fleet holds every
+vehicle's ownership token (:func:`gcs.io.ownership.claim_vehicles`); a vehicle another station
+owns is refused on its own.
 """
 
 from __future__ import annotations
@@ -38,92 +37,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gcs.config import FlightConfig
-from gcs.recordings import FLEET_FORMAT, final_status, format_fields, in_progress_fields
+from gcs.core.config import FlightConfig
+from gcs.io.ownership import OwnerClaim, VehicleOwned, claim_vehicles
+from gcs.record.recordings import FLEET_FORMAT, final_status, format_fields, in_progress_fields
 from gcs.wire.errors import FlightAborted, UserFacingError
 
-#: How long a station waits for the answers to its ownership query, s (wall). A router answers
-#: from its token table at once; the deadline only matters when a peer never answers.
-OWNER_QUERY_TIMEOUT_S = 2.0
 FLEET_FILE = "fleet.json"
 _PROGRESS_PERIOD_S = 0.2
-
-
-# --- ownership -----------------------------------------------------------------------------------
-
-
-def owner_key(vehicle: str, station: str) -> str:
-    """The liveliness token a station holds while it flies ``vehicle``: ``gcs/<vehicle>/owner/<station>``."""
-    return f"gcs/{vehicle}/owner/{station}"
-
-
-def owner_pattern(vehicle: str) -> str:
-    """Every station's token for ``vehicle``: ``gcs/<vehicle>/owner/*``."""
-    return f"gcs/{vehicle}/owner/*"
-
-
-class VehicleOwned(FlightAborted):
-    """Another ground station already flies this vehicle: refused before anything was sent."""
-
-
-class OwnerClaim:
-    """A held ownership token; :meth:`close` (idempotent) releases it (so does closing the session)."""
-
-    def __init__(self, token: Any, key: str) -> None:
-        self.token = token
-        self.key = key
-
-    def close(self) -> None:
-        token, self.token = self.token, None
-        if token is not None:
-            try:
-                token.undeclare()
-            except Exception:  # the session is already closed: the token went with it
-                pass
-
-
-def claim_vehicle(session: Any, vehicle: str, *, timeout_s: float = OWNER_QUERY_TIMEOUT_S) -> OwnerClaim:
-    """Declare this station's ownership token for ``vehicle``, then refuse if any other is alive.
-
-    The token is declared *before* the query, on the same session, so of two stations starting at
-    once at least one sees the other (the router registers each token before it answers that
-    station's query); each then refuses, which is safe — two stations never both command the
-    vehicle. Raises :class:`VehicleOwned` naming the other token.
-    """
-    claim = claim_vehicles(session, [vehicle], timeout_s=timeout_s)[vehicle]
-    if isinstance(claim, VehicleOwned):
-        raise claim
-    return claim
-
-
-def claim_vehicles(session: Any, vehicles: Sequence[str], *,
-                   timeout_s: float = OWNER_QUERY_TIMEOUT_S) -> dict[str, OwnerClaim | VehicleOwned]:
-    """:func:`claim_vehicle` for many vehicles at once (one query for all of them, so a fleet of 50
-    does not wait 50 query round trips): each vehicle's claim, or the refusal naming the other
-    station's token. Tokens of refused vehicles are released. As there, every token is declared
-    before the query."""
-    station = str(session.info.zid())
-    tokens = {v: session.liveliness().declare_token(owner_key(v, station)) for v in vehicles}
-    try:
-        pattern = owner_pattern(vehicles[0]) if len(vehicles) == 1 else "gcs/*/owner/*"
-        replies = session.liveliness().get(pattern, timeout=timeout_s)
-        alive = {str(r.ok.key_expr) for r in replies if r.ok is not None}
-    except BaseException:
-        for token in tokens.values():
-            token.undeclare()
-        raise
-    out: dict[str, OwnerClaim | VehicleOwned] = {}
-    for v, token in tokens.items():
-        mine = owner_key(v, station)
-        others = sorted(k for k in alive if k.startswith(f"gcs/{v}/owner/") and k != mine)
-        if others:
-            token.undeclare()
-            out[v] = VehicleOwned(
-                f"vehicle {v!r} is already flown by another ground station (its Zenoh liveliness token "
-                f"{others[0]} is alive): refused before arming; two stations must never command one vehicle")
-        else:
-            out[v] = OwnerClaim(token, mine)
-    return out
 
 
 # --- flying a fleet ------------------------------------------------------------------------------
@@ -131,7 +51,7 @@ def claim_vehicles(session: Any, vehicles: Sequence[str], *,
 
 @dataclass
 class VehicleResult:
-    """How one vehicle of a fleet ended. ``outcome``: a :class:`gcs.sequencer.Outcome` value, or
+    """How one vehicle of a fleet ended. ``outcome``: a :class:`gcs.core.sequencer.Outcome` value, or
     ``"aborted"`` when its flight could not start (``message`` says why)."""
 
     name: str
@@ -171,7 +91,7 @@ class FleetResult:
     def raise_if_not_completed(self) -> None:
         """:class:`FlightInterrupted` (exit 130) if Ctrl-C ended any vehicle, else
         :class:`FlightAborted` naming every vehicle that did not complete."""
-        from gcs.flight import FlightInterrupted
+        from gcs.runtime.flight import FlightInterrupted
 
         failed = [v for v in self.vehicles if not v.completed]
         if not failed:
@@ -197,8 +117,8 @@ class FleetFlight:
                  log: Callable[[str, str, str], None] | None = None, progress: Callable[[str], None] | None = None,
                  meta: Mapping[str, Any] | None = None, allow_command_disturb: bool = False,
                  claim_owner: bool = True) -> None:
-        from gcs.flight import Flight
-        from gcs.sequencer import Flavour
+        from gcs.core.sequencer import Flavour
+        from gcs.runtime.flight import Flight
 
         if not flights:
             raise FlightAborted("a fleet needs at least one vehicle")
@@ -218,7 +138,7 @@ class FleetFlight:
         flavours: list[Flavour | None] = [None] * len(self.configs)
         sim_meta: list[dict[str, Any]] = [{} for _ in self.configs]
         if sim:
-            from gcs.sim_child import TRUTH_FILE, plant_config_for_fleet
+            from gcs.io.sim_child import TRUTH_FILE, plant_config_for_fleet
 
             ov = {k: v for k, v in (sim_overrides or {}).items() if v is not None}
             self.plant_config = plant_config_for_fleet(
@@ -262,7 +182,7 @@ class FleetFlight:
     def _dashboard(self) -> tuple[Any, list[str]]:
         """The fleet blueprint and per-vehicle entity prefixes (none for a fleet of one: the
         single-vehicle layout)."""
-        from gcs.dashboard import fleet_blueprint
+        from gcs.record.dashboard import fleet_blueprint
 
         if len(self.names) == 1:
             return None, [""]
@@ -316,11 +236,11 @@ class FleetFlight:
     # --- running ------------------------------------------------------------------------------------
 
     def run(self) -> FleetResult:
-        """Fly every vehicle from this thread (:class:`gcs.fleet_loop.FleetLoop`); returns when all
+        """Fly every vehicle from this thread (:class:`gcs.runtime.fleet_loop.FleetLoop`); returns when all
         have ended. Writes fleet.json. Raises :class:`FlightAborted` only when the plant or the
         fleet's Zenoh session could not be started (then no vehicle was commanded)."""
-        from gcs.disturb_zenoh import open_command_session
-        from gcs.fleet_loop import FleetLoop
+        from gcs.io.disturb_zenoh import open_command_session
+        from gcs.runtime.fleet_loop import FleetLoop
         from gcs.wire.zenoh_conf import open_session
 
         if self._ran:
@@ -331,9 +251,9 @@ class FleetFlight:
         n = len(self.flights)
         results: list[VehicleResult | None] = [None] * n
         loop = FleetLoop(self.flights)
-        from gcs.writer_pool import WriterPool
+        from gcs.record.writer_pool import WriterPool
 
-        # One writer thread for every vehicle's recorder (gcs.writer_pool), and the Rerun logs
+        # One writer thread for every vehicle's recorder (gcs.record.writer_pool), and the Rerun logs
         # flush less often the bigger the fleet: a thread each and 10 flushes a second each
         # cost more than the control of 50 vehicles.
         pool = WriterPool("fleet-recorders").start() if n > 1 else None
@@ -356,7 +276,7 @@ class FleetFlight:
                 except UserFacingError as exc:  # its port is taken, a bad key: this vehicle only
                     self._aborted(results, i, str(exc))
             if self.plant_config is not None:
-                from gcs.sim_child import SimChild
+                from gcs.io.sim_child import SimChild
 
                 if not live:
                     raise FlightAborted("no vehicle's flight got as far as starting the plant")
@@ -443,7 +363,7 @@ def rerun_batch_s(n_vehicles: int) -> float:
 
 
 def compact_progress(line: str) -> str:
-    """A single flight's progress line (gcs.flight) in a few words for the fleet's one line:
+    """A single flight's progress line (gcs.runtime.flight) in a few words for the fleet's one line:
     ``"track 3.2 s left xy 1.0 cm"``, ``"approach t -1.5 s"``."""
     words = line.split()
     if not words:
@@ -463,7 +383,7 @@ def compact_progress(line: str) -> str:
 
 def write_fleet_start(record_dir: Path, names: Sequence[str]) -> Path:
     """``<record_dir>/fleet.json`` as the fleet's flights start: its format, ``"status": "in progress"``
-    (:mod:`gcs.recordings`) and the vehicles in order; :func:`write_fleet_json` replaces it at the end."""
+    (:mod:`gcs.record.recordings`) and the vehicles in order; :func:`write_fleet_json` replaces it at the end."""
     data = {**format_fields(FLEET_FORMAT), **in_progress_fields(), "vehicles": list(names), "results": {}}
     return _write_atomic(Path(record_dir) / FLEET_FILE, data)
 

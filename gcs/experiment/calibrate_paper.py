@@ -7,7 +7,7 @@ integrator, the yaw inertia, the hover wobble, the mocap attitude noise; the com
 grid) so that PID with Table 2 on the plant gives them. HODFC takes no part.
 
 How: every scenario of ``gcs/data/scenarios/paper.toml`` is flown with PID in process
-(:func:`plant_sim.inprocess.fly_inprocess`: the same plant, mocap emulator, fusion and control core as
+(:func:`gcs.experiment.inprocess.fly_inprocess`: the same plant, mocap emulator, fusion and control core as
 a lockstep ``gcs fly --sim``, minus the transports, take-off and approach) on seeds ``0..seeds-1``,
 and ``scipy.optimize.least_squares`` (log-scaled parameters within bounds) minimises the log ratios
 of the mean MAE to the paper's (weight 1) and of the mean ITAE to the paper's (weight
@@ -17,10 +17,10 @@ channels are fitted one group at a time, each with the scenarios it governs, fro
 by every channel); the delay with the smallest total cost wins. The circle is compared per axis
 (:data:`CIRCLE_READINGS` says why). One plant for every scenario.
 
-    python -m plant_sim.calibrate_paper --fit --seeds 2 --jobs 2   # the fit (46 min on 2 busy cores); prints the values
-    python -m plant_sim.calibrate_paper --jobs 2                   # the committed preset against the paper, per scenario
-    python -m plant_sim.calibrate_paper --controller hodfc         # the same for HODFC: the model's test
-    python -m plant_sim.calibrate_paper --fit --groups yaw --delays 0.03   # one group, one delay
+    python -m gcs.experiment.calibrate_paper --fit --seeds 2 --jobs 2   # the fit (46 min on 2 busy cores); prints the values
+    python -m gcs.experiment.calibrate_paper --jobs 2                   # the committed preset against the paper, per scenario
+    python -m gcs.experiment.calibrate_paper --controller hodfc         # the same for HODFC: the model's test
+    python -m gcs.experiment.calibrate_paper --fit --groups yaw --delays 0.03   # one group, one delay
 
 What the fit leaves fixed, and why, is in plant_sim/README.md ("The paper platform"), with the
 committed figures: those come from ``gcs experiment paper --airframe paper`` (lockstep, real
@@ -151,8 +151,8 @@ def current_values(af: Airframe) -> dict[str, float]:
 
 def _flight_configs(controller: str, seed: int, only: Iterable[str], tmp: Path) -> list[tuple[Any, Any]]:
     """``(scenario, FlightConfig)`` of the paper suite's scenarios in ``only``, as ``gcs experiment`` plans them."""
-    from gcs import experiment as ex
-    from gcs.config import config_from_dict
+    from gcs.core.config import config_from_dict
+    from gcs.experiment import suites as ex
 
     suite = ex.load_suite(ex.resolve_suite("paper"))
     wanted = set(only)
@@ -172,7 +172,7 @@ def _flight_configs(controller: str, seed: int, only: Iterable[str], tmp: Path) 
 
 def _fly_one(job: tuple[Airframe, str, int, str]) -> tuple[str, int, dict[str, float]]:
     af, controller, seed, sid = job
-    from plant_sim.inprocess import fly_inprocess
+    from gcs.experiment.inprocess import fly_inprocess
 
     with tempfile.TemporaryDirectory(prefix="calibrate-paper-") as tmp:
         ((sc, cfg),) = _flight_configs(controller, seed, (sid,), Path(tmp))
@@ -210,7 +210,7 @@ def fly_suite(af: Airframe, scenarios: Sequence[str], *, controller: str = "pid"
 
 def paper_values(controller: str = "pid") -> dict[str, dict[str, float]]:
     """The paper's headline MAE / IAE / ITAE per scenario (``[scenarios.paper]`` of paper.toml)."""
-    from gcs import experiment as ex
+    from gcs.experiment import suites as ex
 
     suite = ex.load_suite(ex.resolve_suite("paper"))
     out = {}
@@ -316,7 +316,7 @@ def table(ours: Mapping[str, Mapping[str, float]], paper: Mapping[str, Mapping[s
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m plant_sim.calibrate_paper", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m gcs.experiment.calibrate_paper", description=__doc__.split("\n\n")[0])
     ap.add_argument("--fit", action="store_true", help="fit the parameters (else: fly the preset and compare)")
     ap.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 per scenario (default 1)")
     ap.add_argument("--jobs", type=int, default=1, help="flights in parallel (processes; default 1)")

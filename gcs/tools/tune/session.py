@@ -1,11 +1,11 @@
 """``gcs tune``, the parts with I/O: fly the identification manoeuvre, read its recording, fit, design,
 and write the gain file with its plots.
 
-The manoeuvre is a flight like ``gcs fly``'s (:class:`gcs.flight.Flight`): the same connections,
+The manoeuvre is a flight like ``gcs fly``'s (:class:`gcs.runtime.flight.Flight`): the same connections,
 pre-flight checks, limits, geofence, failsafes and recording, and Ctrl-C lands. Its trajectory is
 a hover at the hover point for the manoeuvre's length; its laws are PID with the paper's gains
 (Table 2: model-free, and known to hold a quadrotor), holding the vehicle while the manoeuvre
-(:mod:`gcs.tune.manoeuvre`) adds doublets to their commands. Nothing is fitted unless the flight
+(:mod:`gcs.tools.tune.manoeuvre`) adds doublets to their commands. Nothing is fitted unless the flight
 completed and every channel's segment is whole; a broken manoeuvre is refused with its reason,
 with the vehicle already landed by the flight itself.
 """
@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from gcs.config import FlightConfig, config_from_dict, toml_dumps
-from gcs.tune.design import ChannelDesign, design_channel
-from gcs.tune.ident import (
+from gcs.core.config import FlightConfig, config_from_dict, toml_dumps
+from gcs.tools.tune.design import ChannelDesign, design_channel
+from gcs.tools.tune.ident import (
     ChannelData,
     ChannelModel,
     FitError,
@@ -33,7 +33,7 @@ from gcs.tune.ident import (
     model_output,
     noise_level,
 )
-from gcs.tune.manoeuvre import CHANNEL_ORDER, Manoeuvre
+from gcs.tools.tune.manoeuvre import CHANNEL_ORDER, Manoeuvre
 from gcs.wire.errors import UserFacingError
 
 LAWS: tuple[str, ...] = ("hodfc", "pid", "adrc")
@@ -139,7 +139,7 @@ def segments(samples: Mapping[str, np.ndarray], manoeuvre: Manoeuvre) -> tuple[d
 
 
 def identify(samples: Mapping[str, np.ndarray], manoeuvre: Manoeuvre) -> dict[str, ChannelModel]:
-    """A checked model per channel (:func:`gcs.tune.ident.fit_channel`, :func:`check_fit`)."""
+    """A checked model per channel (:func:`gcs.tools.tune.ident.fit_channel`, :func:`check_fit`)."""
     data, noise = segments(samples, manoeuvre)
     models: dict[str, ChannelModel] = {}
     for ch, d in data.items():
@@ -151,8 +151,8 @@ def identify(samples: Mapping[str, np.ndarray], manoeuvre: Manoeuvre) -> dict[st
 
 def design(models: Mapping[str, ChannelModel], *, rate_hz: float,
            bandwidth_radps: float | None = None) -> dict[str, ChannelDesign]:
-    """:func:`gcs.tune.design.design_channel` for every channel; a refusal becomes a :class:`TuneError`."""
-    from gcs.tune.design import DesignError
+    """:func:`gcs.tools.tune.design.design_channel` for every channel; a refusal becomes a :class:`TuneError`."""
+    from gcs.tools.tune.design import DesignError
 
     out = {}
     for ch, m in models.items():
@@ -195,7 +195,7 @@ def write_gain_file(path: Path, data: Mapping[str, Any], header: str) -> Path:
     if path.exists():
         raise TuneError(f"{path} exists already; give another --out (gcs tune never replaces a file)")
     text = header + toml_dumps(data)
-    from gcs.config import load_config
+    from gcs.core.config import load_config
 
     parent = path.parent
     if not parent.is_dir():
@@ -217,7 +217,7 @@ def header_lines(meta: Mapping[str, Any]) -> str:
             "#     gcs fly --config THIS_FILE ...     or     gcs fly --gains THIS_FILE ...\n"
             f"# Tuned {meta.get('created_utc', '')} on {meta.get('vehicle_description', 'a vehicle')}.\n"
             "# [gains.<controller>.<channel>] are each law's parameters (controllers/); [tune] is the model\n"
-            "# they were designed from (gcs/tune/ident.py) and the design (gcs/tune/design.py).\n\n")
+            "# they were designed from (gcs/tools/tune/ident.py) and the design (gcs/tools/tune/design.py).\n\n")
 
 
 def plot_fits(path: Path, data: Mapping[str, ChannelData], models: Mapping[str, ChannelModel]) -> Path:

@@ -1,13 +1,13 @@
 """One thread flying many vehicles: the fleet's control loop.
 
-Each vehicle keeps its own :class:`gcs.flight.Flight` — sequencer, fusion, failsafes, MAVLink
+Each vehicle keeps its own :class:`gcs.runtime.flight.Flight` — sequencer, fusion, failsafes, MAVLink
 link, recording — exactly as when it flies alone; only the loop is shared. One thread takes every
 vehicle's queued input (mocap samples, lockstep clock ticks) off one queue, decides which
-vehicles tick now, runs the first half of their ticks (:meth:`gcs.flight.Flight.tick_begin`),
+vehicles tick now, runs the first half of their ticks (:meth:`gcs.runtime.flight.Flight.tick_begin`),
 steps the control laws of all of them in one call per controller (:class:`BatchControl`,
 ``controllers.batch``: its cost barely grows with the number of vehicles, where the scalar laws'
 grows with each one), applies each vehicle's limits and geofence, and runs the second halves
-(:meth:`gcs.flight.Flight.tick_end`: setpoint out, recording). One thread rather than one per
+(:meth:`gcs.runtime.flight.Flight.tick_end`: setpoint out, recording). One thread rather than one per
 vehicle: threads flying vehicles side by side spend most of their time handing the GIL to each
 other.
 
@@ -43,8 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from gcs.config import CHANNELS
-from gcs.flight import MOCAP_FALLBACK_PERIODS, CommandEnu, Flight, LawStep, PendingTick
+from gcs.core.config import CHANNELS
+from gcs.core.control import CommandEnu
+from gcs.runtime.flight import MOCAP_FALLBACK_PERIODS, Flight, LawStep, PendingTick
 from gcs.wire.errors import FlightAborted
 
 #: The queue is polled at least this often (s of wall time), so Ctrl-C and the watchdogs are prompt.

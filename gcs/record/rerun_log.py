@@ -13,14 +13,14 @@ Malformed input is rejected, counted by call in ``rejected`` and named in
 dropped and counted in ``dropped`` rather than growing memory without end.
 
 The entity layout, the series styles and the blueprint are documented in
-:mod:`gcs.dashboard`; the blueprint is sent on the stream at :meth:`RerunLog.open`, so the live
+:mod:`gcs.record.dashboard`; the blueprint is sent on the stream at :meth:`RerunLog.open`, so the live
 viewer and the saved file open on the same layout.
 
 What the flight loop calls (all thread-safe, never raising, a few microseconds each):
 
 * :meth:`RerunLog.log_tick` — once per control tick: reference, pose and command (``channels/...``,
   ``world/vehicle``, the flown path);
-* :meth:`RerunLog.log_health` — at ~10 Hz: ``gcs.fusion.Fusion.health(now)`` (``health/<source>/...``);
+* :meth:`RerunLog.log_health` — at ~10 Hz: ``gcs.core.fusion.Fusion.health(now)`` (``health/<source>/...``);
 * :meth:`RerunLog.log_loop` — per tick: latency and the overrun count (``loop/...``), or
   ``log_tick(..., loop=(latency_ms, overruns))``, one call instead of two;
 * :meth:`RerunLog.log_event` — connection, modes, arming, take-off, disturbances, failsafes, landing;
@@ -34,9 +34,9 @@ with (``log_event(..., clock_s=...)``: ``12.58 s  phase: track -> land``).
 Fleets: ``entity_prefix="vehicles/<name>"`` puts every entity this log writes under
 ``/vehicles/<name>/...`` (the single-vehicle layout one level down; ``""`` is the layout at the root),
 names the series after the vehicle ("z drone1 hodfc") and colours them by
-:func:`gcs.dashboard.vehicle_color`. A fleet's logs share one ``recording_id`` (the fleet folder's
-name) and ``application_id`` and pass ``blueprint=gcs.dashboard.fleet_blueprint(names)`` (``None``:
-the single-vehicle :func:`gcs.dashboard.make_blueprint`), so a viewer opening all the vehicles'
+:func:`gcs.record.dashboard.vehicle_color`. A fleet's logs share one ``recording_id`` (the fleet folder's
+name) and ``application_id`` and pass ``blueprint=gcs.record.dashboard.fleet_blueprint(names)`` (``None``:
+the single-vehicle :func:`gcs.record.dashboard.make_blueprint`), so a viewer opening all the vehicles'
 flight.rrd files, or receiving all their streams, shows ONE recording.
 
 Memory: the streamed flight.rrd has no RRD footer (:func:`streaming_file_sink`; Rerun would keep the
@@ -94,10 +94,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from controllers.batch import wrap_pi
-from gcs import dashboard
+from gcs.record import dashboard
+from gcs.record.writer_pool import WriterPool
 from gcs.wire.errors import EnvironmentProblem
 from gcs.wire.ports import free_port
-from gcs.writer_pool import WriterPool
 
 ViewerMode = Literal["none", "spawn", "serve", "connect"]
 VIEWER_MODES: tuple[str, ...] = ("none", "spawn", "serve", "connect")
@@ -144,7 +144,7 @@ class _PrefixedStream:
 
 
 class _Pose(Protocol):
-    """What :meth:`RerunLog.log_tick` reads from a pose (a :class:`gcs.fusion.FusedPose`)."""
+    """What :meth:`RerunLog.log_tick` reads from a pose (a :class:`gcs.core.fusion.FusedPose`)."""
 
     @property
     def pos_enu_m(self) -> Any: ...
@@ -155,7 +155,7 @@ class _Pose(Protocol):
 
 
 class _Ref(Protocol):
-    """What :meth:`RerunLog.log_tick` reads from a reference (a :class:`gcs.trajectories.RefSample`)."""
+    """What :meth:`RerunLog.log_tick` reads from a reference (a :class:`gcs.core.trajectories.RefSample`)."""
 
     @property
     def pos_enu_m(self) -> Any: ...
@@ -164,7 +164,7 @@ class _Ref(Protocol):
 
 
 class _Health(Protocol):
-    """What :meth:`RerunLog.log_health` reads from a source's health (a :class:`gcs.fusion.SourceHealth`)."""
+    """What :meth:`RerunLog.log_health` reads from a source's health (a :class:`gcs.core.fusion.SourceHealth`)."""
 
     @property
     def name(self) -> str: ...
@@ -467,7 +467,7 @@ class RerunLog:
     ``RerunLog(path, mode=..., url=..., application_id=..., recording_id=..., controller=...,
     sources=..., recording_name=...)`` does no I/O; :meth:`open` creates the stream, the file sink
     at ``path`` and the viewer sink, and sends the blueprint and the series styles. ``controller``
-    picks the flight's colour and series names (:mod:`gcs.dashboard`); ``sources`` are the mocap
+    picks the flight's colour and series names (:mod:`gcs.record.dashboard`); ``sources`` are the mocap
     sources' names for the health views; ``recording_name`` is what the viewer lists the recording
     as. Calls made before ``open`` or after ``close`` are dropped and counted in ``dropped``.
     ``FlightRecorder.open`` opens a RerunLog it is given and ``FlightRecorder.close`` closes it.
@@ -525,7 +525,7 @@ class RerunLog:
         self.path_rate_hz = path_rate_hz
         self.path_log_s = path_log_s
         self.compact_on_close = compact_on_close
-        #: Flush on this shared writer thread instead of one of our own (a fleet: gcs.writer_pool).
+        #: Flush on this shared writer thread instead of one of our own (a fleet: gcs.record.writer_pool).
         self.pool = pool
         self._pool_id: int | None = None
         self.max_path_points = max(2, max_path_points)
@@ -838,10 +838,10 @@ class RerunLog:
                 self._loops.append(loop_row)
 
     def log_health(self, t_s: float, health: Sequence[_Health]) -> None:
-        """Fusion health per source at ``t_s`` (a list of :class:`gcs.fusion.SourceHealth`; call it at
+        """Fusion health per source at ``t_s`` (a list of :class:`gcs.core.fusion.SourceHealth`; call it at
         about 10 Hz): ``health/<source>/rate_hz`` (Hz), ``age_ms`` (ms; a source never heard from is
         not plotted) and ``rejected`` (all rejections so far). ``<source>`` is the source's name as
-        :func:`gcs.dashboard.entity_part` spells it. Never raises."""
+        :func:`gcs.record.dashboard.entity_part` spells it. Never raises."""
         if not self.enabled:
             with self._lock:
                 self.dropped += 1
@@ -934,7 +934,7 @@ class RerunLog:
             pass
 
     def _pool_flush(self) -> float:
-        """One turn on a shared writer thread (gcs.writer_pool); when to come back, s."""
+        """One turn on a shared writer thread (gcs.record.writer_pool); when to come back, s."""
         self._flush_once()
         return self.batch_s
 
@@ -1280,7 +1280,7 @@ class RerunLog:
 
 def log_styles(rec: Any, controller: str | None, color: dashboard.Rgb | None = None, *,
                suffix: str = "", label: str | None = None, channels: bool = False) -> None:
-    """Static styles of one flight's entities (:mod:`gcs.dashboard`): the ENU view coordinates, the
+    """Static styles of one flight's entities (:mod:`gcs.record.dashboard`): the ENU view coordinates, the
     vehicle's body axes (``world/vehicle/axes``), heading arrow and body box, the colours of the flown
     path and of the reference marker; with ``channels`` also the series names and colours (a live
     flight sends those with its first ticks instead, see :meth:`RerunLog._add_styles`).

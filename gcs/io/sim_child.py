@@ -62,7 +62,7 @@ def plant_mavlink_for(gcs_connection: str) -> str:
 
 def plant_config_for_flight(flight: Any, *, lockstep: bool, truth_log: Path | None,
                             overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The plant's configuration for a ``gcs.config.FlightConfig`` (as plain TOML-able data).
+    """The plant's configuration for a ``gcs.core.config.FlightConfig`` (as plain TOML-able data).
 
     Precedence: derived defaults < the flight config's ``[sim]`` table < ``overrides`` (the CLI's
     ``--autopilot``, ``--airframe``, ``--seed``; ``None`` values are skipped). Validated with
@@ -105,7 +105,7 @@ def plant_config_for_flight(flight: Any, *, lockstep: bool, truth_log: Path | No
 
 def plant_config_for_fleet(flights: Sequence[Any], *, lockstep: bool, truth_logs: Sequence[Path | None],
                            overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """One fleet plant configuration (``[[vehicle]]`` data) for per-vehicle ``gcs.config.FlightConfig`` s.
+    """One fleet plant configuration (``[[vehicle]]`` data) for per-vehicle ``gcs.core.config.FlightConfig`` s.
 
     Each vehicle's entry is :func:`plant_config_for_flight` of its flight config (name, MAVLink peer
     end, sources, ``[sim]`` table, ``truth_logs[i]``), with two fleet defaults: the MAVLink

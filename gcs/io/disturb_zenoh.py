@@ -29,7 +29,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from gcs.disturbances import check_command_side
+from gcs.core.disturbances import check_command_side
 from gcs.wire import simproto
 
 #: Where a flight listens for ``gcs disturb --target command`` by default (the plant has 7447).

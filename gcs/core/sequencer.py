@@ -1,7 +1,7 @@
 """The flight's state machine: pre-flight checks, the PX4 / ArduPilot sequences, takeoff, approach,
 tracking, landing and the failsafes. Pure: no I/O, no clock reads, no pymavlink.
 
-The flight loop (``gcs/flight.py``) feeds it two kinds of input, both stamped with the flight
+The flight loop (``gcs/runtime/flight.py``) feeds it two kinds of input, both stamped with the flight
 clock ``t_s`` (seconds; sim time in lockstep, monotonic time otherwise):
 
 * events parsed from the vehicle's MAVLink traffic (:class:`VehicleHeartbeat`,

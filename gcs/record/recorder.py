@@ -5,7 +5,7 @@ background thread rewrites ``samples.parquet`` about once a second, atomically
 (write a temporary file, then ``os.replace``), so a crash or ``kill -9`` loses
 at most the last second and never leaves a half-written file. Events go to
 ``events.jsonl``, appended and flushed one line at a time. ``open`` writes
-``metrics.json`` with ``"status": "in progress"`` (:mod:`gcs.recordings`);
+``metrics.json`` with ``"status": "in progress"`` (:mod:`gcs.record.recordings`);
 ``close`` writes the final ``samples.parquet``, ``metrics.json`` (``"completed"``
 or ``"aborted"`` with the reason) and the configuration.
 
@@ -43,18 +43,18 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from gcs.config import toml_dumps
-from gcs.flight_metrics import compute_metrics, loop_stats
-from gcs.recordings import (
+from gcs.core.config import toml_dumps
+from gcs.core.flight_metrics import compute_metrics, loop_stats
+from gcs.record.recordings import (
     RECORDING_FORMAT,
     final_status,
     format_fields,
     holds_flight_files,
     in_progress_fields,
 )
-from gcs.rerun_log import RerunLog
+from gcs.record.rerun_log import RerunLog
+from gcs.record.writer_pool import WriterPool
 from gcs.wire.errors import UserFacingError
-from gcs.writer_pool import WriterPool
 
 SAMPLES_FILE = "samples.parquet"
 METRICS_FILE = "metrics.json"
@@ -123,7 +123,7 @@ def prepare_record_dir(path: Path, *, suffix: bool = False) -> Path:
     """The folder a flight records into, checked before anything starts (creates nothing).
 
     ``path`` must be a folder or not exist yet, under folders this process can write. A folder that
-    holds a recording already (:func:`gcs.recordings.holds_flight_files`) is refused, or with
+    holds a recording already (:func:`gcs.record.recordings.holds_flight_files`) is refused, or with
     ``suffix`` the first of ``path-2``, ``path-3``, ... that holds none is returned instead. Raises
     :class:`RecorderError` with one sentence."""
     path = Path(path)
@@ -312,7 +312,7 @@ class FlightRecorder:
         pool: WriterPool | None = None,
     ) -> None:
         self.out_dir = Path(out_dir)
-        #: Flush on this shared thread instead of one of our own (a fleet: gcs.writer_pool).
+        #: Flush on this shared thread instead of one of our own (a fleet: gcs.record.writer_pool).
         self.pool = pool
         self._pool_id: int | None = None
         self._pool_written = 0
@@ -475,7 +475,7 @@ class FlightRecorder:
         """Stop the writer, write the final samples.parquet, metrics.json and config; close
         events.jsonl and the Rerun log. Returns the metrics dict (also in ``self.metrics``).
 
-        metrics.json holds its format (:mod:`gcs.recordings`), ``meta``, ``"metrics"`` (:func:`gcs.flight_metrics.compute_metrics`
+        metrics.json holds its format (:mod:`gcs.record.recordings`), ``meta``, ``"metrics"`` (:func:`gcs.core.flight_metrics.compute_metrics`
         over the track phase), ``"loop"`` (ticks = rows, overruns and the ``latency_ms``
         column's p50/p99/max) and ``extra_metrics`` merged in (a ``"loop"`` dict there
         updates the loop section, e.g. ``{"loop": {"overruns": 3}}``; any other key is

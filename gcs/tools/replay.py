@@ -1,7 +1,7 @@
 """What ``gcs replay`` opens: saved flights in the Rerun viewer, on the dashboard's layout (the
 command line is :mod:`gcs.cli.replay`).
 
-``gcs replay RUN`` opens ``RUN/flight.rrd`` with the blueprint of :func:`gcs.dashboard.make_blueprint`
+``gcs replay RUN`` opens ``RUN/flight.rrd`` with the blueprint of :func:`gcs.record.dashboard.make_blueprint`
 (saved as an ``.rbl`` file next to it and passed to the viewer, so the layout is the live one even
 for a recording that carries none). ``gcs replay RUN_A RUN_B`` overlays two flights in the same
 plots: it writes one recording holding both runs, each run's series one level down
@@ -15,10 +15,10 @@ web viewer on 127.0.0.1 only and prints the URL to open in a browser; ``--print-
 would be launched (after writing the blueprint and overlay files) and exits, for scripts and tests.
 Generated files go to ``RUN_A/replay/`` (``--out`` to choose; a temporary folder when that is not
 writable), and only once every folder given is checked to be a recording or a fleet
-(:mod:`gcs.recordings`): a folder of other files is refused, nothing written into it.
+(:mod:`gcs.record.recordings`): a folder of other files is refused, nothing written into it.
 
 ``gcs replay FLEET`` (a fleet recording's folder: fleet.json and one recording per vehicle) opens every
-vehicle's flight.rrd together as ONE recording on :func:`gcs.dashboard.fleet_blueprint`: the vehicles'
+vehicle's flight.rrd together as ONE recording on :func:`gcs.record.dashboard.fleet_blueprint`: the vehicles'
 files already share a recording id with their entities under ``/vehicles/<name>/`` and are opened as
 they are; files that do not (recorded one vehicle per recording) are first merged into
 ``FLEET/replay/fleet.rrd`` with each vehicle's entities moved under ``/vehicles/<name>/``.
@@ -35,8 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gcs import dashboard
-from gcs.rerun_log import ViewerUnavailable, read_rrd, web_viewer_url
+from gcs.record import dashboard
+from gcs.record.rerun_log import ViewerUnavailable, read_rrd, web_viewer_url
 from gcs.wire.errors import UserFacingError
 from gcs.wire.ports import free_port
 
@@ -70,7 +70,7 @@ def load_replay_run(path: Path) -> ReplayRun:
     """Check ``path`` is a flight folder with a readable ``flight.rrd`` (raises :class:`ReplayError`)."""
     import json
 
-    from gcs.recordings import (
+    from gcs.record.recordings import (
         RECORDING_FORMAT,
         NotARecording,
         check_format,
@@ -113,8 +113,8 @@ def load_replay_run(path: Path) -> ReplayRun:
 
 
 def viewer_executable() -> str:
-    """The ``rerun`` binary of the rerun-sdk install (:func:`gcs.rerun_log.viewer_executable`)."""
-    from gcs.rerun_log import viewer_executable as find
+    """The ``rerun`` binary of the rerun-sdk install (:func:`gcs.record.rerun_log.viewer_executable`)."""
+    from gcs.record.rerun_log import viewer_executable as find
 
     exe = find()
     if exe is None:
@@ -183,7 +183,7 @@ def write_overlay(runs: Sequence[ReplayRun], out: Path, *, blueprint: Any,
     (:func:`vehicle_of`; taken off so that the runs overlay in the single-vehicle layout)."""
     import rerun as rr
 
-    from gcs.rerun_log import log_health_styles, log_styles
+    from gcs.record.rerun_log import log_health_styles, log_styles
 
     tags, colors = run_tags(runs), run_colors(runs)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -298,7 +298,7 @@ def plan_fleet_replay(path: Path, *, serve: bool = False, out: Path | None = Non
                       grpc_port: int | None = None) -> ReplayPlan:
     """The viewer command for a fleet recording's folder (see the module docstring). Vehicles without a
     flight.rrd (a vehicle whose flight never started) are left out; none at all is a :class:`ReplayError`."""
-    from gcs.report import ReportError, fleet_members
+    from gcs.tools.report import ReportError, fleet_members
 
     try:
         members = fleet_members(path)
@@ -365,7 +365,7 @@ class ReplayPlan:
 def check_replay_paths(paths: Sequence[Path]) -> str:
     """What ``gcs replay`` is given, checked before anything is written: ``"fleet"`` (one fleet folder)
     or ``"recordings"`` (one or two flight folders); :class:`ReplayError` otherwise."""
-    from gcs.recordings import kind_of, not_a_recording_message
+    from gcs.record.recordings import kind_of, not_a_recording_message
 
     kinds = [kind_of(Path(p)) for p in paths]
     if kinds == ["fleet"]:

@@ -1,4 +1,4 @@
-"""gcs.mocap_zenoh over real Zenoh sessions on loopback (one listens, one connects)."""
+"""gcs.io.mocap_zenoh over real Zenoh sessions on loopback (one listens, one connects)."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ from typing import Any
 
 import pytest
 
-from gcs import simproto
-from gcs.cdr import decode_pose_stamped, encode_pose_stamped
-from gcs.config import FusionConfig, SourceConfig
-from gcs.fusion import Fusion
-from gcs.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapKeyError, MocapSubscriber
-from gcs.zenoh_conf import as_options, open_session
+from gcs.core.config import FusionConfig, SourceConfig
+from gcs.core.fusion import Fusion
+from gcs.io.mocap_zenoh import ClockSubscriber, EventSubscriber, MocapKeyError, MocapSubscriber
+from gcs.wire import simproto
+from gcs.wire.cdr import decode_pose_stamped, encode_pose_stamped
+from gcs.wire.zenoh_conf import as_options, open_session
 from tests.helpers import free_tcp_port, wait_for
 
 RMW_KEY = "0/vrpn_mocap/drone2/pose/geometry_msgs::msg::dds_::PoseStamped_/RIHS01_" + "ab" * 32

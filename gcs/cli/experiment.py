@@ -85,6 +85,8 @@ def experiment(
     out_dir = out if out is not None else ex.default_out_dir(loaded.name, short)
     if not report_only:
         ex.check_out_dir(out_dir)
+    elif len(tables) > 1:
+        ex.check_tables_folder(Path(out_dir), tables)
     plans = []
     for t in tables:
         sub = Path(out_dir) if len(tables) == 1 else Path(out_dir) / t.id

@@ -1496,6 +1496,25 @@ def check_out_dir(out_dir: Path) -> None:
     raise ExperimentFolderError(f"--out {out_dir} is not empty (and holds no experiment): give a new or empty folder")
 
 
+def check_tables_folder(out_dir: Path, tables: Sequence[Table]) -> None:
+    """Before ``--report-only`` redraws several tables: ``out_dir`` holds at least one of their folders
+    (``OUT/<table.id>/``). Raises :class:`ExperimentFolderError` saying what the folder is instead."""
+    from gcs.record.recordings import kind_of
+
+    out_dir = Path(out_dir)
+    if kind_of(out_dir) == "missing":
+        raise ExperimentFolderError(f"--out {out_dir} does not exist: --report-only redraws the report of an "
+                                    "experiment folder")
+    if any((out_dir / t.id).is_dir() for t in tables):
+        return
+    if (out_dir / "results.json").is_file():
+        raise ExperimentFolderError(f"--out {out_dir} holds one table, not the {len(tables)} tables: give the "
+                                    "--airframe and --gains it flew")
+    raise ExperimentFolderError(f"--out {out_dir} holds no experiment (no results.json) and none of the tables' "
+                                f"folders ({', '.join(t.id for t in tables)}): --report-only redraws the report "
+                                "of an experiment folder")
+
+
 def check_report_only(suite: Suite, specs: Sequence[RunSpec], *, out_dir: Path, controllers: Sequence[str],
                       seeds: int, short: bool) -> dict[str, Any]:
     """Before ``--report-only`` reads or writes anything: ``out_dir`` is an experiment (its

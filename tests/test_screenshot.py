@@ -34,6 +34,8 @@ CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swi
 VIEWPORT: ViewportSize = {"width": 1600, "height": 1000}
 #: Software rendering on 2 cores takes 20-40 s to draw the first frame; this bounds the wait.
 RENDER_DEADLINE_S = 200.0
+#: One screenshot may take this long, ms: a frame rendered in software under load is slow.
+SCREENSHOT_TIMEOUT_MS = 120_000
 #: Pixels of the flight's colour a drawn dashboard shows at least (the 3D path, 4 channels' lines).
 MIN_FLIGHT_PIXELS = 3000
 
@@ -80,7 +82,9 @@ def render_dashboard(runs: list[Path], out_png: Path, *, work_dir: Path, control
                 deadline = time.monotonic() + deadline_s
                 previous = -1
                 while True:
-                    png = page.screenshot()
+                    # A software-rendered WebGL frame on a busy 2-core machine can take longer than
+                    # playwright's 30 s default; the deadline below bounds the whole wait.
+                    png = page.screenshot(timeout=SCREENSHOT_TIMEOUT_MS)
                     img = _decode(png)
                     drawn = colour_pixels(img, color)
                     if drawn >= MIN_FLIGHT_PIXELS and abs(drawn - previous) <= 0.02 * drawn:

@@ -60,6 +60,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from controllers.batch import wrap_pi
+from gcs.io.sim_child import child_setup
 from gcs.record.recordings import EXPERIMENT_FORMAT, format_fields
 from gcs.wire.errors import UserFacingError, did_you_mean
 from gcs.wire.ports import free_port
@@ -718,7 +719,7 @@ class FlightRunner:
         with open(out_path, "wb") as fout, open(err_path, "wb") as ferr:
             try:
                 proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fout, stderr=ferr,
-                                        env=env, preexec_fn=_child_setup)
+                                        env=env, preexec_fn=child_setup)
             except OSError as exc:
                 return None, f"cannot start {' '.join(cmd)}: {exc}"
             with self._lock:
@@ -746,22 +747,6 @@ class FlightRunner:
                     proc.wait()
         err = err_path.read_text(encoding="utf-8", errors="replace")
         return rc, ("" if rc == 0 else _error_sentence(err, rc))
-
-
-def _child_setup() -> None:  # pragma: no cover - runs in the child between fork and exec
-    # Its own session: the terminal's Ctrl-C reaches only the experiment, which stops the flights
-    # itself (FlightRunner.stop: SIGINT, so each lands). On Linux the flight is also told to
-    # terminate should the experiment die (its plant follows it the same way).
-    os.setsid()
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            pr_set_pdeathsig = 1
-            libc.prctl(pr_set_pdeathsig, signal.SIGTERM)
-        except OSError:
-            pass
 
 
 def _signal(proc: subprocess.Popen[bytes], sig: int) -> None:
@@ -1496,6 +1481,11 @@ def check_out_dir(out_dir: Path) -> None:
     raise ExperimentFolderError(f"--out {out_dir} is not empty (and holds no experiment): give a new or empty folder")
 
 
+def _missing_out(out_dir: Path) -> ExperimentFolderError:
+    return ExperimentFolderError(f"--out {out_dir} does not exist: --report-only redraws the report of an "
+                                 "experiment folder")
+
+
 def check_tables_folder(out_dir: Path, tables: Sequence[Table]) -> None:
     """Before ``--report-only`` redraws several tables: ``out_dir`` holds at least one of their folders
     (``OUT/<table.id>/``). Raises :class:`ExperimentFolderError` saying what the folder is instead."""
@@ -1503,8 +1493,7 @@ def check_tables_folder(out_dir: Path, tables: Sequence[Table]) -> None:
 
     out_dir = Path(out_dir)
     if kind_of(out_dir) == "missing":
-        raise ExperimentFolderError(f"--out {out_dir} does not exist: --report-only redraws the report of an "
-                                    "experiment folder")
+        raise _missing_out(out_dir)
     if any((out_dir / t.id).is_dir() for t in tables):
         return
     if (out_dir / "results.json").is_file():
@@ -1527,8 +1516,7 @@ def check_report_only(suite: Suite, specs: Sequence[RunSpec], *, out_dir: Path, 
     out_dir = Path(out_dir)
     kind = kind_of(out_dir)
     if kind == "missing":
-        raise ExperimentFolderError(f"--out {out_dir} does not exist: --report-only redraws the report of an "
-                                    "experiment folder")
+        raise _missing_out(out_dir)
     results = out_dir / "results.json"
     if not results.is_file():
         raise ExperimentFolderError(f"--out {out_dir} holds no experiment (no results.json): --report-only redraws "
@@ -1648,6 +1636,12 @@ def _paper_mae(sc: Mapping[str, Any], ctl: str) -> float | None:
     return float(v["mae"]) if v else None
 
 
+def _circle_axes_mae(sc: Mapping[str, Any], ctl: str) -> float | None:
+    """The mean of the x and y MAE of a planar headline (the paper's circle reading per axis)."""
+    ex, ey = _mae(sc, "x", ctl), _mae(sc, "y", ctl)
+    return None if ex is None or ey is None else 0.5 * (ex + ey)
+
+
 def table_rows(results: Mapping[str, Any]) -> list[dict[str, Any]]:
     """Per scenario (and, for a planar headline, per axis too) the MAE of each controller, the paper's,
     and whether HODFC < PID held, for the headline table of a set of tables."""
@@ -1665,10 +1659,7 @@ def table_rows(results: Mapping[str, Any]) -> list[dict[str, Any]]:
             rows.append({"scenario": sid, "channel": c, "headline": c == ch, "mae": mae, "paper": paper,
                          "ordering": (sc.get("ordering") or {}).get(c, {}).get("mae", "n/a")})
         if ch == "xy" and all(c in sc["channels"] for c in ("x", "y")):
-            mean: dict[str, float | None] = {}
-            for ctl in ctls:
-                ex, ey = _mae(sc, "x", ctl), _mae(sc, "y", ctl)
-                mean[ctl] = None if ex is None or ey is None else 0.5 * (ex + ey)
+            mean = {ctl: _circle_axes_mae(sc, ctl) for ctl in ctls}
             rows.append({"scenario": sid, "channel": "mean of x, y", "headline": False, "mae": mean, "paper": paper,
                          "ordering": "n/a"})
     return rows
@@ -1684,12 +1675,6 @@ TIE = 0.02
 
 def _tied(a: float | None, b: float | None) -> bool:
     return a is not None and b is not None and abs(a - b) <= TIE * max(abs(a), abs(b))
-
-
-def _circle_axes_mae(sc: Mapping[str, Any], ctl: str) -> float | None:
-    """The mean of the x and y MAE of a planar headline (the paper's circle reading per axis)."""
-    ex, ey = _mae(sc, "x", ctl), _mae(sc, "y", ctl)
-    return None if ex is None or ey is None else 0.5 * (ex + ey)
 
 
 def reading(table: Table, results: Mapping[str, Any]) -> list[str]:

@@ -151,7 +151,10 @@ def plant_config_for_fleet(flights: Sequence[Any], *, lockstep: bool, truth_logs
         raise SimConfigError(str(exc)) from None
 
 
-def _child_setup() -> None:  # pragma: no cover - runs in the child between fork and exec
+def child_setup() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """``preexec_fn`` of a child the station starts (the plant, an experiment's flights): its own
+    session, so that the terminal's Ctrl-C reaches only the parent, which stops the child itself
+    (SIGINT, so that a flight lands); on Linux the child is sent SIGTERM should the parent die."""
     os.setsid()
     if sys.platform.startswith("linux"):
         try:
@@ -202,7 +205,7 @@ class SimChild:
         try:
             self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                          stderr=self._stderr, text=True, bufsize=1,
-                                         preexec_fn=_child_setup)
+                                         preexec_fn=child_setup)
         except OSError as exc:
             self._cleanup_files()
             raise FlightAborted(f"cannot start the SITL plant ({' '.join(cmd)}): {exc}") from None

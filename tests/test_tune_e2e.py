@@ -46,6 +46,13 @@ def documented_rise_s(airframe: str) -> dict[str, float]:
     return {"x": il.tau_vel_xy_s, "y": il.tau_vel_xy_s, "z": il.tau_vel_z_s, "yaw": il.tau_yaw_rate_s}
 
 
+def assert_rises_documented(data: dict[str, Any], airframe: str, channels: tuple[str, ...] = CHANNELS) -> None:
+    """The fitted 63 % rise time of each channel is the airframe's documented one within 15 %."""
+    doc = documented_rise_s(airframe)
+    for ch in channels:
+        assert data["tune"]["model"][ch]["rise_time_s"] == pytest.approx(doc[ch], rel=0.15), ch
+
+
 def gains_of(path: Path) -> dict[str, Any]:
     data = tomllib.loads(path.read_text())
     return data["gains"]
@@ -119,9 +126,7 @@ def test_tuned_then_flown_heavy_circle(tmp_path: Path) -> None:
     proc = run_tune("--sim", "--lockstep", "--airframe", "heavy", "--out", str(out), "--record", str(tmp_path / "t"))
     assert proc.returncode == 0, proc.stderr
     data = tomllib.loads(out.read_text())
-    doc = documented_rise_s("heavy")
-    for ch in CHANNELS:
-        assert data["tune"]["model"][ch]["rise_time_s"] == pytest.approx(doc[ch], rel=0.15), ch
+    assert_rises_documented(data, "heavy")
     assert data["gains"] == gains_of(TUNED_DIR / "heavy.toml")
     rec = tmp_path / "circle"
     fly = run_fly(rec, "--sim", "--lockstep", "--airframe", "heavy", "--config", str(out), "--traj", "circle",
@@ -148,9 +153,7 @@ def test_the_shipped_gains_of_the_other_airframes_are_what_gcs_tune_makes(tmp_pa
     assert proc.returncode == 0, proc.stderr
     data = tomllib.loads(out.read_text())
     assert data["gains"] == gains_of(TUNED_DIR / f"{airframe}.toml")
-    doc = documented_rise_s(airframe)
-    for ch in CHANNELS if airframe != "paper" else ("x", "y", "z"):
-        assert data["tune"]["model"][ch]["rise_time_s"] == pytest.approx(doc[ch], rel=0.15), ch
+    assert_rises_documented(data, airframe, CHANNELS if airframe != "paper" else ("x", "y", "z"))
 
 
 @pytest.mark.e2e
@@ -165,9 +168,7 @@ def test_tuned_then_flown_in_real_time_on_an_airframe_tune_was_not_developed_on(
                     "--record", str(tmp_path / "t"))
     assert proc.returncode == 0, proc.stderr
     data = tomllib.loads(out.read_text())
-    doc = documented_rise_s("micro")
-    for ch in CHANNELS:
-        assert data["tune"]["model"][ch]["rise_time_s"] == pytest.approx(doc[ch], rel=0.15), ch
+    assert_rises_documented(data, "micro")
     assert data["tune"]["model"]["x"]["delay_s"] >= 0.08  # the command path's delay, at least
     rec = tmp_path / "circle"
     fly = run_fly(rec, "--sim", "--airframe", "micro", "--config", str(out), "--traj", "circle", "--duration", "60")
